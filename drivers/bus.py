@@ -1,0 +1,71 @@
+"""The one place a python-can bus is opened.
+
+Every bus in the project comes from `open_bus`, always with `ignore_config=True`
+so a user's ~/can.conf never leaks into a run, and with one clear message when
+the kernel has no SocketCAN (pointing at the userspace bus instead).
+"""
+
+from __future__ import annotations
+
+import errno
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+USERSPACE_HINT = (
+    "this kernel has no SocketCAN (no vcan/can0). Use the project's userspace bus instead: "
+    "start `mrm-hil bus` and set bus.interface = \"socketcand\" (host 127.0.0.1, port 29536), "
+    "or bus.interface = \"virtual\" for a single process"
+)
+
+
+class BusOpenError(RuntimeError):
+    """A bus could not be opened; the message says why and what to do."""
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Where the joint modules are: any python-can interface, by name."""
+
+    interface: str = "socketcand"  # socketcan | virtual | socketcand | pcan | kvaser | ...
+    channel: str = "vcan0"
+    host: str = "127.0.0.1"  # socketcand only
+    port: int = 29536  # socketcand only
+    bitrate_bps: int = 1_000_000  # for bus-load figures; passed to interfaces that set it
+    options: dict[str, Any] = field(default_factory=dict)  # extra keyword arguments for python-can
+
+
+def bus_kwargs(config: BusConfig) -> dict[str, Any]:
+    """The keyword arguments `can.Bus` receives for this config (exposed for tests)."""
+    kwargs: dict[str, Any] = {"interface": config.interface, "channel": config.channel, "ignore_config": True}
+    if config.interface == "socketcand":
+        kwargs.update(host=config.host, port=config.port, tcp_tune=True)
+    elif config.interface not in ("socketcan", "virtual"):
+        kwargs["bitrate"] = config.bitrate_bps
+    kwargs.update(config.options)
+    kwargs["ignore_config"] = True
+    return kwargs
+
+
+def open_bus(config: BusConfig) -> can.BusABC:
+    """Open the configured bus or raise BusOpenError with an actionable message."""
+    kwargs = bus_kwargs(config)
+    try:
+        return can.Bus(**kwargs)
+    except OSError as exc:
+        if config.interface == "socketcan" and exc.errno in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
+            raise BusOpenError(f"cannot open socketcan channel {config.channel!r}: {USERSPACE_HINT}") from exc
+        if config.interface == "socketcan" and exc.errno == errno.ENODEV:
+            raise BusOpenError(
+                f"socketcan channel {config.channel!r} does not exist (create it with "
+                f"`ip link add dev {config.channel} type vcan && ip link set up {config.channel}`)"
+            ) from exc
+        if config.interface == "socketcand":
+            raise BusOpenError(
+                f"cannot reach the userspace bus at {config.host}:{config.port} ({exc.strerror or exc}); "
+                "is `mrm-hil bus` running?"
+            ) from exc
+        raise BusOpenError(f"cannot open {config.interface} bus {config.channel!r}: {exc}") from exc
+    except (can.CanError, NotImplementedError, ImportError, ValueError, TypeError) as exc:
+        raise BusOpenError(f"cannot open {config.interface} bus {config.channel!r}: {exc}") from exc

@@ -1,0 +1,240 @@
+"""The host side of one control cycle on the joint-module bus.
+
+SYNC out, FEEDBACK in until a deadline, CURRENT_CMD out. A module that did not
+answer is reported missing; its value is never invented or carried over.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import can
+
+from drivers.codec import (
+    Announce,
+    DeviceFrame,
+    Emcy,
+    Feedback,
+    ProtocolError,
+    Status,
+    decode_device_frame,
+    encode_current_cmd,
+    encode_nmt,
+    encode_sync,
+)
+from drivers.identity import ModuleIdentity, check_identity
+from drivers.protocol import SEQ_MODULO, NmtCommand
+from drivers.unwrap import Unwrapper
+
+
+@dataclass(frozen=True)
+class ModuleSpec:
+    """One configured joint module: where it is on the bus and what it must be."""
+
+    node: int
+    name: str
+    identity: ModuleIdentity
+
+
+@dataclass(slots=True)
+class CycleReadout:
+    """What one SYNC brought back. Counts are unwrapped; None means the node did not answer."""
+
+    seq: int
+    sync_sent_s: float
+    motor_counts: list[int | None]
+    link_counts: list[int | None]
+    missing_nodes: tuple[int, ...]
+    events: list[DeviceFrame] = field(default_factory=list)  # STATUS / EMCY / ANNOUNCE seen meanwhile
+
+    @property
+    def complete(self) -> bool:
+        return not self.missing_nodes
+
+
+@dataclass(slots=True)
+class BusCounters:
+    frames_rx: int = 0
+    feedback_rx: int = 0
+    stale_feedback: int = 0  # FEEDBACK that arrived after its cycle's deadline
+    duplicate_feedback: int = 0
+    foreign_frames: int = 0  # not of this protocol, or from unconfigured nodes
+    malformed_frames: int = 0
+    send_errors: int = 0
+    consecutive_send_errors: int = 0
+
+
+class JointBus:
+    """One host-side cycle over any python-can bus.
+
+    `pump`, when given, is called after each send and while waiting: a lockstep
+    simulation in the same thread uses it to let the emulator answer, so the
+    frames still travel through the real bus but without threads or sleeps.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        modules: Sequence[ModuleSpec],
+        *,
+        pump: Callable[[], None] | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        if len({m.node for m in modules}) != len(modules):
+            raise ValueError("node IDs must be unique")
+        self.bus = bus
+        self.modules = tuple(modules)
+        self._index = {m.node: i for i, m in enumerate(self.modules)}
+        self._pump = pump
+        self._clock = clock
+        self._seq = 0
+        self._motor = [Unwrapper() for _ in self.modules]
+        self._link = [Unwrapper() for _ in self.modules]
+        self.counters = BusCounters()
+        self.pending_events: list[DeviceFrame] = []
+
+    @property
+    def seq(self) -> int:
+        """Sequence of the last SYNC sent."""
+        return self._seq
+
+    # -- sending ---------------------------------------------------------------------------
+    def _send(self, frame: tuple[int, bytes]) -> bool:
+        arbitration_id, data = frame
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            self.counters.send_errors += 1
+            self.counters.consecutive_send_errors += 1
+            return False
+        self.counters.consecutive_send_errors = 0
+        return True
+
+    def nmt(self, command: NmtCommand, target: int = 0) -> bool:
+        ok = self._send(encode_nmt(command, target))
+        if self._pump is not None:
+            self._pump()
+        return ok
+
+    def write_currents(self, currents_a: Sequence[float]) -> bool:
+        """CURRENT_CMD(seq of the last SYNC) to every module; False if any send failed."""
+        ok = True
+        for module, current_a in zip(self.modules, currents_a, strict=True):
+            ok &= self._send(encode_current_cmd(module.node, current_a, self._seq))
+        if self._pump is not None:
+            self._pump()
+        return ok
+
+    # -- receiving -------------------------------------------------------------------------
+    def _classify(self, msg: can.Message) -> DeviceFrame | None:
+        self.counters.frames_rx += 1
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            self.counters.foreign_frames += 1
+            return None
+        try:
+            frame = decode_device_frame(msg.arbitration_id, bytes(msg.data))
+        except ProtocolError:
+            self.counters.malformed_frames += 1
+            return None
+        if frame is None or frame.node not in self._index:
+            self.counters.foreign_frames += 1
+            return None
+        return frame
+
+    def drain(self) -> None:
+        """Take whatever is queued (late FEEDBACK, STATUS, EMCY…) before a new SYNC."""
+        if self._pump is not None:
+            self._pump()
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            frame = self._classify(msg)
+            if isinstance(frame, Feedback):
+                self.counters.stale_feedback += 1
+            elif frame is not None:
+                self.pending_events.append(frame)
+
+    def cycle_read(self, deadline_s: float) -> CycleReadout:
+        """Send SYNC(seq+1) and collect FEEDBACK until every node answered or `deadline_s` (clock time)."""
+        self.drain()
+        self._seq = (self._seq + 1) % SEQ_MODULO
+        sent_s = self._clock()
+        self._send(encode_sync(self._seq))
+        if self._pump is not None:
+            self._pump()
+        n = len(self.modules)
+        motor: list[int | None] = [None] * n
+        link: list[int | None] = [None] * n
+        waiting = n
+        events, self.pending_events = self.pending_events, []
+        while waiting:
+            remaining = deadline_s - self._clock()
+            msg = self.bus.recv(timeout=0.0 if self._pump is not None else max(remaining, 0.0))
+            if msg is None:
+                if remaining <= 0.0 or self._pump is not None:
+                    break  # pumped (lockstep): everything that will come is already queued
+                continue
+            frame = self._classify(msg)
+            if frame is None:
+                continue
+            if isinstance(frame, Feedback):
+                i = self._index[frame.node]
+                if motor[i] is not None:
+                    self.counters.duplicate_feedback += 1
+                    continue
+                self.counters.feedback_rx += 1
+                motor[i] = self._motor[i].update(frame.motor_count)
+                link[i] = self._link[i].update(frame.link_count)
+                waiting -= 1
+            else:
+                events.append(frame)
+        missing = tuple(m.node for m, c in zip(self.modules, motor, strict=True) if c is None)
+        return CycleReadout(self._seq, sent_s, motor, link, missing, events)
+
+    # -- discovery -------------------------------------------------------------------------
+    def discover(self, timeout_s: float = 0.5) -> dict[int, Announce]:
+        """IDENTIFY → ANNOUNCE from every configured node (or as many as answer in time)."""
+        self.drain()
+        self.pending_events = [e for e in self.pending_events if not isinstance(e, Announce)]
+        self.nmt(NmtCommand.IDENTIFY, 0)
+        found: dict[int, Announce] = {}
+        deadline = self._clock() + timeout_s
+        while len(found) < len(self.modules):
+            remaining = deadline - self._clock()
+            if remaining <= 0.0:
+                break
+            msg = self.bus.recv(timeout=remaining)
+            if msg is None:
+                continue
+            frame = self._classify(msg)
+            if isinstance(frame, Announce):
+                found[frame.node] = frame
+            elif frame is not None and not isinstance(frame, Feedback):
+                self.pending_events.append(frame)
+        return found
+
+    def check_identities(self, announces: dict[int, Announce]) -> None:
+        """Raise IdentityMismatch (or LookupError for a silent node) naming node and field."""
+        for module in self.modules:
+            ann = announces.get(module.node)
+            if ann is None:
+                raise LookupError(f"node {module.node} ({module.name}): no ANNOUNCE received; is it powered?")
+            check_identity(module.node, module.name, identity_of(ann), module.identity)
+
+    def reset_unwrapping(self) -> None:
+        for u in (*self._motor, *self._link):
+            u.reset()
+
+
+def identity_of(ann: Announce) -> ModuleIdentity:
+    return ModuleIdentity(
+        gear_ratio=ann.gear_ratio,
+        motor_counts_per_rev=ann.motor_counts_per_rev,
+        link_bits=ann.link_bits,
+        torque_constant_nm_per_a=ann.torque_constant_nm_per_a,
+        protocol_version=ann.protocol_version,
+    )
+
+
+__all__ = ["BusCounters", "CycleReadout", "JointBus", "ModuleSpec", "Status", "Emcy", "identity_of"]

@@ -1,0 +1,74 @@
+"""Joint-module CAN protocol v1: identifiers, enums and scaling (see docs/protocol.md).
+
+The numbers here are the wire contract. `tests/test_dbc.py` proves they equal
+`drivers/joint_module.dbc`, so CAN tools and this code can never disagree.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+
+PROTOCOL_VERSION = 1
+MAX_NODE_ID = 127
+
+# Function bases (CANopen-style layout: COB-ID = base + node ID).
+NMT_ID = 0x000
+SYNC_ID = 0x080
+EMCY_BASE = 0x080
+FEEDBACK_BASE = 0x180
+CURRENT_CMD_BASE = 0x200
+STATUS_BASE = 0x280
+ANNOUNCE_BASE = 0x700
+
+# Exact data length of every frame (DLC is exact, unused bytes are not sent).
+DLC = {"NMT": 2, "SYNC": 2, "EMCY": 4, "FEEDBACK": 8, "CURRENT_CMD": 4, "STATUS": 8, "ANNOUNCE": 8}
+
+# Wire scaling.
+CURRENT_SCALE_A = 1e-4  # i16 current in 0.1 mA
+GEAR_RATIO_SCALE = 100  # u16 gear ratio x 100
+TORQUE_CONSTANT_SCALE_NM_PER_A = 1e-4  # u16 in 1e-4 Nm/A
+SEQ_MODULO = 1 << 16
+COUNT_MODULO = 1 << 32
+
+
+class NmtCommand(enum.IntEnum):
+    ENABLE = 0x01
+    DISABLE = 0x02
+    ESTOP = 0x03
+    CLEAR_FAULT = 0x04
+    IDENTIFY = 0x05
+
+
+class ModuleState(enum.IntEnum):
+    BOOT = 0
+    DISABLED = 1
+    ENABLED = 2
+    FAULT = 3
+
+
+class FaultFlag(enum.IntFlag):
+    NONE = 0
+    WATCHDOG = 1 << 0
+    OVERCURRENT = 1 << 1
+    ENCODER = 1 << 2
+    OVERTEMPERATURE = 1 << 3
+    ESTOP = 1 << 4
+    STALE_COMMAND = 1 << 5
+    BUS_ERROR = 1 << 6
+    LIMIT = 1 << 7
+
+
+def cob_id(base: int, node: int) -> int:
+    """COB-ID of a per-node frame; raises ValueError for a node outside 1..127."""
+    if not 1 <= node <= MAX_NODE_ID:
+        raise ValueError(f"node ID {node} outside 1..{MAX_NODE_ID}")
+    return base + node
+
+
+def motor_angle_rad(count: int, counts_per_rev: int) -> float:
+    return count * (2.0 * math.pi / counts_per_rev)
+
+
+def link_angle_rad(count: int, link_bits: int) -> float:
+    return count * (2.0 * math.pi / (1 << link_bits))

@@ -1,0 +1,102 @@
+"""Layered TOML configuration: defaults < file (with `extends`) < `--set key=value`.
+
+Shared by the daemon and the emulator so both report a bad file the same way:
+one message naming the key and what is allowed, and exit code 2.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+EXIT_CONFIG_ERROR = 2
+
+
+class ConfigError(ValueError):
+    """A configuration problem a user can fix; the message names the key."""
+
+
+def deep_merge(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def load_toml(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """Read a TOML file, resolving `extends = "other.toml"` (relative to the file) first."""
+    path = path.resolve()
+    if path in _seen:
+        raise ConfigError(f"{path}: `extends` loops back to itself")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ConfigError(f"{path}: extends must be a file name (string)")
+    return deep_merge(load_toml(path.parent / parent, (*_seen, path)), data)
+
+
+def parse_value(text: str) -> Any:
+    """A --set value is a TOML literal (1, 0.5, true, "x", [1, 2]); bare words are strings."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """Apply `dotted.key=value` overrides; list elements by index (`modules.0.node=3`)."""
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
+        parts = key.strip().split(".")
+        node: Any = data
+        for i, part in enumerate(parts[:-1]):
+            where = ".".join(parts[: i + 1])
+            if isinstance(node, list):
+                node = _list_item(node, part, where)
+            else:
+                node = node.setdefault(part, {})
+            if not isinstance(node, dict | list):
+                raise ConfigError(f"--set {key}: {where} is a value, not a table")
+        last = parts[-1]
+        if isinstance(node, list):
+            _list_item(node, last, key)
+            node[int(last)] = parse_value(raw.strip())
+        else:
+            node[last] = parse_value(raw.strip())
+    return data
+
+
+def _list_item(items: list[Any], part: str, where: str) -> Any:
+    if not part.isdigit() or int(part) >= len(items):
+        raise ConfigError(f"--set {where}: index must be 0..{len(items) - 1}")
+    return items[int(part)]
+
+
+def format_validation_error(exc: ValidationError, source: str) -> str:
+    """One line per problem: `key: what is wrong (got value)`."""
+    lines = [f"invalid configuration ({source}):"]
+    for err in exc.errors():
+        key = ".".join(str(p) for p in err["loc"]) or "<root>"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key (check the spelling; see config/mrm2.toml for the allowed keys)"
+        got = err.get("input")
+        got_txt = "" if err["type"] in ("extra_forbidden", "missing") else f" (got {got!r})"
+        lines.append(f"  {key}: {msg}{got_txt}")
+    return "\n".join(lines)
