@@ -1,0 +1,137 @@
+"""`mrm-hil`: the composition root.
+
+The only code allowed to reach across packages (emulator + daemon in one process,
+dashboard bridge). Subcommands import lazily so `mrm-hil run` on a real robot never
+imports pybullet or rerun. Config errors exit 2 with one clear message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+DEFAULT_CONFIG = Path("config/mrm2.toml")
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="TOML file (default: %(default)s)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set loop.rate_hz=500 (repeatable)",
+    )
+
+
+def _lazy(module: str, func: str) -> Handler:
+    def run(args: argparse.Namespace) -> int:
+        import importlib
+
+        handler: Handler = getattr(importlib.import_module(module), func)
+        return handler(args)
+
+    return run
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mrm-hil", description=__doc__.splitlines()[0] if __doc__ else None)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("bus", help="run the userspace CAN bus (socketcand protocol on 127.0.0.1)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=29536)
+    p.add_argument("--channel", default="vcan0")
+    p.add_argument("--bitrate", type=int, default=1_000_000, help="for the bus-load figure [bit/s]")
+    p.set_defaults(handler=_lazy("service.cli.bus", "main"))
+
+    p = sub.add_parser("emulate", help="run the module emulator (firmware twins + pybullet arm) on a bus")
+    _add_config(p)
+    p.add_argument("--bus", dest="bus_interface", help="override bus.interface (socketcand, virtual, socketcan)")
+    p.add_argument("--time", dest="time_source", choices=["sync", "wall"], help="override emulator.time_source")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
+    p.set_defaults(handler=_lazy("service.cli.emulate", "main"))
+
+    p = sub.add_parser("run", help="run the control daemon on the configured bus")
+    _add_config(p)
+    p.add_argument("--enable", action="store_true", help="enable the modules at start (never implicit)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
+    p.add_argument("--telemetry", action="store_true", help="publish telemetry over Zenoh (telemetry.enabled)")
+    p.set_defaults(handler=_lazy("service.cli.run", "main"))
+
+    p = sub.add_parser("sim", help="emulator + daemon in one process on the in-process virtual bus")
+    _add_config(p)
+    p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
+    p.add_argument("--duration", type=float, default=36.0, help="simulated seconds (default: %(default)s)")
+    p.add_argument("--realtime", action="store_true", help="wall-clock time instead of lockstep")
+    p.add_argument("--telemetry", action="store_true", help="publish telemetry over Zenoh")
+    p.set_defaults(handler=_lazy("service.cli.sim", "main"))
+
+    p = sub.add_parser("experiment", help="run rbf_robust, robust and pd on the same trajectory and seed")
+    _add_config(p)
+    p.add_argument("--out", type=Path, default=Path("out/experiment"))
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: one joint-1 period)")
+    p.add_argument("--controllers", default="rbf_robust,robust,pd")
+    p.add_argument("--no-report", action="store_true", help="skip the PNG figures")
+    p.set_defaults(handler=_lazy("service.cli.experiment", "main"))
+
+    p = sub.add_parser("demo", help="the full demo: the paper's 36 s experiment, report and .rrd")
+    _add_config(p)
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.set_defaults(handler=_lazy("service.cli.demo", "main"))
+
+    p = sub.add_parser("protocol-demo", help="hub + emulated twins + a host in another process, ≥ 10,000 cycles")
+    p.add_argument("--cycles", type=int, default=10_000)
+    p.add_argument("--modules", type=int, default=2)
+    p.add_argument("--log", type=Path, default=Path("out/protocol-demo/candump.log"))
+    p.set_defaults(handler=_lazy("service.cli.protocol_demo", "main"))
+
+    p = sub.add_parser("ctl", help="send a command to a running daemon over Zenoh")
+    p.add_argument("verb", choices=["enable", "disable", "estop", "clear", "trajectory", "controller", "status"])
+    p.add_argument("payload", nargs="?", default=None, help="JSON payload (trajectory, controller)")
+    p.add_argument("--robot", default="mrm2")
+    p.add_argument("--zenoh", type=Path, default=Path("config/zenoh/client-loopback.json5"))
+    p.add_argument("--timeout", type=float, default=2.0)
+    p.set_defaults(handler=_lazy("service.cli.ctl", "main"))
+
+    p = sub.add_parser("dashboard", help="Zenoh telemetry → Rerun (viewer, --web on 127.0.0.1, or --save FILE.rrd)")
+    try:
+        from dashboards.main import add_dashboard_args
+
+        add_dashboard_args(p)
+    except ImportError:  # pragma: no cover - dashboards not installed
+        pass
+    p.set_defaults(handler=_lazy("service.cli.dashboard", "main"))
+
+    p = sub.add_parser("report", help="paper figures 2-9 (PNG) and summary.md from an experiment directory")
+    p.add_argument("dir", type=Path)
+    p.set_defaults(handler=_lazy("service.cli.dashboard", "report"))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from drivers.bus import BusOpenError
+    from drivers.tomlconf import EXIT_CONFIG_ERROR, ConfigError
+
+    try:
+        code: int = args.handler(args)
+    except ConfigError as exc:
+        print(f"mrm-hil: {exc}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    except BusOpenError as exc:
+        print(f"mrm-hil: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+    return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

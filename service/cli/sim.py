@@ -1,0 +1,133 @@
+"""Emulator and daemon in one process on the in-process `virtual` bus.
+
+Lockstep (default): the daemon's JointBus pumps the emulator after every send, so
+each SYNC advances the arm exactly one period and a run is bit-reproducible —
+with every frame still going through python-can. `--realtime`: the emulator
+follows the wall clock in a thread and the daemon runs its real-time clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import threading
+from typing import Any
+
+from drivers.bus import BusConfig, open_bus
+from service.clock import Clock, LockstepClock, RealtimeClock
+from service.config import MrmConfig, load_config
+from service.daemon import build_loop, check_modules
+from service.loop import ControlLoop
+from service.sample import TelemetrySink
+from virtual_bus.arm import Arm, load_truth
+from virtual_bus.emulator import EmulatedModule, Emulator
+
+_channels = itertools.count()
+
+
+def make_emulator(
+    cfg: MrmConfig, bus: Any, *, time_source: str | None = None, record_frames: bool = False
+) -> Emulator:
+    truth = load_truth(cfg.path(cfg.emulator.truth))
+    arm = Arm(truth, seed=cfg.emulator.seed, urdf_path=None)
+    nodes = cfg.emulator.nodes or [m.node for m in cfg.modules]
+    modules = [
+        EmulatedModule(m.node, i, m.identity(), m.current_limit_a) for i, m in enumerate(cfg.modules) if m.node in nodes
+    ]
+    return Emulator(
+        bus,
+        arm,
+        modules,
+        period_s=cfg.loop.period_s,
+        time_source=time_source or cfg.emulator.time_source,
+        watchdog_s=cfg.emulator.watchdog_ms / 1e3,
+        record_frames=record_frames,
+    )
+
+
+class Sim:
+    """One robot, emulated, with its daemon; close() releases buses and pybullet."""
+
+    def __init__(
+        self,
+        cfg: MrmConfig,
+        *,
+        controller: str | None = None,
+        sink: TelemetrySink | None = None,
+        realtime: bool = False,
+        record_frames: bool = False,
+    ) -> None:
+        channel = f"mrm-sim-{os.getpid()}-{next(_channels)}"
+        self.cfg = cfg
+        self.realtime = realtime
+        self._emu_bus = open_bus(BusConfig("virtual", channel))
+        self._host_bus = open_bus(BusConfig("virtual", channel))
+        self.emulator = make_emulator(
+            cfg, self._emu_bus, time_source="wall" if realtime else "sync", record_frames=record_frames
+        )
+        clock: Clock = (
+            RealtimeClock(cfg.loop.period_s, cfg.loop.spin_s) if realtime else LockstepClock(cfg.loop.period_s)
+        )
+        self.loop: ControlLoop = build_loop(
+            cfg,
+            self._host_bus,
+            pump=None if realtime else self.emulator.poll,
+            clock=clock,
+            sink=sink,
+            controller=controller,
+        )
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.emulator.boot()
+        if realtime:
+            self._thread = threading.Thread(target=self.emulator.run, args=(self._stop,), daemon=True)
+            self._thread.start()
+        check_modules(self.loop, timeout_s=1.0)
+
+    def run(self, duration_s: float, *, enable: bool = True) -> None:
+        if enable:
+            err = self.loop.request_enable()
+            if err:
+                raise RuntimeError(err)
+        # one cycle to enable, then duration_s of enabled cycles
+        self.loop.run(duration_s + self.cfg.loop.period_s)
+
+    def close(self) -> None:
+        self.loop.shutdown()
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self.emulator.arm.close()
+        self._host_bus.shutdown()
+        self._emu_bus.shutdown()
+
+    def __enter__(self) -> Sim:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def main(args: argparse.Namespace) -> int:
+    from service.recording import RecordingSink, joint_metrics
+
+    cfg = load_config(args.config, args.overrides)
+    n = round(args.duration / cfg.loop.period_s) + 10
+    sink = RecordingSink(n, len(cfg.modules))
+    with Sim(cfg, controller=args.controller, sink=sink, realtime=args.realtime) as sim:
+        sim.run(args.duration)
+        stats = sim.loop.stats.summary(cfg.loop.period_s)
+        state = sim.loop.state.value
+    names = [m.name for m in cfg.modules]
+    print(f"controller {args.controller or cfg.controller.name}, {args.duration:g} s, final state {state}")
+    for row in joint_metrics(sink.trace(), names):
+        print(
+            f"  {row['name']}: tracking RMS {row['tracking_rms_deg']:.4f}° max {row['tracking_max_deg']:.4f}°, "
+            f"torque RMS {row['torque_rms_nm']:.4f} Nm, chattering {row['chattering_nm']:.5f} Nm/period"
+        )
+    print(
+        f"  cycles {stats['cycles']}, missing replies {stats['missing_replies']}, "
+        f"latency p50 {stats['latency_p50_s'] * 1e6:.0f} µs"
+    )
+    return 0 if state != "fault" else 1

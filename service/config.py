@@ -1,0 +1,178 @@
+"""The daemon's typed configuration, validated once at start-up.
+
+Numbers live in config/*.toml, never in code; these models only say what is
+allowed. `load_config` applies defaults < file (with `extends`) < --set overrides.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from drivers.bus import BusConfig
+from drivers.busload import cycle_time_s
+from drivers.identity import ModuleIdentity
+from drivers.joint_bus import ModuleSpec
+from drivers.protocol import CURRENT_SCALE_A, MAX_NODE_ID
+from drivers.tomlconf import ConfigError, apply_overrides, format_validation_error, load_toml
+from service.controllers.params import (
+    EstimatorParams,
+    PdParams,
+    RbfRobustParams,
+    RobustParams,
+    TrajectoryParams,
+)
+
+MAX_WIRE_CURRENT_A = 32767 * CURRENT_SCALE_A
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class BusSection(Strict):
+    interface: str = Field(
+        "socketcand", description="python-can interface: socketcand | virtual | socketcan | …"
+    )
+    channel: str = "vcan0"
+    host: str = "127.0.0.1"
+    port: int = Field(29536, ge=1, le=65535)
+    bitrate_bps: int = Field(1_000_000, ge=10_000, le=1_000_000, description="classical CAN, bit/s")
+    options: dict[str, Any] = Field(default_factory=dict)
+
+    def to_bus_config(self) -> BusConfig:
+        return BusConfig(
+            self.interface, self.channel, self.host, self.port, self.bitrate_bps, dict(self.options)
+        )
+
+
+class ModuleSection(Strict):
+    name: str
+    node: int = Field(ge=1, le=MAX_NODE_ID)
+    gear_ratio: float = Field(101.0, gt=1.0, le=655.35)
+    motor_counts_per_rev: int = Field(2000, ge=4, le=65535)
+    link_bits: int = Field(17, ge=8, le=30)
+    torque_constant_nm_per_a: float = Field(0.321, gt=0.0, le=6.5535)
+    rotor_inertia_kgm2: float = Field(1.08e-5, gt=0.0, description="controller's nominal I_m")
+    current_limit_a: float = Field(1.5, gt=0.0, le=MAX_WIRE_CURRENT_A)
+    q_min_deg: float = Field(-90.0, ge=-360.0, le=360.0)
+    q_max_deg: float = Field(90.0, ge=-360.0, le=360.0)
+    dq_max_rad_s: float = Field(3.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _limits_ordered(self) -> ModuleSection:
+        if self.q_min_deg >= self.q_max_deg:
+            raise ValueError(f"q_min_deg ({self.q_min_deg}) must be below q_max_deg ({self.q_max_deg})")
+        return self
+
+    def identity(self) -> ModuleIdentity:
+        return ModuleIdentity(
+            self.gear_ratio, self.motor_counts_per_rev, self.link_bits, self.torque_constant_nm_per_a
+        )
+
+    def spec(self) -> ModuleSpec:
+        return ModuleSpec(self.node, self.name, self.identity())
+
+
+class LoopSection(Strict):
+    rate_hz: float = Field(1000.0, gt=0.0, le=10_000.0)
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    spin_s: float = Field(2e-4, ge=0.0, le=0.01, description="busy-wait the last part of each period")
+    feedback_deadline_fraction: float = Field(0.6, gt=0.0, lt=1.0, description="of the period, after SYNC")
+    missing_cycles_limit: int = Field(
+        3, ge=1, le=100, description="consecutive cycles without FEEDBACK → fault"
+    )
+    send_error_limit: int = Field(10, ge=1, le=10_000, description="consecutive send errors → fault")
+    status_every: int = Field(10, ge=1)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+class ControllerSection(Strict):
+    name: Literal["rbf_robust", "robust", "pd"] = "rbf_robust"
+    rbf_robust: RbfRobustParams = Field(default_factory=RbfRobustParams)
+    robust: RobustParams = Field(default_factory=RobustParams)
+    pd: PdParams = Field(default_factory=PdParams)
+
+
+class TelemetrySection(Strict):
+    enabled: bool = False
+    zenoh_config: str = "zenoh/peer-loopback.json5"
+    batch_samples: int = Field(50, ge=1, le=10_000)
+    batch_period_s: float = Field(0.05, gt=0.0, le=5.0)
+    queue_samples: int = Field(20_000, ge=10)
+
+
+class EmulatorSection(Strict):
+    truth: str = "mrm2-emulator.toml"
+    time_source: Literal["sync", "wall"] = "sync"
+    seed: int = Field(1, ge=0)
+    nodes: list[int] | None = Field(None, description="emulate only these node IDs (default: all modules)")
+    watchdog_ms: float = Field(20.0, gt=0.0, le=10_000.0)
+
+
+class MrmConfig(Strict):
+    robot: str = Field("mrm2", pattern=r"^[A-Za-z0-9_-]+$")
+    bus: BusSection = Field(default_factory=BusSection)  # type: ignore[arg-type]
+    modules: list[ModuleSection] = Field(min_length=1)
+    loop: LoopSection = Field(default_factory=LoopSection)  # type: ignore[arg-type]
+    trajectory: TrajectoryParams = Field(default_factory=TrajectoryParams)
+    estimator: EstimatorParams = Field(default_factory=EstimatorParams)
+    controller: ControllerSection = Field(default_factory=ControllerSection)
+    telemetry: TelemetrySection = Field(default_factory=TelemetrySection)  # type: ignore[arg-type]
+    emulator: EmulatorSection = Field(default_factory=EmulatorSection)  # type: ignore[arg-type]
+    base_dir: str = Field(".", description="set by the loader: paths are relative to the config file")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> MrmConfig:
+        nodes = [m.node for m in self.modules]
+        if len(set(nodes)) != len(nodes):
+            raise ValueError(f"modules: node IDs must be unique (got {nodes})")
+        names = [m.name for m in self.modules]
+        if len(set(names)) != len(names):
+            raise ValueError(f"modules: names must be unique (got {names})")
+        if self.emulator.nodes is not None and not set(self.emulator.nodes) <= set(nodes):
+            raise ValueError(f"emulator.nodes {self.emulator.nodes} must be among the module nodes {nodes}")
+        n_traj = len(self.trajectory.amplitude_deg)
+        if n_traj != len(self.modules):
+            raise ValueError(f"trajectory has {n_traj} joints but there are {len(self.modules)} modules")
+        return self
+
+    def path(self, relative: str) -> Path:
+        p = Path(relative)
+        return p if p.is_absolute() else Path(self.base_dir) / p
+
+    def bus_utilisation(self) -> float:
+        """Worst-case share of the bus one control cycle needs at the configured rate."""
+        cycle = cycle_time_s(len(self.modules), self.bus.bitrate_bps, status_every=self.loop.status_every)
+        return cycle * self.loop.rate_hz
+
+
+def load_config(path: Path, overrides: Iterable[str] = ()) -> MrmConfig:
+    """Load, layer and validate; raise ConfigError with one readable message."""
+    data = load_toml(path)
+    data = apply_overrides(data, overrides)
+    data.setdefault("base_dir", str(path.resolve().parent))
+    try:
+        cfg = MrmConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, str(path))) from None
+    check_bus_capacity(cfg)
+    return cfg
+
+
+def check_bus_capacity(cfg: MrmConfig) -> float:
+    """Refuse a loop rate the bus cannot carry (>100 %); the caller warns above 70 %."""
+    load = cfg.bus_utilisation()
+    if not math.isfinite(load) or load > 1.0:
+        raise ConfigError(
+            f"loop.rate_hz = {cfg.loop.rate_hz:g} needs {load:.0%} of a {cfg.bus.bitrate_bps / 1e6:g} Mbit/s bus "
+            f"for {len(cfg.modules)} modules (allowed: ≤ 100 %); lower loop.rate_hz or the number of modules"
+        )
+    return load

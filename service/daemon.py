@@ -1,0 +1,116 @@
+"""Build the control loop from a validated config and run it until told to stop.
+
+Used by `mrm-hil run` (any bus) and, with a pumped in-process bus, by `sim` and
+`experiment`. Start-up order: open bus → discover (IDENTIFY → ANNOUNCE) → check
+identities → loop disabled; enabling needs an explicit request.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import FrameType
+
+import can
+import numpy as np
+
+from drivers.joint_bus import JointBus
+from service.clock import Clock, LockstepClock, RealtimeClock
+from service.config import MrmConfig
+from service.controllers import make_controller
+from service.controllers.base import Controller, PlantModel
+from service.estimator import Estimator
+from service.loop import ControlLoop, LoopEvent
+from service.safety import JointLimits, Safety
+from service.sample import TelemetrySink
+from service.trajectory import SineTrajectory
+
+
+def plant_model(cfg: MrmConfig) -> PlantModel:
+    return PlantModel(
+        gear_ratio=np.array([m.gear_ratio for m in cfg.modules]),
+        rotor_inertia_kgm2=np.array([m.rotor_inertia_kgm2 for m in cfg.modules]),
+    )
+
+
+def make_configured_controller(cfg: MrmConfig, name: str | None = None) -> Controller:
+    name = name or cfg.controller.name
+    params = getattr(cfg.controller, name)
+    return make_controller(name, params, plant_model(cfg))
+
+
+def joint_limits(cfg: MrmConfig) -> list[JointLimits]:
+    return [
+        JointLimits(
+            m.name, m.node, m.current_limit_a, math.radians(m.q_min_deg), math.radians(m.q_max_deg), m.dq_max_rad_s
+        )
+        for m in cfg.modules
+    ]
+
+
+def build_loop(
+    cfg: MrmConfig,
+    bus: can.BusABC,
+    *,
+    pump: Callable[[], None] | None = None,
+    clock: Clock | None = None,
+    sink: TelemetrySink | None = None,
+    controller: str | None = None,
+    on_event: Callable[[LoopEvent], None] | None = None,
+) -> ControlLoop:
+    period = cfg.loop.period_s
+    if clock is None:
+        clock = LockstepClock(period) if cfg.loop.clock == "lockstep" else RealtimeClock(period, cfg.loop.spin_s)
+    joint_bus = JointBus(bus, [m.spec() for m in cfg.modules], pump=pump)
+    estimator = Estimator(
+        cfg.estimator,
+        plant_model(cfg),
+        [m.motor_counts_per_rev for m in cfg.modules],
+        [m.link_bits for m in cfg.modules],
+    )
+    return ControlLoop(
+        joint_bus,
+        make_configured_controller(cfg, controller),
+        estimator,
+        SineTrajectory.from_params(cfg.trajectory),
+        Safety(joint_limits(cfg), cfg.loop.missing_cycles_limit),
+        clock,
+        torque_constant_nm_per_a=[m.torque_constant_nm_per_a for m in cfg.modules],
+        sink=sink,
+        send_error_limit=cfg.loop.send_error_limit,
+        feedback_deadline_fraction=cfg.loop.feedback_deadline_fraction,
+        on_event=on_event,
+        gc_control=isinstance(clock, RealtimeClock),
+    )
+
+
+def check_modules(loop: ControlLoop, timeout_s: float = 1.0) -> None:
+    """Discovery and identity check; raises LookupError / IdentityMismatch naming node and field."""
+    announces = loop.bus.discover(timeout_s)
+    loop.announces.update(announces)
+    loop.bus.check_identities(announces)
+
+
+@dataclass
+class StopOnSignal:
+    """SIGINT/SIGTERM → loop.stop(); the caller then runs loop.shutdown() (zero + DISABLE)."""
+
+    loop: ControlLoop
+    signals: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)
+
+    def __enter__(self) -> StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._handle) for s in self.signals}
+        else:
+            self._old = {}
+        return self
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.loop.stop()
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)

@@ -1,0 +1,295 @@
+"""ControlLoop.run_once(): read → estimate → step → safety → write → offer telemetry.
+
+The loop owns the robot's safety state (DISABLED / ENABLED / FAULT). It never
+enables on its own, never invents a missing measurement, and hands every cycle
+to a telemetry sink whose `offer` must not block.
+"""
+
+from __future__ import annotations
+
+import enum
+import gc
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.codec import Announce, DeviceFrame, Emcy, Status
+from drivers.joint_bus import CycleReadout, JointBus
+from drivers.protocol import FaultFlag, ModuleState, NmtCommand
+from service.clock import Clock
+from service.controllers.base import Controller, JointStates, Reference
+from service.estimator import Estimator
+from service.safety import Safety, Violation
+from service.sample import CycleSample, TelemetrySink
+from service.stats import CycleStats
+
+
+class RobotState(enum.Enum):
+    DISABLED = "disabled"
+    ENABLED = "enabled"
+    FAULT = "fault"
+
+
+class TrajectorySource:
+    """Anything with `sample(t_s) -> Reference` (service.trajectory)."""
+
+    def sample(self, t_s: float) -> Reference:  # pragma: no cover - protocol
+        raise NotImplementedError
+
+
+@dataclass
+class LoopEvent:
+    kind: str  # fault | state | warning | info
+    message: str
+    fields: dict[str, object] = field(default_factory=dict)
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        joint_bus: JointBus,
+        controller: Controller,
+        estimator: Estimator,
+        trajectory: TrajectorySource,
+        safety: Safety,
+        clock: Clock,
+        *,
+        torque_constant_nm_per_a: Sequence[float],
+        sink: TelemetrySink | None = None,
+        send_error_limit: int = 10,
+        feedback_deadline_fraction: float = 0.6,
+        on_event: Callable[[LoopEvent], None] | None = None,
+        gc_control: bool = False,
+    ) -> None:
+        self.bus = joint_bus
+        self.controller = controller
+        self.estimator = estimator
+        self.trajectory = trajectory
+        self.safety = safety
+        self.clock = clock
+        self.sink = sink or TelemetrySink()
+        self.kt = np.asarray(torque_constant_nm_per_a, dtype=float)
+        self.n = len(self.kt)
+        self.period_s = clock.period_s
+        self.send_error_limit = send_error_limit
+        self.feedback_window_s = feedback_deadline_fraction * clock.period_s
+        self.on_event = on_event
+        self.gc_control = gc_control
+        self.stats = CycleStats()
+        self.state = RobotState.DISABLED
+        self.fault_cause = ""
+        self.module_state: dict[int, ModuleState] = {}
+        self.module_faults: dict[int, FaultFlag] = {}
+        self.announces: dict[int, Announce] = {}
+        self.cycle = 0
+        self.t_enabled_s = 0.0  # controller time since the last enable
+        self._tau_prev = np.zeros(self.n)
+        self._current_prev = np.zeros(self.n)
+        self._enable_requested = False
+        self._stop = threading.Event()
+        self._zero = np.zeros(self.n)
+        self._last_est: JointStates | None = None
+        self.commands: Callable[[ControlLoop], None] | None = None  # drains remote commands each cycle
+
+    # -- requests (from the CLI or the command API; applied at a cycle boundary) ------------
+    def request_enable(self) -> str | None:
+        """Enable at the next cycle; returns an error if the robot is in FAULT."""
+        if self.state is RobotState.FAULT:
+            return f"in FAULT ({self.fault_cause}): clear it first"
+        self._enable_requested = True
+        return None
+
+    def disable(self, reason: str = "requested") -> None:
+        self._enable_requested = False
+        self._write_zero()
+        self.bus.nmt(NmtCommand.DISABLE)
+        if self.state is RobotState.ENABLED:
+            self._set_state(RobotState.DISABLED, reason)
+
+    def estop(self, reason: str = "estop requested") -> None:
+        self._enable_requested = False
+        self.bus.nmt(NmtCommand.ESTOP)
+        self._write_zero()
+        self.fault_cause = reason
+        self._set_state(RobotState.FAULT, reason)
+
+    def clear(self) -> str | None:
+        if self.state is not RobotState.FAULT:
+            return None
+        self.bus.nmt(NmtCommand.CLEAR_FAULT)
+        self.fault_cause = ""
+        self.safety.reset()
+        self._set_state(RobotState.DISABLED, "fault cleared")
+        return None
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # -- internals ---------------------------------------------------------------------------
+    def _emit(self, kind: str, message: str, **fields: object) -> None:
+        event = LoopEvent(kind, message, dict(fields))
+        self.sink.event(kind, message, **fields)
+        if self.on_event is not None:
+            self.on_event(event)
+
+    def _set_state(self, state: RobotState, why: str) -> None:
+        if state is not self.state:
+            old, self.state = self.state, state
+            self._emit("state", f"{old.value} → {state.value}: {why}", old=old.value, new=state.value)
+
+    def _write_zero(self) -> None:
+        self.bus.write_currents(self._zero)
+        self._tau_prev[:] = 0.0
+        self._current_prev[:] = 0.0
+
+    def fault(self, violations: Sequence[Violation]) -> None:
+        """Zero current to all, DISABLE on the wire, one fault event per cause."""
+        self._enable_requested = False
+        self._write_zero()
+        self.bus.nmt(NmtCommand.DISABLE)
+        causes = "; ".join(f"node {v.node}: {v.cause} ({v.detail})" for v in violations)
+        if self.state is not RobotState.FAULT:
+            self.fault_cause = causes
+            for v in violations:
+                self._emit("fault", f"node {v.node}: {v.cause}: {v.detail}", node=v.node, cause=v.cause)
+            self._set_state(RobotState.FAULT, causes)
+
+    def _module_events(self, events: Sequence[DeviceFrame]) -> list[Violation]:
+        out: list[Violation] = []
+        for ev in events:
+            if isinstance(ev, Status | Emcy):
+                prev = self.module_state.get(ev.node)
+                self.module_state[ev.node] = ev.state
+                self.module_faults[ev.node] = ev.faults
+                if ev.state is ModuleState.FAULT and self.state is RobotState.ENABLED:
+                    out.append(Violation(ev.node, "module_fault", f"module reports {ev.faults!r}"))
+                if ev.state is ModuleState.BOOT or (
+                    prev is ModuleState.ENABLED and ev.state is ModuleState.DISABLED and self.state is RobotState.ENABLED
+                ):
+                    out.append(Violation(ev.node, "module_reset", f"module left ENABLED ({ev.state.name})"))
+            elif isinstance(ev, Announce):
+                self.announces[ev.node] = ev
+                if self.state is RobotState.ENABLED and ev.state is not ModuleState.ENABLED:
+                    out.append(Violation(ev.node, "module_reset", f"module announced itself in {ev.state.name}"))
+        return out
+
+    # -- one cycle ---------------------------------------------------------------------------
+    def run_once(self) -> CycleSample:
+        late_s = self.clock.wait()
+        if self.commands is not None:
+            self.commands(self)
+        if self._enable_requested and self.state is RobotState.DISABLED:
+            self._enable_requested = False
+            self.bus.nmt(NmtCommand.ENABLE)
+            self.controller.reset()
+            self.t_enabled_s = 0.0
+            self._set_state(RobotState.ENABLED, "enable requested")
+        start_s = time.perf_counter()
+        readout = self.bus.cycle_read(start_s + self.feedback_window_s)
+        violations = self.safety.feedback(readout.missing_nodes)
+        violations += self._module_events(readout.events)
+        sample = self._compute(readout, violations)
+        latency_s = time.perf_counter() - readout.sync_sent_s
+        missed = time.perf_counter() > self.clock.deadline_s()
+        period_s = self.stats.record(start_s, late_s, latency_s, missed, len(readout.missing_nodes))
+        sample.period_s, sample.compute_latency_s, sample.deadline_missed = period_s, latency_s, missed
+        self.cycle += 1
+        self.sink.offer(sample)
+        return sample
+
+    def _compute(self, readout: CycleReadout, violations: list[Violation]) -> CycleSample:
+        dt = self.period_s
+        enabled = self.state is RobotState.ENABLED
+        t = self.t_enabled_s
+        ref = self.trajectory.sample(t)
+        est = self._last_est
+        if readout.complete:
+            motor = [c for c in readout.motor_counts if c is not None]
+            link = [c for c in readout.link_counts if c is not None]
+            est = self.estimator.update(motor, link, self._tau_prev, dt)
+            self._last_est = est
+        tau = self._tau_prev
+        current = self._current_prev
+        if enabled and readout.complete and est is not None and not violations:
+            tau = self.controller.step(t, dt, est, ref)
+            verdict = self.safety.check(est.q_rad, est.dq_rad_s, tau / self.kt)
+            violations += verdict.violations
+            current = verdict.current_a
+            tau = current * self.kt
+        if violations and enabled:
+            self.fault(violations)
+            tau, current = self._zero, self._zero
+        elif violations:  # already disabled or faulted: keep reporting, do not re-fault
+            for v in violations:
+                if v.cause == "feedback_missing":
+                    self._emit("warning", f"node {v.node}: {v.detail}", node=v.node, cause=v.cause)
+        if self.state is RobotState.ENABLED:
+            if not self.bus.write_currents(current):
+                if self.bus.counters.consecutive_send_errors >= self.send_error_limit:
+                    self.fault([Violation(0, "send_errors", f"{self.bus.counters.consecutive_send_errors} in a row")])
+            self._tau_prev, self._current_prev = tau, current
+            self.t_enabled_s += dt
+        else:
+            self._tau_prev, self._current_prev = self._zero, self._zero
+            tau, current = self._zero, self._zero
+        return self._sample(readout, est, ref, tau, current)
+
+    def _sample(
+        self, readout: CycleReadout, est: JointStates | None, ref: Reference, tau: np.ndarray, current: np.ndarray
+    ) -> CycleSample:
+        nan = np.full(self.n, math.nan)
+        q = est.q_rad.copy() if est is not None else nan
+        ints = self.controller.internals
+        return CycleSample(
+            seq=self.cycle,
+            t_s=self.t_enabled_s,
+            q_d_rad=ref.q_rad.copy(),
+            q_rad=q,
+            e_rad=q - ref.q_rad,
+            r_rad_s=ints.r_rad_s.copy(),
+            tau_cmd_nm=np.array(tau, dtype=float),
+            tau_est_nm=est.tau_fc_nm.copy() if est is not None else nan,
+            current_cmd_a=np.array(current, dtype=float),
+            w_z=ints.w_z.copy(),
+            w_d=ints.w_d.copy(),
+            u_robust_nm=ints.u_robust_nm.copy(),
+            u_adaptive_nm=ints.u_adaptive_nm.copy(),
+            period_s=0.0,
+            compute_latency_s=0.0,
+            deadline_missed=False,
+            missing_nodes=readout.missing_nodes,
+            enabled=self.state is RobotState.ENABLED,
+        )
+
+    # -- running -------------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None, on_cycle: Callable[[CycleSample], None] | None = None) -> None:
+        """Run cycles until stop() or `duration_s` of cycles; GC is kept out of the cycle."""
+        n_cycles = None if duration_s is None else round(duration_s / self.period_s)
+        was_enabled = gc.isenabled()
+        if self.gc_control:
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        try:
+            self.clock.start()
+            while not self._stop.is_set() and (n_cycles is None or self.cycle < n_cycles):
+                sample = self.run_once()
+                if on_cycle is not None:
+                    on_cycle(sample)
+                if self.gc_control and self.cycle % 1000 == 0:
+                    gc.collect(0)  # young generation only, between cycles
+        finally:
+            if self.gc_control and was_enabled:
+                gc.unfreeze()
+                gc.enable()
+
+    def shutdown(self) -> None:
+        """Zero current and DISABLE on the wire: what SIGINT/SIGTERM does before exit 0."""
+        self._write_zero()
+        self.bus.nmt(NmtCommand.DISABLE)
+        if self.state is RobotState.ENABLED:
+            self._set_state(RobotState.DISABLED, "shutdown")

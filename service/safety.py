@@ -1,0 +1,94 @@
+"""Limits and the stale-feedback rule: what may actually be sent this cycle.
+
+Pure: takes the controller's wish and the measured state, returns the currents to
+send plus the violations that must fault the robot. The loop decides what to do.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    name: str
+    node: int
+    current_limit_a: float
+    q_min_rad: float
+    q_max_rad: float
+    dq_max_rad_s: float
+
+
+@dataclass(frozen=True)
+class Violation:
+    node: int
+    cause: str  # "position", "velocity", "feedback_missing", "module_fault", "send_errors", ...
+    detail: str
+
+
+@dataclass
+class SafetyVerdict:
+    current_a: F64
+    clamped: int = 0
+    violations: list[Violation] = field(default_factory=list)
+
+
+class Safety:
+    def __init__(self, limits: Sequence[JointLimits], missing_cycles_limit: int = 3) -> None:
+        self.limits = tuple(limits)
+        self.missing_cycles_limit = missing_cycles_limit
+        self._limit_a = np.array([lim.current_limit_a for lim in self.limits])
+        self._missing = [0] * len(self.limits)
+        self.clamp_count = 0
+
+    def reset(self) -> None:
+        self._missing = [0] * len(self.limits)
+
+    def feedback(self, missing_nodes: Sequence[int]) -> list[Violation]:
+        """Count consecutive missing FEEDBACK per node; a violation at the limit."""
+        out: list[Violation] = []
+        for i, lim in enumerate(self.limits):
+            if lim.node in missing_nodes:
+                self._missing[i] += 1
+                if self._missing[i] == self.missing_cycles_limit:
+                    out.append(
+                        Violation(lim.node, "feedback_missing", f"no FEEDBACK for {self._missing[i]} cycles")
+                    )
+            else:
+                self._missing[i] = 0
+        return out
+
+    def missing_streak(self, index: int) -> int:
+        return self._missing[index]
+
+    def check(self, q_rad: F64, dq_rad_s: F64, current_a: F64) -> SafetyVerdict:
+        out: list[Violation] = []
+        for i, lim in enumerate(self.limits):
+            q, dq = float(q_rad[i]), float(dq_rad_s[i])
+            if not (lim.q_min_rad <= q <= lim.q_max_rad) or not math.isfinite(q):
+                out.append(
+                    Violation(
+                        lim.node,
+                        "position",
+                        f"{lim.name} at {math.degrees(q):.1f}° outside "
+                        f"[{math.degrees(lim.q_min_rad):.1f}°, {math.degrees(lim.q_max_rad):.1f}°]",
+                    )
+                )
+            if not abs(dq) <= lim.dq_max_rad_s:
+                out.append(
+                    Violation(
+                        lim.node, "velocity", f"{lim.name} at {dq:.2f} rad/s beyond {lim.dq_max_rad_s} rad/s"
+                    )
+                )
+        finite = np.where(np.isfinite(current_a), current_a, 0.0)
+        clamped = np.clip(finite, -self._limit_a, self._limit_a)
+        n_clamped = int(np.count_nonzero(clamped != current_a))
+        self.clamp_count += n_clamped
+        return SafetyVerdict(clamped, n_clamped, out)

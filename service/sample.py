@@ -1,0 +1,50 @@
+"""What one control cycle hands to telemetry: plain arrays, SI units, copied once.
+
+The loop builds one `CycleSample` per cycle and offers it to a sink that must
+never block. Every array has one entry per joint (weights: joints x nodes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(slots=True)
+class CycleSample:
+    seq: int  # cycle counter since start (not the wrapped u16 SYNC sequence)
+    t_s: float  # controller time of the cycle
+    q_d_rad: F64
+    q_rad: F64
+    e_rad: F64
+    r_rad_s: F64
+    tau_cmd_nm: F64  # motor-shaft torque command (after safety)
+    tau_est_nm: F64  # link-side joint torque estimated from torsion (eq 17)
+    current_cmd_a: F64
+    w_z: F64  # (joints, nodes) coupling-network weights
+    w_d: F64  # (joints, nodes) disturbance-network weights
+    u_robust_nm: F64  # u_u + Y u_pv (robust terms), motor side
+    u_adaptive_nm: F64  # Y u_pc (adaptive friction term), motor side
+    period_s: float
+    compute_latency_s: float
+    deadline_missed: bool
+    missing_nodes: tuple[int, ...] = ()
+    enabled: bool = False
+    extras: dict[str, float] = field(default_factory=dict)
+
+
+class TelemetrySink:
+    """The no-op sink: what the loop talks to when telemetry is off."""
+
+    def offer(self, sample: CycleSample) -> None:
+        """Take a sample without ever blocking; a real sink may drop and count."""
+
+    def event(self, kind: str, message: str, **fields: object) -> None:
+        """Report a fault, state change or warning."""
+
+    def close(self) -> None:
+        """Flush what is queued; called once at shutdown."""

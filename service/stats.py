@@ -1,0 +1,76 @@
+"""Cycle statistics: period, jitter, compute latency, deadline misses, missing replies.
+
+Samples go into preallocated numpy buffers (no allocation per cycle); the
+summary is computed once, at the end or on request.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Percentiles:
+    p50: float
+    p99: float
+    max: float
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> Percentiles:
+        if values.size == 0:
+            return cls(0.0, 0.0, 0.0)
+        p50, p99 = np.percentile(values, [50.0, 99.0])
+        return cls(float(p50), float(p99), float(values.max()))
+
+
+class CycleStats:
+    def __init__(self, capacity: int = 1 << 20) -> None:
+        self._cap = capacity
+        self._period = np.zeros(capacity)
+        self._late = np.zeros(capacity)
+        self._latency = np.zeros(capacity)
+        self.n = 0
+        self.deadline_misses = 0
+        self.missing_replies = 0
+        self.cycles = 0
+        self._last_start: float | None = None
+
+    def record(self, start_s: float, late_s: float, latency_s: float, missed: bool, missing: int) -> float:
+        """Add one cycle; returns its period (0 for the first)."""
+        period = 0.0 if self._last_start is None else start_s - self._last_start
+        self._last_start = start_s
+        self.cycles += 1
+        self.deadline_misses += missed
+        self.missing_replies += missing
+        if period > 0.0:
+            i = self.n % self._cap
+            self._period[i] = period
+            self._late[i] = late_s
+            self._latency[i] = latency_s
+            self.n += 1
+        return period
+
+    def summary(self, nominal_period_s: float) -> dict[str, float | int]:
+        k = min(self.n, self._cap)
+        jitter = np.abs(self._period[:k] - nominal_period_s)
+        per, lat, late = (Percentiles.of(a) for a in (self._period[:k], self._latency[:k], self._late[:k]))
+        jit = Percentiles.of(jitter)
+        return {
+            "cycles": self.cycles,
+            "period_p50_s": per.p50,
+            "period_p99_s": per.p99,
+            "period_max_s": per.max,
+            "jitter_p50_s": jit.p50,
+            "jitter_p99_s": jit.p99,
+            "jitter_max_s": jit.max,
+            "wake_late_p50_s": late.p50,
+            "wake_late_p99_s": late.p99,
+            "latency_p50_s": lat.p50,
+            "latency_p99_s": lat.p99,
+            "latency_max_s": lat.max,
+            "deadline_misses": self.deadline_misses,
+            "deadline_miss_fraction": self.deadline_misses / max(self.cycles, 1),
+            "missing_replies": self.missing_replies,
+        }

@@ -1,0 +1,175 @@
+"""Firmware twins + the physical arm on one python-can bus: the stand-in for real modules.
+
+Two time sources:
+- `sync`: every SYNC advances exactly one control period (after the FEEDBACK reply,
+  so a command computed from the samples at t_k acts from t_k+1, like the real bus).
+  Deterministic and as fast as the CPU allows.
+- `wall`: physics follows the monotonic clock; commands act when they arrive.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import can
+
+from drivers.identity import ModuleIdentity
+from drivers.protocol import DLC, SYNC_ID
+from virtual_bus.arm import Arm, ArmState
+from virtual_bus.device import FirmwareTwin
+
+
+@dataclass(frozen=True)
+class EmulatedModule:
+    node: int
+    joint: int  # index of the arm joint this module drives
+    identity: ModuleIdentity
+    current_limit_a: float
+
+
+@dataclass(slots=True)
+class EmulatorStats:
+    frames_in: int = 0
+    frames_out: int = 0
+    syncs: int = 0
+    send_errors: int = 0
+
+
+class _JointPort:
+    """What one twin drives: its joint of the shared arm."""
+
+    __slots__ = ("_emu", "_joint")
+
+    def __init__(self, emu: Emulator, joint: int) -> None:
+        self._emu, self._joint = emu, joint
+
+    def read_encoders(self) -> tuple[int, int]:
+        motor, link = self._emu.latched_counts()
+        return motor[self._joint], link[self._joint]
+
+    def apply_current(self, current_a: float) -> None:
+        self._emu.currents_a[self._joint] = current_a
+
+    def set_brake(self, engaged: bool) -> None:
+        self._emu.brakes[self._joint] = engaged
+        self._emu.arm.set_brakes(self._emu.brakes)
+
+
+@dataclass
+class Emulator:
+    bus: can.BusABC
+    arm: Arm
+    modules: Sequence[EmulatedModule]
+    period_s: float
+    time_source: str = "sync"
+    watchdog_s: float = 0.020
+    record_frames: bool = False
+    stats: EmulatorStats = field(default_factory=EmulatorStats)
+    frame_log: list[tuple[float, str, int, bytes]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        n = self.arm.n_joints
+        self.currents_a = [0.0] * n
+        self.brakes = [True] * n
+        self._latched: tuple[list[int], list[int]] | None = None
+        self.twins = [
+            FirmwareTwin(
+                m.node,
+                m.identity,
+                _JointPort(self, m.joint),
+                current_limit_a=m.current_limit_a,
+                watchdog_s=self.watchdog_s,
+            )
+            for m in self.modules
+        ]
+        self._tick_hooks: list[Callable[[Emulator], None]] = []
+
+    # -- time --------------------------------------------------------------------------------
+    @property
+    def now_s(self) -> float:
+        return self.arm.t_s
+
+    def latched_counts(self) -> tuple[list[int], list[int]]:
+        if self._latched is None:
+            self._latched = self.arm.encoder_counts()
+        return self._latched
+
+    def _advance(self, duration_s: float) -> None:
+        self.arm.advance(self.currents_a, duration_s)
+        self._latched = None
+        now = self.arm.t_s
+        for twin in self.twins:
+            self._send_all(twin.tick(now))
+        for hook in self._tick_hooks:
+            hook(self)
+
+    # -- wire --------------------------------------------------------------------------------
+    def _send_all(self, frames: Sequence[tuple[int, bytes]]) -> None:
+        for arbitration_id, data in frames:
+            if self.record_frames:
+                self.frame_log.append((self.arm.t_s, "tx", arbitration_id, data))
+            try:
+                self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+                self.stats.frames_out += 1
+            except can.CanError:
+                self.stats.send_errors += 1
+
+    def boot(self) -> None:
+        for twin in self.twins:
+            self._send_all(twin.boot(self.now_s))
+
+    def handle(self, msg: can.Message) -> None:
+        self.stats.frames_in += 1
+        data = bytes(msg.data)
+        if self.record_frames:
+            self.frame_log.append((self.arm.t_s, "rx", msg.arbitration_id, data))
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return
+        now = self.now_s
+        if self.time_source == "sync":
+            self._latched = None
+        for twin in self.twins:
+            self._send_all(twin.handle(msg.arbitration_id, data, now))
+        if self.time_source == "sync" and msg.arbitration_id == SYNC_ID and len(data) == DLC["SYNC"]:
+            self.stats.syncs += 1
+            self._advance(self.period_s)
+
+    def poll(self) -> int:
+        """Handle every frame already queued (non-blocking). Lockstep co-simulation calls this."""
+        n = 0
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            self.handle(msg)
+            n += 1
+        return n
+
+    # -- foreground runs -----------------------------------------------------------------------
+    def run(self, stop: threading.Event, on_second: Callable[[Emulator], None] | None = None) -> None:
+        """Serve until `stop` is set; `sync` blocks on frames, `wall` follows the monotonic clock."""
+        step_s = self.arm.physics_step_s
+        wall0 = time.monotonic()
+        sim0 = self.now_s
+        next_report = wall0 + 1.0
+        while not stop.is_set():
+            if self.time_source == "wall":
+                msg = self.bus.recv(timeout=step_s)
+                lag = (time.monotonic() - wall0) - (self.now_s - sim0)
+                if lag >= step_s:
+                    self._advance(step_s * int(lag / step_s))
+            else:
+                msg = self.bus.recv(timeout=0.1)
+            if msg is not None:
+                self.handle(msg)
+            if on_second is not None and time.monotonic() >= next_report:
+                next_report += 1.0
+                on_second(self)
+
+    def truth(self) -> ArmState:
+        """True arm state: for tests and the dashboard only, never on the wire."""
+        return self.arm.truth()
+
+    def add_tick_hook(self, hook: Callable[[Emulator], None]) -> None:
+        """Run after every physics advance (fault injection uses it)."""
+        self._tick_hooks.append(hook)
