@@ -8,6 +8,8 @@ the kernel has no SocketCAN (pointing at the userspace bus instead).
 from __future__ import annotations
 
 import errno
+import socket
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,8 +17,8 @@ import can
 
 USERSPACE_HINT = (
     "this kernel has no SocketCAN (no vcan/can0). Use the project's userspace bus instead: "
-    "start `mrm-hil bus` and set bus.interface = \"socketcand\" (host 127.0.0.1, port 29536), "
-    "or bus.interface = \"virtual\" for a single process"
+    'start `mrm-hil bus` and set bus.interface = "socketcand" (host 127.0.0.1, port 29536), '
+    'or bus.interface = "virtual" for a single process'
 )
 
 
@@ -34,6 +36,7 @@ class BusConfig:
     port: int = 29536  # socketcand only
     bitrate_bps: int = 1_000_000  # for bus-load figures; passed to interfaces that set it
     options: dict[str, Any] = field(default_factory=dict)  # extra keyword arguments for python-can
+    connect_timeout_s: float = 2.0  # socketcand only: how long to wait for the hub to accept
 
 
 def bus_kwargs(config: BusConfig) -> dict[str, Any]:
@@ -48,9 +51,29 @@ def bus_kwargs(config: BusConfig) -> dict[str, Any]:
     return kwargs
 
 
+def _probe_tcp(host: str, port: int, timeout_s: float) -> OSError | None:
+    """python-can retries a socketcand connect for 10 s; fail fast with our own message instead."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=0.25):
+                return None
+        except OSError as exc:
+            if time.monotonic() >= deadline:
+                return exc
+            time.sleep(0.05)  # retry pacing while the hub starts, not synchronisation
+
+
 def open_bus(config: BusConfig) -> can.BusABC:
     """Open the configured bus or raise BusOpenError with an actionable message."""
     kwargs = bus_kwargs(config)
+    if config.interface == "socketcand":
+        err = _probe_tcp(config.host, config.port, config.connect_timeout_s)
+        if err is not None:
+            raise BusOpenError(
+                f"cannot reach the userspace bus at {config.host}:{config.port} ({err.strerror or err}); "
+                "is `mrm-hil bus` running?"
+            )
     try:
         return can.Bus(**kwargs)
     except OSError as exc:

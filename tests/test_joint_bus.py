@@ -1,0 +1,208 @@
+"""Host side of a cycle against real firmware twins on a real python-can virtual bus."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from drivers.bus import BusConfig, BusOpenError, bus_kwargs, open_bus
+from drivers.codec import wrap_i32
+from drivers.identity import IdentityMismatch, ModuleIdentity
+from drivers.joint_bus import JointBus, ModuleSpec
+from drivers.protocol import ModuleState, NmtCommand
+from drivers.unwrap import Unwrapper
+from virtual_bus.device import FirmwareTwin
+
+IDENT = ModuleIdentity(101.0, 2000, 17, 0.321)
+_chan = itertools.count()
+
+
+class CountingPort:
+    def __init__(self, start: int = 0, step: int = 7) -> None:
+        self.motor, self.step, self.current_a, self.brake = start, step, 0.0, True
+
+    def read_encoders(self) -> tuple[int, int]:
+        self.motor += self.step
+        return self.motor, -self.motor
+
+    def apply_current(self, current_a: float) -> None:
+        self.current_a = current_a
+
+    def set_brake(self, engaged: bool) -> None:
+        self.brake = engaged
+
+
+class TwinBench:
+    """Twins on one end of a virtual bus, pumped in the caller's thread (deterministic)."""
+
+    def __init__(self, twins: list[FirmwareTwin]) -> None:
+        channel = f"jb-test-{next(_chan)}"
+        self.dev_bus = open_bus(BusConfig("virtual", channel))
+        self.host_bus = open_bus(BusConfig("virtual", channel))
+        self.twins = twins
+        self.silent: set[int] = set()
+        self.now = 0.0
+        for tw in twins:
+            self._send(tw.boot(self.now))
+
+    def _send(self, frames: list[tuple[int, bytes]]) -> None:
+        for fid, data in frames:
+            self.dev_bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+    def pump(self) -> None:
+        while (msg := self.dev_bus.recv(timeout=0.0)) is not None:
+            for tw in self.twins:
+                out = tw.handle(msg.arbitration_id, bytes(msg.data), self.now)
+                if tw.node not in self.silent:
+                    self._send(out)
+
+    def close(self) -> None:
+        self.dev_bus.shutdown()
+        self.host_bus.shutdown()
+
+
+@pytest.fixture
+def bench() -> Iterator[TwinBench]:
+    b = TwinBench([FirmwareTwin(n, IDENT, CountingPort(), current_limit_a=1.5) for n in (1, 2)])
+    yield b
+    b.close()
+
+
+def _host(bench: TwinBench, identities: tuple[ModuleIdentity, ...] = (IDENT, IDENT)) -> JointBus:
+    specs = [ModuleSpec(n, f"joint{n}", ident) for n, ident in zip((1, 2), identities, strict=True)]
+    return JointBus(bench.host_bus, specs, pump=bench.pump)
+
+
+def test_discovery_and_identity_ok(bench: TwinBench) -> None:
+    jb = _host(bench)
+    found = jb.discover(0.5)
+    assert sorted(found) == [1, 2]
+    jb.check_identities(found)
+
+
+@pytest.mark.parametrize(
+    ("field", "ident"),
+    [
+        ("gear_ratio", ModuleIdentity(100.0, 2000, 17, 0.321)),
+        ("motor_counts_per_rev", ModuleIdentity(101.0, 4096, 17, 0.321)),
+        ("link_bits", ModuleIdentity(101.0, 2000, 19, 0.321)),
+        ("torque_constant_nm_per_a", ModuleIdentity(101.0, 2000, 17, 0.3)),
+        ("protocol_version", ModuleIdentity(101.0, 2000, 17, 0.321, protocol_version=2)),
+    ],
+)
+def test_identity_mismatch_names_node_and_field(bench: TwinBench, field: str, ident: ModuleIdentity) -> None:
+    jb = _host(bench, (IDENT, ident))
+    with pytest.raises(IdentityMismatch) as info:
+        jb.check_identities(jb.discover(0.5))
+    assert info.value.node == 2 and info.value.field == field
+    assert "node 2 (joint2)" in str(info.value) and field in str(info.value)
+
+
+def test_silent_module_is_named(bench: TwinBench) -> None:
+    bench.silent.add(2)
+    jb = _host(bench)
+    with pytest.raises(LookupError, match="node 2"):
+        jb.check_identities(jb.discover(0.2))
+
+
+def test_cycle_reads_both_and_commands_apply(bench: TwinBench) -> None:
+    jb = _host(bench)
+    jb.nmt(NmtCommand.ENABLE)
+    assert all(tw.state is ModuleState.ENABLED for tw in bench.twins)
+    for k in range(1, 30):
+        readout = jb.cycle_read(time.perf_counter() + 0.1)
+        assert readout.complete and readout.seq == k
+        assert readout.motor_counts == [7 * k, 7 * k] and readout.link_counts == [-7 * k, -7 * k]
+        jb.write_currents([0.5, -0.25])
+    assert [tw.applied_current_a for tw in bench.twins] == [0.5, -0.25]
+    assert all(tw.counters.stale_commands == 0 for tw in bench.twins)
+
+
+def test_missing_module_is_reported_not_invented(bench: TwinBench) -> None:
+    jb = _host(bench)
+    jb.cycle_read(time.perf_counter() + 0.1)
+    bench.silent.add(2)
+    readout = jb.cycle_read(time.perf_counter() + 0.05)
+    assert readout.missing_nodes == (2,)
+    assert readout.motor_counts[1] is None and readout.link_counts[1] is None
+    assert readout.motor_counts[0] is not None
+
+
+def test_unpumped_deadline_is_respected() -> None:
+    """Without a pump (real bus), a silent bus returns at the deadline with everyone missing."""
+    channel = f"jb-test-{next(_chan)}"
+    bus = open_bus(BusConfig("virtual", channel))
+    jb = JointBus(bus, [ModuleSpec(1, "j", IDENT)])
+    t0 = time.perf_counter()
+    readout = jb.cycle_read(t0 + 0.02)
+    elapsed = time.perf_counter() - t0
+    bus.shutdown()
+    assert readout.missing_nodes == (1,)
+    assert 0.015 < elapsed < 1.0
+
+
+def test_late_feedback_is_not_taken_for_the_next_cycle(bench: TwinBench) -> None:
+    jb = _host(bench)
+    bench.silent.add(2)
+    jb.cycle_read(time.perf_counter() + 0.05)  # node 2 silent this cycle
+    bench.silent.clear()
+    # node 2's late reply to the previous SYNC arrives now, before the next SYNC
+    bench.dev_bus.send(can.Message(arbitration_id=0x182, data=bytes(8), is_extended_id=False))
+    readout = jb.cycle_read(time.perf_counter() + 0.05)
+    assert readout.complete
+    assert jb.counters.stale_feedback == 1
+    assert readout.motor_counts[1] == readout.motor_counts[0]  # the fresh value, not the stale zero
+
+
+def test_foreign_and_malformed_frames_are_counted(bench: TwinBench) -> None:
+    jb = _host(bench)
+    bench.dev_bus.send(can.Message(arbitration_id=0x555, data=b"\x01", is_extended_id=False))
+    bench.dev_bus.send(can.Message(arbitration_id=0x181, data=b"\x01\x02", is_extended_id=False))
+    bench.dev_bus.send(can.Message(arbitration_id=0x12345, data=b"", is_extended_id=True))
+    jb.cycle_read(time.perf_counter() + 0.05)
+    assert jb.counters.foreign_frames >= 2 and jb.counters.malformed_frames == 1
+
+
+def test_unwrap_across_the_32_bit_wrap() -> None:
+    u = Unwrapper()
+    start = (1 << 31) - 10
+    values = [u.update(wrap_i32(start + 5 * k)) for k in range(10)]
+    assert values == [wrap_i32(start)] + [wrap_i32(start) + 5 * k for k in range(1, 10)]
+    assert values[-1] > (1 << 31) - 10  # continued past i32 max instead of jumping to -2^31
+
+
+@given(st.integers(-(1 << 40), 1 << 40), st.lists(st.integers(-(1 << 30), 1 << 30), max_size=50))
+def test_unwrap_property(start: int, steps: list[int]) -> None:
+    u = Unwrapper()
+    first = u.update(wrap_i32(start))
+    true = start
+    for s in steps:
+        true += s
+        assert u.update(wrap_i32(true)) - first == true - start
+
+
+def test_socketcan_on_a_kernel_without_can_names_the_userspace_bus() -> None:
+    try:
+        bus = open_bus(BusConfig("socketcan", "vcan0"))
+    except BusOpenError as exc:
+        assert "mrm-hil bus" in str(exc) or "ip link add" in str(exc)
+    else:  # a machine with vcan0: the code path works for real
+        bus.shutdown()
+
+
+def test_bus_kwargs_always_ignore_user_config() -> None:
+    for iface in ("socketcan", "virtual", "socketcand", "pcan"):
+        kw = bus_kwargs(BusConfig(iface, "x", options={"ignore_config": False}))
+        assert kw["ignore_config"] is True
+    assert bus_kwargs(BusConfig("socketcand", "vcan0"))["host"] == "127.0.0.1"
+
+
+def test_unreachable_hub_is_a_clear_error() -> None:
+    with pytest.raises(BusOpenError, match="mrm-hil bus"):
+        open_bus(BusConfig("socketcand", "vcan0", port=1))
