@@ -1,0 +1,48 @@
+"""PD + feed-forward baseline: τ = τ_fc/γ + u_ic1, nothing robust or learned.
+
+u_ic1 = M a + f̂(v)/γ (eq 47's model part): with a = q̈_d − 2λė − λ²e it is a PD law with
+gains 2λM and λ²M plus acceleration and nominal-friction feed-forward.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.controllers.base import (
+    F64,
+    JointStates,
+    LawBase,
+    PlantModel,
+    Reference,
+    friction_regressor,
+    tracking_errors,
+)
+from service.controllers.params import PdParams
+
+
+class PdController(LawBase):
+    name = "pd"
+
+    def __init__(self, params: PdParams, plant: PlantModel) -> None:
+        super().__init__(params, plant)
+        self.params = params
+
+    def reset(self) -> None:
+        self._clear_outputs()
+
+    def step(self, t_s: float, dt_s: float, state: JointStates, ref: Reference) -> F64:
+        q, dq, tau = state.q_rad.tolist(), state.dq_rad_s.tolist(), state.tau_fc_nm.tolist()
+        qd, dqd, ddqd = ref.q_rad.tolist(), ref.dq_rad_s.tolist(), ref.ddq_rad_s2.tolist()
+        f = self._fric
+        lam = self._lam
+        out = [0.0] * self.joints
+        for j in range(self.joints):
+            e, r, a = tracking_errors(q[j], dq[j], qd[j], dqd[j], ddqd[j], lam)
+            v = dqd[j] if self._desired_v else dq[j]
+            y0, y1, y2, _ = friction_regressor(v, f.f_s_nm, f.f_tau_s2_rad2)
+            f_nom = f.b_f_nms_rad * y0 + f.f_c_nm * y1 + f.f_s_nm * y2
+            out[j] = (tau[j] + f_nom) * self._inv_gamma[j] + self._m[j] * a
+            self._e[j] = e
+            self._r[j] = r
+        self._cache = None
+        return np.array(out)

@@ -1,0 +1,116 @@
+"""The paper's learning-based robust law, eq (47), as resolved in model-decisions.md.
+
+τ = τ_fc/γ + u_ic1 + u_u + Y(u_pc + u_pv)/γ + Ŵ_zᵀΦ_z(|r|) + Ŵ_dᵀΦ_d(q)   [motor N·m]
+
+- u_u = −(ρ_f/γ) sat(r/ε), u_pv,n = −ρ_F,n sat(ζ_n/φ), ζ = Yᵀr: boundary layers, no chatter.
+- u_pc = −k∫Yᵀr dt, projected so F̂ + u_pc stays physical (the raw law drifts under dither).
+- Networks: the paper's update uses the unmeasurable approximation error; we use the filtered
+  error, Ŵ̇ = −ηΦr − σŴ (r > 0: joint ahead, torque drops), σ leakage bounds the weights.
+  The network outputs are MOTOR-side N·m (they add to τ directly, unlike the link-side friction
+  terms), so η is in motor N·m/rad.
+The output uses the states of the previous sample; then the states advance by one Euler step of dt.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from service.controllers.base import (
+    F64,
+    JointStates,
+    LawBase,
+    PlantModel,
+    Reference,
+    friction_regressor,
+    gaussian_features,
+    integrate_u_pc,
+    rbf_centres,
+    sat,
+    tracking_errors,
+    u_pc_floors,
+)
+from service.controllers.params import RbfRobustParams
+
+
+class RbfRobustController(LawBase):
+    name = "rbf_robust"
+
+    def __init__(self, params: RbfRobustParams, plant: PlantModel) -> None:
+        super().__init__(params, plant)
+        self.params = params
+        p = params
+        self._z_centres = rbf_centres(0.0, p.z_centre_max_rad_s, p.nodes)
+        d_max = math.radians(p.d_centre_max_deg)
+        self._d_centres = rbf_centres(-d_max, d_max, p.nodes)
+        self._d_width = math.radians(p.d_width_deg)
+        self._floors = u_pc_floors(p.friction, p.f_tau_min_s2_rad2)
+        rf = p.rho_friction
+        self._rho_F = (rf.b_f_nms_rad, rf.f_c_nm, rf.f_s_nm, rf.f_tau_s2_rad2)
+        self.reset()
+
+    def reset(self) -> None:
+        n, k = self.joints, self.params.nodes
+        self._w_z = [[0.0] * k for _ in range(n)]
+        self._w_d = [[0.0] * k for _ in range(n)]
+        self._u_pc = [[0.0] * 4 for _ in range(n)]
+        self._clear_outputs()
+
+    @property
+    def u_pc(self) -> F64:
+        """(joints, 4) adaptive friction correction, link-side units of F̂ (eq 36)."""
+        return np.array(self._u_pc)
+
+    def _weights(self) -> tuple[F64, F64]:
+        return np.array(self._w_z), np.array(self._w_d)
+
+    def step(self, t_s: float, dt_s: float, state: JointStates, ref: Reference) -> F64:
+        q, dq, tau = state.q_rad.tolist(), state.dq_rad_s.tolist(), state.tau_fc_nm.tolist()
+        qd, dqd, ddqd = ref.q_rad.tolist(), ref.dq_rad_s.tolist(), ref.ddq_rad_s2.tolist()
+        p = self.params
+        f = self._fric
+        lam = self._lam
+        inv_eps = 1.0 / p.epsilon_rad_s
+        inv_phi = 1.0 / p.phi_zeta
+        rho0, rho1, rho2, rho3 = self._rho_F
+        eta, sigma, k = p.eta_nm_rad, p.sigma_1_s, p.k_adapt
+        dt = dt_s if dt_s > 0.0 else 0.0  # a non-positive period never un-learns
+        out = [0.0] * self.joints
+        for j in range(self.joints):
+            ig = self._inv_gamma[j]
+            e, r, a = tracking_errors(q[j], dq[j], qd[j], dqd[j], ddqd[j], lam)
+            v = dqd[j] if self._desired_v else dq[j]
+            y = friction_regressor(v, f.f_s_nm, f.f_tau_s2_rad2)
+            y0, y1, y2, y3 = y
+            f_nom = f.b_f_nms_rad * y0 + f.f_c_nm * y1 + f.f_s_nm * y2
+            u_ic1 = self._m[j] * a + f_nom * ig
+            u_u = -p.rho_f_nm * ig * sat(r * inv_eps)
+            y_upv = -(
+                rho0 * y0 * sat(y0 * r * inv_phi)
+                + rho1 * y1 * sat(y1 * r * inv_phi)
+                + rho2 * y2 * sat(y2 * r * inv_phi)
+                + rho3 * y3 * sat(y3 * r * inv_phi)
+            )
+            upc = self._u_pc[j]
+            y_upc = y0 * upc[0] + y1 * upc[1] + y2 * upc[2] + y3 * upc[3]
+            phi_z = gaussian_features(abs(r), self._z_centres, p.z_width_rad_s)
+            phi_d = gaussian_features(q[j], self._d_centres, self._d_width)
+            wz, wd = self._w_z[j], self._w_d[j]
+            nn = 0.0
+            for i in range(p.nodes):
+                nn += wz[i] * phi_z[i] + wd[i] * phi_d[i]
+            u_rob = u_u + y_upv * ig
+            u_ad = y_upc * ig
+            out[j] = tau[j] * ig + u_ic1 + u_rob + u_ad + nn
+            self._e[j], self._r[j] = e, r
+            self._u_rob[j], self._u_ad[j], self._u_nn[j] = u_rob, u_ad, nn
+            # Advance the adaptive states (explicit Euler).
+            integrate_u_pc(upc, y, r, k, dt, self._floors)
+            gz = -eta * r * dt
+            leak = 1.0 - sigma * dt
+            for i in range(p.nodes):
+                wz[i] = wz[i] * leak + gz * phi_z[i]
+                wd[i] = wd[i] * leak + gz * phi_d[i]
+        self._cache = None
+        return np.array(out)
