@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import logging
+import queue as queue_mod
 import threading
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +50,7 @@ class RampPort:
 
 
 def _host(port: int, nodes: list[int], cycles: int, queue: Any) -> None:
+    logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
     bus = open_bus(BusConfig("socketcand", "vcan0", port=port))
     jb = JointBus(bus, [ModuleSpec(n, f"joint{n}", IDENTITY) for n in nodes])
     found = jb.discover(2.0)
@@ -60,11 +64,12 @@ def _host(port: int, nodes: list[int], cycles: int, queue: Any) -> None:
         jb.write_currents([0.01 * ((k % 20) - 10)] * len(nodes))
     elapsed = time.perf_counter() - t0
     jb.nmt(NmtCommand.DISABLE)
-    queue.put({"cycles": cycles, "elapsed_s": elapsed, "missing_feedback": missing, **vars(jb.counters)})
+    queue.put({"cycles": cycles, "elapsed_s": elapsed, "missing_feedback": missing, **asdict(jb.counters)})
     bus.shutdown()
 
 
 def main(args: argparse.Namespace) -> int:
+    logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
     nodes = list(range(1, args.modules + 1))
     args.log.parent.mkdir(parents=True, exist_ok=True)
     with HubThread(HubConfig(port=0)) as hub:
@@ -111,7 +116,15 @@ def main(args: argparse.Namespace) -> int:
         queue = ctx.Queue()
         host = ctx.Process(target=_host, args=(hub.port, nodes, args.cycles, queue))
         host.start()
-        result = queue.get(timeout=600)
+        result = None
+        while result is None:
+            try:
+                result = queue.get(timeout=0.5)
+            except queue_mod.Empty:
+                if not host.is_alive():
+                    stop.set()
+                    print("protocol-demo: the host process died (see its traceback above)")
+                    return 1
         host.join(timeout=10)
         final_seen.wait(timeout=5.0)
         stop.set()

@@ -1,0 +1,66 @@
+"""`mrm-hil run`: the daemon on the configured bus (vcan/can0, the userspace hub, any python-can bus)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict
+import sys
+
+from drivers.bus import open_bus
+from drivers.identity import IdentityMismatch
+from service.config import load_config
+from service.daemon import StopOnSignal, build_loop, check_modules
+from service.loop import LoopEvent
+from service.sample import TelemetrySink
+
+
+def _print_event(event: LoopEvent) -> None:
+    print(f"[{event.kind}] {event.message}", file=sys.stderr, flush=True)
+
+
+def main(args: argparse.Namespace) -> int:
+    overrides = list(args.overrides)
+    if args.telemetry:
+        overrides.append("telemetry.enabled=true")
+    cfg = load_config(args.config, overrides)
+    load = cfg.bus_utilisation()
+    if load > 0.7:
+        print(f"warning: one cycle needs {load:.0%} of the bus at {cfg.loop.rate_hz:g} Hz", file=sys.stderr)
+    sink: TelemetrySink = TelemetrySink()
+    if cfg.telemetry.enabled:
+        from service.cli.telemetry_wiring import make_telemetry
+
+        sink = make_telemetry(cfg)
+    bus = open_bus(cfg.bus.to_bus_config())
+    loop = build_loop(cfg, bus, sink=sink, controller=args.controller, on_event=_print_event)
+    try:
+        try:
+            check_modules(loop, timeout_s=1.5)
+        except (LookupError, IdentityMismatch) as exc:
+            print(f"mrm-hil run: {exc}", file=sys.stderr)
+            return 1
+        print(
+            f"mrm-hil run: {len(cfg.modules)} modules OK on {cfg.bus.interface}:{cfg.bus.channel}, "
+            f"{cfg.loop.rate_hz:g} Hz {cfg.loop.clock}, controller {args.controller or cfg.controller.name}",
+            flush=True,
+        )
+        if cfg.telemetry.enabled:
+            from service.cli.telemetry_wiring import attach_commands
+
+            attach_commands(cfg, loop, sink)
+        if args.enable:
+            err = loop.request_enable()
+            if err:
+                print(f"mrm-hil run: {err}", file=sys.stderr)
+                return 1
+        with StopOnSignal(loop):
+            loop.run(args.duration)
+    finally:
+        loop.shutdown()
+        sink.close()
+        bus.shutdown()
+    stats = loop.stats.summary(cfg.loop.period_s)
+    stats.update(state=loop.state.value, **asdict(loop.bus.counters))
+    print("cycle statistics: " + json.dumps(stats, indent=None, default=float), flush=True)
+    return 0
