@@ -115,6 +115,7 @@ class EmulatorSection(Strict):
     seed: int = Field(1, ge=0)
     nodes: list[int] | None = Field(None, description="emulate only these node IDs (default: all modules)")
     watchdog_ms: float = Field(20.0, gt=0.0, le=10_000.0)
+    settle_s: float = Field(1.0, ge=0.0, le=60.0, description="arm rests on its brakes this long before boot")
 
 
 class MrmConfig(Strict):

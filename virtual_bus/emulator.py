@@ -39,12 +39,18 @@ class EmulatorStats:
 
 
 class _JointPort:
-    """What one twin drives: its joint of the shared arm."""
+    """What one twin drives: its joint of the shared arm.
 
-    __slots__ = ("_emu", "_joint")
+    Bumpless enable: the twin releases the brake on ENABLE, but the module keeps it
+    closed until the first current setpoint arrives, as HD joint modules do; otherwise
+    the spring-loaded rotor is kicked for the cycle or two before the first command.
+    """
+
+    __slots__ = ("_emu", "_joint", "_release_pending")
 
     def __init__(self, emu: Emulator, joint: int) -> None:
         self._emu, self._joint = emu, joint
+        self._release_pending = False
 
     def read_encoders(self) -> tuple[int, int]:
         motor, link = self._emu.latched_counts()
@@ -52,8 +58,18 @@ class _JointPort:
 
     def apply_current(self, current_a: float) -> None:
         self._emu.currents_a[self._joint] = current_a
+        if self._release_pending and current_a != 0.0:
+            self._release_pending = False
+            self._set(False)
 
     def set_brake(self, engaged: bool) -> None:
+        if engaged:
+            self._release_pending = False
+            self._set(True)
+        else:
+            self._release_pending = True
+
+    def _set(self, engaged: bool) -> None:
         self._emu.brakes[self._joint] = engaged
         self._emu.arm.set_brakes(self._emu.brakes)
 
@@ -148,7 +164,7 @@ class Emulator:
     # -- foreground runs -----------------------------------------------------------------------
     def run(self, stop: threading.Event, on_second: Callable[[Emulator], None] | None = None) -> None:
         """Serve until `stop` is set; `sync` blocks on frames, `wall` follows the monotonic clock."""
-        step_s = self.arm.physics_step_s
+        step_s = self.arm.step_s
         wall0 = time.monotonic()
         sim0 = self.now_s
         next_report = wall0 + 1.0

@@ -31,6 +31,7 @@ def make_emulator(
 ) -> Emulator:
     truth = load_truth(cfg.path(cfg.emulator.truth))
     arm = Arm(truth, seed=cfg.emulator.seed, urdf_path=None)
+    arm.advance([0.0] * arm.n_joints, cfg.emulator.settle_s)  # the powered-off arm takes its load on the brakes
     nodes = cfg.emulator.nodes or [m.node for m in cfg.modules]
     modules = [
         EmulatedModule(m.node, i, m.identity(), m.current_limit_a) for i, m in enumerate(cfg.modules) if m.node in nodes
