@@ -11,6 +11,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import can
+import numpy as np
+from numpy.typing import NDArray
 
 from drivers.codec import (
     Announce,
@@ -79,7 +81,7 @@ class JointBus:
         bus: can.BusABC,
         modules: Sequence[ModuleSpec],
         *,
-        pump: Callable[[], None] | None = None,
+        pump: Callable[[], object] | None = None,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         if len({m.node for m in modules}) != len(modules):
@@ -119,11 +121,11 @@ class JointBus:
             self._pump()
         return ok
 
-    def write_currents(self, currents_a: Sequence[float]) -> bool:
+    def write_currents(self, currents_a: Sequence[float] | NDArray[np.float64]) -> bool:
         """CURRENT_CMD(seq of the last SYNC) to every module; False if any send failed."""
         ok = True
         for module, current_a in zip(self.modules, currents_a, strict=True):
-            ok &= self._send(encode_current_cmd(module.node, current_a, self._seq))
+            ok &= self._send(encode_current_cmd(module.node, float(current_a), self._seq))
         if self._pump is not None:
             self._pump()
         return ok
@@ -237,4 +239,4 @@ def identity_of(ann: Announce) -> ModuleIdentity:
     )
 
 
-__all__ = ["BusCounters", "CycleReadout", "JointBus", "ModuleSpec", "Status", "Emcy", "identity_of"]
+__all__ = ["BusCounters", "CycleReadout", "Emcy", "JointBus", "ModuleSpec", "Status", "identity_of"]

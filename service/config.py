@@ -107,6 +107,10 @@ class TelemetrySection(Strict):
     batch_samples: int = Field(50, ge=1, le=10_000)
     batch_period_s: float = Field(0.05, gt=0.0, le=5.0)
     queue_samples: int = Field(20_000, ge=10)
+    max_amplitude_deg: float = Field(
+        45.0, ge=0.0, le=180.0, description="largest remote trajectory amplitude"
+    )
+    max_omega_rad_s: float = Field(2.0, gt=0.0, le=100.0, description="fastest remote trajectory frequency")
 
 
 class EmulatorSection(Strict):
@@ -173,7 +177,8 @@ def check_bus_capacity(cfg: MrmConfig) -> float:
     load = cfg.bus_utilisation()
     if not math.isfinite(load) or load > 1.0:
         raise ConfigError(
-            f"loop.rate_hz = {cfg.loop.rate_hz:g} needs {load:.0%} of a {cfg.bus.bitrate_bps / 1e6:g} Mbit/s bus "
+            f"loop.rate_hz = {cfg.loop.rate_hz:g} needs {load:.0%} of a "
+            f"{cfg.bus.bitrate_bps / 1e6:g} Mbit/s bus "
             f"for {len(cfg.modules)} modules (allowed: ≤ 100 %); lower loop.rate_hz or the number of modules"
         )
     return load

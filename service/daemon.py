@@ -45,7 +45,12 @@ def make_configured_controller(cfg: MrmConfig, name: str | None = None) -> Contr
 def joint_limits(cfg: MrmConfig) -> list[JointLimits]:
     return [
         JointLimits(
-            m.name, m.node, m.current_limit_a, math.radians(m.q_min_deg), math.radians(m.q_max_deg), m.dq_max_rad_s
+            m.name,
+            m.node,
+            m.current_limit_a,
+            math.radians(m.q_min_deg),
+            math.radians(m.q_max_deg),
+            m.dq_max_rad_s,
         )
         for m in cfg.modules
     ]
@@ -55,7 +60,7 @@ def build_loop(
     cfg: MrmConfig,
     bus: can.BusABC,
     *,
-    pump: Callable[[], None] | None = None,
+    pump: Callable[[], object] | None = None,
     clock: Clock | None = None,
     sink: TelemetrySink | None = None,
     controller: str | None = None,
@@ -63,7 +68,9 @@ def build_loop(
 ) -> ControlLoop:
     period = cfg.loop.period_s
     if clock is None:
-        clock = LockstepClock(period) if cfg.loop.clock == "lockstep" else RealtimeClock(period, cfg.loop.spin_s)
+        clock = (
+            LockstepClock(period) if cfg.loop.clock == "lockstep" else RealtimeClock(period, cfg.loop.spin_s)
+        )
     joint_bus = JointBus(bus, [m.spec() for m in cfg.modules], pump=pump)
     estimator = Estimator(
         cfg.estimator,

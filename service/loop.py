@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -34,11 +35,10 @@ class RobotState(enum.Enum):
     FAULT = "fault"
 
 
-class TrajectorySource:
+class TrajectorySource(Protocol):
     """Anything with `sample(t_s) -> Reference` (service.trajectory)."""
 
-    def sample(self, t_s: float) -> Reference:  # pragma: no cover - protocol
-        raise NotImplementedError
+    def sample(self, t_s: float) -> Reference: ...
 
 
 @dataclass
@@ -168,13 +168,17 @@ class ControlLoop:
                 if ev.state is ModuleState.FAULT and self.state is RobotState.ENABLED:
                     out.append(Violation(ev.node, "module_fault", f"module reports {ev.faults!r}"))
                 if ev.state is ModuleState.BOOT or (
-                    prev is ModuleState.ENABLED and ev.state is ModuleState.DISABLED and self.state is RobotState.ENABLED
+                    prev is ModuleState.ENABLED
+                    and ev.state is ModuleState.DISABLED
+                    and self.state is RobotState.ENABLED
                 ):
                     out.append(Violation(ev.node, "module_reset", f"module left ENABLED ({ev.state.name})"))
             elif isinstance(ev, Announce):
                 self.announces[ev.node] = ev
                 if self.state is RobotState.ENABLED and ev.state is not ModuleState.ENABLED:
-                    out.append(Violation(ev.node, "module_reset", f"module announced itself in {ev.state.name}"))
+                    out.append(
+                        Violation(ev.node, "module_reset", f"module announced itself in {ev.state.name}")
+                    )
         return out
 
     # -- one cycle ---------------------------------------------------------------------------
@@ -228,9 +232,11 @@ class ControlLoop:
                 if v.cause == "feedback_missing":
                     self._emit("warning", f"node {v.node}: {v.detail}", node=v.node, cause=v.cause)
         if self.state is RobotState.ENABLED:
-            if not self.bus.write_currents(current):
-                if self.bus.counters.consecutive_send_errors >= self.send_error_limit:
-                    self.fault([Violation(0, "send_errors", f"{self.bus.counters.consecutive_send_errors} in a row")])
+            sent = self.bus.write_currents(current)
+            if not sent and self.bus.counters.consecutive_send_errors >= self.send_error_limit:
+                self.fault(
+                    [Violation(0, "send_errors", f"{self.bus.counters.consecutive_send_errors} in a row")]
+                )
             self._tau_prev, self._current_prev = tau, current
             self.t_enabled_s += dt
         else:
@@ -239,7 +245,12 @@ class ControlLoop:
         return self._sample(readout, est, ref, tau, current)
 
     def _sample(
-        self, readout: CycleReadout, est: JointStates | None, ref: Reference, tau: np.ndarray, current: np.ndarray
+        self,
+        readout: CycleReadout,
+        est: JointStates | None,
+        ref: Reference,
+        tau: np.ndarray,
+        current: np.ndarray,
     ) -> CycleSample:
         nan = np.full(self.n, math.nan)
         q = est.q_rad.copy() if est is not None else nan
@@ -266,7 +277,9 @@ class ControlLoop:
         )
 
     # -- running -------------------------------------------------------------------------------
-    def run(self, duration_s: float | None = None, on_cycle: Callable[[CycleSample], None] | None = None) -> None:
+    def run(
+        self, duration_s: float | None = None, on_cycle: Callable[[CycleSample], None] | None = None
+    ) -> None:
         """Run cycles until stop() or `duration_s` of cycles; GC is kept out of the cycle."""
         n_cycles = None if duration_s is None else round(duration_s / self.period_s)
         was_enabled = gc.isenabled()

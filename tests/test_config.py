@@ -60,7 +60,7 @@ def test_bad_values_name_the_key(override: str, expect: str) -> None:
 
 
 def test_bad_override_syntax() -> None:
-    with pytest.raises(ConfigError, match="dotted.key=value"):
+    with pytest.raises(ConfigError, match=r"dotted\.key=value"):
         apply_overrides({}, ["novalue"])
     with pytest.raises(ConfigError, match="index"):
         apply_overrides({"modules": [{}]}, ["modules.3.node=1"])
@@ -83,7 +83,16 @@ def test_extends_loop(tmp_path: Path) -> None:
 @pytest.mark.parametrize("command", ["run", "sim", "experiment", "emulate"])
 def test_cli_exits_2_with_one_message(command: str) -> None:
     res = subprocess.run(
-        [sys.executable, "-m", "service.cli", command, "--config", str(MRM2), "--set", "modules.0.gear_ratio=0"],
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            command,
+            "--config",
+            str(MRM2),
+            "--set",
+            "modules.0.gear_ratio=0",
+        ],
         capture_output=True,
         text=True,
         cwd=ROOT,

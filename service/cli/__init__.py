@@ -52,8 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("emulate", help="run the module emulator (firmware twins + pybullet arm) on a bus")
     _add_config(p)
-    p.add_argument("--bus", dest="bus_interface", help="override bus.interface (socketcand, virtual, socketcan)")
-    p.add_argument("--time", dest="time_source", choices=["sync", "wall"], help="override emulator.time_source")
+    p.add_argument(
+        "--bus", dest="bus_interface", help="override bus.interface (socketcand, virtual, socketcan)"
+    )
+    p.add_argument(
+        "--time", dest="time_source", choices=["sync", "wall"], help="override emulator.time_source"
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
     p.set_defaults(handler=_lazy("service.cli.emulate", "main"))
 
@@ -62,7 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--enable", action="store_true", help="enable the modules at start (never implicit)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
-    p.add_argument("--telemetry", action="store_true", help="publish telemetry over Zenoh (telemetry.enabled)")
+    p.add_argument(
+        "--telemetry", action="store_true", help="publish telemetry over Zenoh (telemetry.enabled)"
+    )
     p.set_defaults(handler=_lazy("service.cli.run", "main"))
 
     p = sub.add_parser("sim", help="emulator + daemon in one process on the in-process virtual bus")
@@ -76,7 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("experiment", help="run rbf_robust, robust and pd on the same trajectory and seed")
     _add_config(p)
     p.add_argument("--out", type=Path, default=Path("out/experiment"))
-    p.add_argument("--duration", type=float, default=None, help="simulated seconds (default: one joint-1 period)")
+    p.add_argument(
+        "--duration", type=float, default=None, help="simulated seconds (default: one joint-1 period)"
+    )
     p.add_argument("--controllers", default="rbf_robust,robust,pd")
     p.add_argument("--no-report", action="store_true", help="skip the PNG figures")
     p.set_defaults(handler=_lazy("service.cli.experiment", "main"))
@@ -86,21 +94,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.set_defaults(handler=_lazy("service.cli.demo", "main"))
 
-    p = sub.add_parser("protocol-demo", help="hub + emulated twins + a host in another process, ≥ 10,000 cycles")
+    p = sub.add_parser(
+        "protocol-demo", help="hub + emulated twins + a host in another process, ≥ 10,000 cycles"
+    )
     p.add_argument("--cycles", type=int, default=10_000)
     p.add_argument("--modules", type=int, default=2)
     p.add_argument("--log", type=Path, default=Path("out/protocol-demo/candump.log"))
     p.set_defaults(handler=_lazy("service.cli.protocol_demo", "main"))
 
     p = sub.add_parser("ctl", help="send a command to a running daemon over Zenoh")
-    p.add_argument("verb", choices=["enable", "disable", "estop", "clear", "trajectory", "controller", "status"])
+    p.add_argument(
+        "verb", choices=["enable", "disable", "estop", "clear", "trajectory", "controller", "status"]
+    )
     p.add_argument("payload", nargs="?", default=None, help="JSON payload (trajectory, controller)")
     p.add_argument("--robot", default="mrm2")
     p.add_argument("--zenoh", type=Path, default=Path("config/zenoh/client-loopback.json5"))
     p.add_argument("--timeout", type=float, default=2.0)
     p.set_defaults(handler=_lazy("service.cli.ctl", "main"))
 
-    p = sub.add_parser("dashboard", help="Zenoh telemetry → Rerun (viewer, --web on 127.0.0.1, or --save FILE.rrd)")
+    p = sub.add_parser(
+        "dashboard", help="Zenoh telemetry → Rerun (viewer, --web on 127.0.0.1, or --save FILE.rrd)"
+    )
     try:
         from dashboards.main import add_dashboard_args
 

@@ -9,13 +9,12 @@ reordered frames, and the bus load the cycle would put on a 1 Mbit/s bus.
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import logging
+import multiprocessing as mp
 import queue as queue_mod
 import threading
 import time
 from dataclasses import asdict
-from pathlib import Path
 from typing import Any
 
 import can
@@ -109,7 +108,10 @@ def main(args: argparse.Namespace) -> int:
                         if msg.arbitration_id == 0 and bytes(msg.data) == bytes([NmtCommand.DISABLE, 0]):
                             final_seen.set()
 
-        threads = [threading.Thread(target=serve_twins, daemon=True), threading.Thread(target=monitor, daemon=True)]
+        threads = [
+            threading.Thread(target=serve_twins, daemon=True),
+            threading.Thread(target=monitor, daemon=True),
+        ]
         for t in threads:
             t.start()
         ctx = mp.get_context("spawn")
@@ -136,15 +138,25 @@ def main(args: argparse.Namespace) -> int:
         twin_bus.shutdown()
         mon_bus.shutdown()
     cycle_s = cycle_time_s(len(nodes), 1_000_000)
-    print(f"cycles               {result['cycles']} in {result['elapsed_s']:.2f} s "
-          f"({result['elapsed_s'] / result['cycles'] * 1e6:.0f} µs per cycle through the hub)")
+    print(
+        f"cycles               {result['cycles']} in {result['elapsed_s']:.2f} s "
+        f"({result['elapsed_s'] / result['cycles'] * 1e6:.0f} µs per cycle through the hub)"
+    )
     print(f"frames through hub   in {stats.frames_in}, forwarded {stats.frames_out}, logged {frames_logged}")
     print(f"lost FEEDBACK        {result['missing_feedback']}")
     print(f"stale/reordered CMD  {stale} (applied {applied} of {result['cycles'] * len(nodes)})")
-    print(f"host counters        stale feedback {result['stale_feedback']}, malformed {result['malformed_frames']}, "
-          f"send errors {result['send_errors']}")
-    print(f"bus load at 1 kHz    {cycle_s * 1e3:.1%} of a 1 Mbit/s bus ({cycle_s * 1e6:.0f} µs per cycle, "
-          f"worst-case stuffing, {len(nodes)} modules)")
-    print(f"candump log          {args.log}  (decode: python -m cantools decode drivers/joint_module.dbc < {args.log})")
+    print(
+        f"host counters        stale feedback {result['stale_feedback']}, "
+        f"malformed {result['malformed_frames']}, "
+        f"send errors {result['send_errors']}"
+    )
+    print(
+        f"bus load at 1 kHz    {cycle_s * 1e3:.1%} of a 1 Mbit/s bus ({cycle_s * 1e6:.0f} µs per cycle, "
+        f"worst-case stuffing, {len(nodes)} modules)"
+    )
+    print(
+        f"candump log          {args.log}  "
+        f"(decode: python -m cantools decode drivers/joint_module.dbc < {args.log})"
+    )
     ok = result["missing_feedback"] == 0 and stale == 0 and applied == result["cycles"] * len(nodes)
     return 0 if ok else 1

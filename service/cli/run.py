@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import asdict
 import sys
+from dataclasses import asdict
 
 from drivers.bus import open_bus
 from drivers.identity import IdentityMismatch
@@ -28,10 +28,12 @@ def main(args: argparse.Namespace) -> int:
     if load > 0.7:
         print(f"warning: one cycle needs {load:.0%} of the bus at {cfg.loop.rate_hz:g} Hz", file=sys.stderr)
     sink: TelemetrySink = TelemetrySink()
+    telemetry = None
     if cfg.telemetry.enabled:
-        from service.cli.telemetry_wiring import make_telemetry
+        from service.cli.telemetry_wiring import Telemetry
 
-        sink = make_telemetry(cfg)
+        telemetry = Telemetry(cfg)
+        sink = telemetry.sink
     bus = open_bus(cfg.bus.to_bus_config())
     loop = build_loop(cfg, bus, sink=sink, controller=args.controller, on_event=_print_event)
     try:
@@ -45,10 +47,8 @@ def main(args: argparse.Namespace) -> int:
             f"{cfg.loop.rate_hz:g} Hz {cfg.loop.clock}, controller {args.controller or cfg.controller.name}",
             flush=True,
         )
-        if cfg.telemetry.enabled:
-            from service.cli.telemetry_wiring import attach_commands
-
-            attach_commands(cfg, loop, sink)
+        if telemetry is not None:
+            telemetry.attach(loop)
         if args.enable:
             err = loop.request_enable()
             if err:
@@ -58,9 +58,10 @@ def main(args: argparse.Namespace) -> int:
             loop.run(args.duration)
     finally:
         loop.shutdown()
-        sink.close()
+        if telemetry is not None:
+            telemetry.close()
         bus.shutdown()
-    stats = loop.stats.summary(cfg.loop.period_s)
+    stats: dict[str, object] = dict(loop.stats.summary(cfg.loop.period_s))
     stats.update(state=loop.state.value, **asdict(loop.bus.counters))
     print("cycle statistics: " + json.dumps(stats, indent=None, default=float), flush=True)
     return 0

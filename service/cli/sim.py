@@ -31,10 +31,14 @@ def make_emulator(
 ) -> Emulator:
     truth = load_truth(cfg.path(cfg.emulator.truth))
     arm = Arm(truth, seed=cfg.emulator.seed, urdf_path=None)
-    arm.advance([0.0] * arm.n_joints, cfg.emulator.settle_s)  # the powered-off arm takes its load on the brakes
+    arm.advance(
+        [0.0] * arm.n_joints, cfg.emulator.settle_s
+    )  # the powered-off arm takes its load on the brakes
     nodes = cfg.emulator.nodes or [m.node for m in cfg.modules]
     modules = [
-        EmulatedModule(m.node, i, m.identity(), m.current_limit_a) for i, m in enumerate(cfg.modules) if m.node in nodes
+        EmulatedModule(m.node, i, m.identity(), m.current_limit_a)
+        for i, m in enumerate(cfg.modules)
+        if m.node in nodes
     ]
     return Emulator(
         bus,
@@ -68,7 +72,9 @@ class Sim:
             cfg, self._emu_bus, time_source="wall" if realtime else "sync", record_frames=record_frames
         )
         clock: Clock = (
-            RealtimeClock(cfg.loop.period_s, cfg.loop.spin_s) if realtime else LockstepClock(cfg.loop.period_s)
+            RealtimeClock(cfg.loop.period_s, cfg.loop.spin_s)
+            if realtime
+            else LockstepClock(cfg.loop.period_s)
         )
         self.loop: ControlLoop = build_loop(
             cfg,
@@ -124,7 +130,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"controller {args.controller or cfg.controller.name}, {args.duration:g} s, final state {state}")
     for row in joint_metrics(sink.trace(), names):
         print(
-            f"  {row['name']}: tracking RMS {row['tracking_rms_deg']:.4f}° max {row['tracking_max_deg']:.4f}°, "
+            f"  {row['name']}: tracking RMS {row['tracking_rms_deg']:.4f}° "
+            f"max {row['tracking_max_deg']:.4f}°, "
             f"torque RMS {row['torque_rms_nm']:.4f} Nm, chattering {row['chattering_nm']:.5f} Nm/period"
         )
     print(
