@@ -102,6 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=Path, default=Path("out/protocol-demo/candump.log"))
     p.set_defaults(handler=_lazy("service.cli.protocol_demo", "main"))
 
+    p = sub.add_parser("replay", help="feed a recorded bus log back through the estimator and controller, offline")
+    p.add_argument("log", type=Path, help="traffic log (.log/.blf/.asc); a rotated set by its base name")
+    _add_config(p)
+    p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
+    p.add_argument("--out", type=Path, default=None, metavar="FILE.npz", help="write the per-cycle arrays")
+    p.set_defaults(handler=_lazy("service.cli.replay", "main"))
+
     p = sub.add_parser("ctl", help="send a command to a running daemon over Zenoh")
     p.add_argument(
         "verb", choices=["enable", "disable", "estop", "clear", "trajectory", "controller", "status"]
