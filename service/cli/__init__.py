@@ -69,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--telemetry", action="store_true", help="publish telemetry over Zenoh (telemetry.enabled)"
     )
+    p.add_argument("--bus-log", type=Path, default=None, help="log every frame (.log candump, .blf, .asc)")
+    p.add_argument("--bus-log-max-bytes", type=int, default=0, help="rotate the bus log at this size")
     p.set_defaults(handler=_lazy("service.cli.run", "main"))
 
     p = sub.add_parser("sim", help="emulator + daemon in one process on the in-process virtual bus")
@@ -102,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=Path, default=Path("out/protocol-demo/candump.log"))
     p.set_defaults(handler=_lazy("service.cli.protocol_demo", "main"))
 
-    p = sub.add_parser("replay", help="feed a recorded bus log back through the estimator and controller, offline")
+    p = sub.add_parser(
+        "replay", help="feed a recorded bus log back through estimator and controller, offline"
+    )
     p.add_argument("log", type=Path, help="traffic log (.log/.blf/.asc); a rotated set by its base name")
     _add_config(p)
     p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)

@@ -9,6 +9,7 @@ from dataclasses import asdict
 
 from drivers.bus import open_bus
 from drivers.identity import IdentityMismatch
+from drivers.traffic_log import open_logged_bus
 from service.config import load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
 from service.loop import LoopEvent
@@ -34,7 +35,11 @@ def main(args: argparse.Namespace) -> int:
 
         telemetry = Telemetry(cfg)
         sink = telemetry.sink
-    bus = open_bus(cfg.bus.to_bus_config())
+    bus = (
+        open_logged_bus(cfg.bus.to_bus_config(), args.bus_log, args.bus_log_max_bytes)
+        if args.bus_log is not None
+        else open_bus(cfg.bus.to_bus_config())
+    )
     loop = build_loop(cfg, bus, sink=sink, controller=args.controller, on_event=_print_event)
     try:
         try:
