@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 import can
 
 from drivers.identity import ModuleIdentity
-from drivers.protocol import DLC, SYNC_ID
+from drivers.protocol import DLC, SYNC_ID, FaultFlag
 from virtual_bus.arm import Arm, ArmState
 from virtual_bus.device import FirmwareTwin
+from virtual_bus.faults import FaultInjector
 
 
 @dataclass(frozen=True)
@@ -46,15 +47,15 @@ class _JointPort:
     the spring-loaded rotor is kicked for the cycle or two before the first command.
     """
 
-    __slots__ = ("_emu", "_joint", "_release_pending")
+    __slots__ = ("_emu", "_joint", "_node", "_release_pending")
 
-    def __init__(self, emu: Emulator, joint: int) -> None:
-        self._emu, self._joint = emu, joint
+    def __init__(self, emu: Emulator, joint: int, node: int) -> None:
+        self._emu, self._joint, self._node = emu, joint, node
         self._release_pending = False
 
     def read_encoders(self) -> tuple[int, int]:
         motor, link = self._emu.latched_counts()
-        return motor[self._joint], link[self._joint]
+        return self._emu.faults.encoders(self._node, motor[self._joint], link[self._joint], self._emu.now_s)
 
     def apply_current(self, current_a: float) -> None:
         self._emu.currents_a[self._joint] = current_a
@@ -85,6 +86,7 @@ class Emulator:
     record_frames: bool = False
     stats: EmulatorStats = field(default_factory=EmulatorStats)
     frame_log: list[tuple[float, str, int, bytes]] = field(default_factory=list)
+    faults: FaultInjector = field(default_factory=FaultInjector)
 
     def __post_init__(self) -> None:
         n = self.arm.n_joints
@@ -95,7 +97,7 @@ class Emulator:
             FirmwareTwin(
                 m.node,
                 m.identity,
-                _JointPort(self, m.joint),
+                _JointPort(self, m.joint, m.node),
                 current_limit_a=m.current_limit_a,
                 watchdog_s=self.watchdog_s,
             )
@@ -118,13 +120,32 @@ class Emulator:
         self._latched = None
         now = self.arm.t_s
         for twin in self.twins:
-            self._send_all(twin.tick(now))
+            self._module_faults(twin, now)
+            self._send_all(twin.tick(now), twin.node)
         for hook in self._tick_hooks:
             hook(self)
 
     # -- wire --------------------------------------------------------------------------------
-    def _send_all(self, frames: Sequence[tuple[int, bytes]]) -> None:
+    def _module_faults(self, twin: FirmwareTwin, now: float) -> None:
+        """Conditions the module's firmware detects itself, and power cycles after an unplug."""
+        if not self.faults.faults:
+            return
+        if self.faults.replugged(twin.node, now):
+            self._send_all(twin.boot(now), twin.node)
+        flags = self.faults.flags(twin.node, now)
+        active = twin.fault_conditions
+        for flag in (FaultFlag.OVERTEMPERATURE,):
+            if flags & flag and not active & flag:
+                twin.set_fault_condition(flag, True)
+                self._send_all(twin.inject_fault(flag, now), twin.node)
+            elif active & flag and not flags & flag:
+                twin.set_fault_condition(flag, False)
+
+    def _send_all(self, frames: Sequence[tuple[int, bytes]], node: int | None = None) -> None:
+        now = self.arm.t_s
         for arbitration_id, data in frames:
+            if node is not None and not self.faults.passes(node, arbitration_id, now):
+                continue
             if self.record_frames:
                 self.frame_log.append((self.arm.t_s, "tx", arbitration_id, data))
             try:
@@ -135,7 +156,7 @@ class Emulator:
 
     def boot(self) -> None:
         for twin in self.twins:
-            self._send_all(twin.boot(self.now_s))
+            self._send_all(twin.boot(self.now_s), twin.node)
 
     def handle(self, msg: can.Message) -> None:
         self.stats.frames_in += 1
@@ -148,7 +169,9 @@ class Emulator:
         if self.time_source == "sync":
             self._latched = None
         for twin in self.twins:
-            self._send_all(twin.handle(msg.arbitration_id, data, now))
+            if self.faults.faults and self.faults.unplugged(twin.node, now):
+                continue  # an unplugged module hears nothing
+            self._send_all(twin.handle(msg.arbitration_id, data, now), twin.node)
         if self.time_source == "sync" and msg.arbitration_id == SYNC_ID and len(data) == DLC["SYNC"]:
             self.stats.syncs += 1
             self._advance(self.period_s)

@@ -1,0 +1,194 @@
+"""The emulator through the wire: determinism, truth kept off the wire, closed loops on both buses."""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.bus import BusConfig, open_bus
+from drivers.joint_bus import JointBus
+from drivers.protocol import NmtCommand
+from service.cli.sim import Sim, make_emulator
+from service.config import MrmConfig, load_config
+from virtual_bus.hub import HubConfig, HubThread
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = ROOT / "config" / "mrm2.toml"
+
+
+def _cfg(*overrides: str) -> MrmConfig:
+    return load_config(CFG, ["emulator.settle_s=0.3", *overrides])
+
+
+def _frame_log(seed: int, cycles: int = 400) -> list[tuple[float, str, int, bytes]]:
+    with Sim(_cfg(f"emulator.seed={seed}"), controller="pd", record_frames=True) as sim:
+        sim.loop.request_enable()
+        for _ in range(cycles):
+            sim.loop.run_once()
+        return list(sim.emulator.frame_log)
+
+
+def test_same_seed_bit_identical_frame_logs() -> None:
+    a, b = _frame_log(7), _frame_log(7)
+    assert len(a) > 2000
+    assert a == b
+
+
+def test_other_seed_changes_the_realisation_only() -> None:
+    a, b = _frame_log(7), _frame_log(8)
+    assert a != b
+    # same protocol traffic (IDs and order), different numbers
+    assert [(d, fid) for _, d, fid, _ in a] == [(d, fid) for _, d, fid, _ in b]
+
+
+class SinePd:
+    """Test helper (not the paper's controller): PD on link angle, currents out."""
+
+    def __init__(self, amplitude_rad: float = math.radians(5.0), period_s: float = 4.0) -> None:
+        self.a, self.w = amplitude_rad, 2 * math.pi / period_s
+
+    def current(self, t: float, q: list[float], dq: list[float], g: list[float]) -> list[float]:
+        ref = self.a * math.sin(self.w * t)
+        return [max(-1.4, min(1.4, 60.0 * (ref - qi) - 3.0 * dqi + gi)) for qi, dqi, gi in zip(q, dq, g, strict=True)]
+
+
+def _track(jb: JointBus, cycles: int, period_s: float, realtime_deadline: bool) -> float:
+    """Run the PD helper through the protocol; return the worst tracking error [rad] after 0.5 s."""
+    helper = SinePd()
+    cpr, bits, gamma = 2000, 17, 101.0
+    prev_q: list[float] | None = None
+    worst = 0.0
+    g_ff = [10.2 / 101 / 0.321, 1.96 / 101 / 0.321]
+    for k in range(cycles):
+        deadline = time.perf_counter() + (0.05 if realtime_deadline else 0.0)
+        readout = jb.cycle_read(deadline)
+        assert readout.complete, readout.missing_nodes
+        q = [2 * math.pi * int(c) / cpr / gamma for c in readout.motor_counts]  # type: ignore[arg-type]
+        _ = bits
+        dq = [0.0, 0.0] if prev_q is None else [(a - b) / period_s for a, b in zip(q, prev_q, strict=True)]
+        prev_q = q
+        t = k * period_s
+        jb.write_currents(helper.current(t, q, dq, g_ff))
+        if t > 0.5:
+            ref = helper.a * math.sin(helper.w * t)
+            worst = max(worst, *(abs(ref - qi) for qi in q))
+    return worst
+
+
+def test_closed_loop_pd_over_the_in_process_virtual_bus() -> None:
+    cfg = _cfg()
+    emu_bus = open_bus(BusConfig("virtual", "emu-pd-test"))
+    host_bus = open_bus(BusConfig("virtual", "emu-pd-test"))
+    emu = make_emulator(cfg, emu_bus)
+    try:
+        emu.boot()
+        jb = JointBus(host_bus, [m.spec() for m in cfg.modules], pump=emu.poll)
+        jb.check_identities(jb.discover(0.5))
+        jb.nmt(NmtCommand.ENABLE)
+        worst = _track(jb, 3000, cfg.loop.period_s, realtime_deadline=False)
+        truth = emu.truth()
+        assert all(abs(q) < math.radians(10) for q in truth.q_rad)
+    finally:
+        emu.arm.close()
+        emu_bus.shutdown()
+        host_bus.shutdown()
+    assert worst < math.radians(1.0), f"worst tracking error {math.degrees(worst):.3f}°"
+
+
+def _emulate_process(port: int, ready: mp.Event, stop: mp.Event) -> None:  # type: ignore[valid-type]
+    import threading
+
+    cfg = load_config(CFG, ["emulator.settle_s=0.3", f"bus.port={port}"])
+    bus = open_bus(cfg.bus.to_bus_config())
+    emu = make_emulator(cfg, bus)
+    emu.boot()
+    ready.set()  # type: ignore[attr-defined]
+    done = threading.Event()
+    threading.Thread(target=lambda: (stop.wait(), done.set()), daemon=True).start()  # type: ignore[attr-defined]
+    emu.run(done)
+    emu.arm.close()
+    bus.shutdown()
+
+
+@pytest.fixture
+def hub() -> Iterator[HubThread]:
+    with HubThread(HubConfig(port=0)) as h:
+        yield h
+
+
+def test_closed_loop_pd_over_the_hub_with_the_emulator_in_another_process(hub: HubThread) -> None:
+    ctx = mp.get_context("spawn")
+    ready, stop = ctx.Event(), ctx.Event()
+    proc = ctx.Process(target=_emulate_process, args=(hub.port, ready, stop))
+    proc.start()
+    try:
+        assert ready.wait(60), "emulator process did not start"
+        cfg = _cfg(f"bus.port={hub.port}")
+        bus = open_bus(cfg.bus.to_bus_config())
+        try:
+            jb = JointBus(bus, [m.spec() for m in cfg.modules])
+            found: dict[int, object] = {}
+            deadline = time.monotonic() + 10
+            while len(found) < 2 and time.monotonic() < deadline:
+                found.update(jb.discover(0.5))
+            jb.check_identities(found)  # type: ignore[arg-type]
+            jb.nmt(NmtCommand.ENABLE)
+            worst = _track(jb, 2000, cfg.loop.period_s, realtime_deadline=True)
+        finally:
+            bus.shutdown()
+    finally:
+        stop.set()
+        proc.join(20)
+        if proc.is_alive():
+            proc.kill()
+    assert worst < math.radians(1.0), f"worst tracking error {math.degrees(worst):.3f}°"
+
+
+def test_truth_never_reaches_the_wire() -> None:
+    """Every frame the emulator sends is a protocol frame of its nodes (no side channel)."""
+    log = _frame_log(3, cycles=100)
+    allowed = {0x80 + n for n in (1, 2)} | {0x180 + n for n in (1, 2)} | {0x280 + n for n in (1, 2)}
+    allowed |= {0x700 + n for n in (1, 2)}
+    assert {fid for _, d, fid, _ in log if d == "tx"} <= allowed
+
+
+def test_emulating_a_subset_of_nodes() -> None:
+    cfg = _cfg("emulator.nodes=[2]")
+    bus = open_bus(BusConfig("virtual", "subset-test"))
+    emu = make_emulator(cfg, bus)
+    try:
+        assert [t.node for t in emu.twins] == [2]
+    finally:
+        emu.arm.close()
+        bus.shutdown()
+
+
+def test_estimator_matches_true_torque_within_quantisation(tmp_path: Path) -> None:
+    """Loop estimate vs the emulator's true transmitted torque at the instant the encoders were
+    latched, with the uncertainties the estimator cannot know (kinematic error, eccentricity)
+    switched off in the truth. At rest, so the gear damping term (c·ẇ) is zero too."""
+    truth = (ROOT / "config" / "mrm2-emulator.toml").read_text()
+    import re
+
+    for key in ("a_w1", "b_w1", "a_w2", "b_w2", "a_f0", "a_f1", "b_f1", "link_eccentricity_rad"):
+        truth = re.sub(rf"(?m)^{key} = .*$", f"{key} = 0.0", truth)
+    truth = truth.replace('urdf = "urdf/mrm2.urdf"', f'urdf = "{ROOT / "config" / "urdf" / "mrm2.urdf"}"')
+    path = tmp_path / "truth.toml"
+    path.write_text(truth)
+    cfg = _cfg(f'emulator.truth="{path}"', "trajectory.amplitude_deg=[0.0, 0.0]")
+    errors, bounds = [], []
+    with Sim(cfg, controller="pd") as sim:
+        sim.loop.request_enable()
+        for _ in range(300):
+            true_tau = np.array(sim.emulator.truth().tau_f_nm)  # what the next SYNC latches
+            sample = sim.loop.run_once()
+            errors.append(np.abs(sample.tau_est_nm - true_tau))
+            bounds.append(sim.loop.estimator.quantisation_bound_nm(true_tau))
+    err, bound = np.array(errors[50:]), np.array(bounds[50:])
+    assert np.all(err <= bound), f"max error {err.max(axis=0)} vs bound {bound.min(axis=0)}"

@@ -1,0 +1,143 @@
+"""The daemon's safety rules and determinism, in lockstep against the emulator (exact in cycles)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.protocol import FaultFlag, ModuleState
+from service.cli.sim import Sim
+from service.config import load_config
+from service.loop import RobotState
+from service.recording import RecordingSink
+from virtual_bus.faults import Fault, parse_fault
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = ROOT / "config" / "mrm2.toml"
+
+
+def _sim(*overrides: str, controller: str = "pd", sink: RecordingSink | None = None) -> Sim:
+    return Sim(load_config(CFG, ["emulator.settle_s=0.3", *overrides]), controller=controller, sink=sink)
+
+
+def _states(sim: Sim) -> list[ModuleState]:
+    return [t.state for t in sim.emulator.twins]
+
+
+def test_never_enables_without_a_request() -> None:
+    with _sim() as sim:
+        for _ in range(200):
+            sample = sim.loop.run_once()
+        assert not sample.enabled
+        assert _states(sim) == [ModuleState.DISABLED] * 2
+        assert all(c == 0.0 for c in sim.emulator.currents_a)
+
+
+def test_enable_then_shutdown_disables_on_the_wire() -> None:
+    with _sim() as sim:
+        sim.loop.request_enable()
+        for _ in range(100):
+            sim.loop.run_once()
+        assert _states(sim) == [ModuleState.ENABLED] * 2
+        assert any(c != 0.0 for c in sim.emulator.currents_a)
+        sim.loop.shutdown()
+        assert _states(sim) == [ModuleState.DISABLED] * 2
+        assert all(c == 0.0 for c in sim.emulator.currents_a)
+
+
+@pytest.mark.parametrize("missing", [1, 2])
+def test_short_feedback_gaps_are_tolerated(missing: int) -> None:
+    with _sim() as sim:
+        sim.loop.request_enable()
+        for _ in range(50):
+            sim.loop.run_once()
+        t = sim.emulator.now_s
+        sim.emulator.faults.add(Fault("drop_feedback", 2, t, duration_s=(missing - 0.5) * 1e-3))
+        for _ in range(20):
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.ENABLED
+        assert sim.loop.stats.missing_replies == missing
+
+
+def test_three_missing_feedbacks_fault_everything_in_exactly_three_cycles() -> None:
+    sink = RecordingSink(1000, 2)
+    with _sim(sink=sink) as sim:
+        sim.loop.request_enable()
+        for _ in range(50):
+            sim.loop.run_once()
+        sim.emulator.faults.add(Fault("unplug", 2, sim.emulator.now_s))
+        cycles = 0
+        while sim.loop.state is RobotState.ENABLED and cycles < 10:
+            sim.loop.run_once()
+            cycles += 1
+        assert cycles == 3
+        assert sim.loop.state is RobotState.FAULT
+        # zero current and DISABLE reached the module that still listens
+        assert sim.emulator.twins[0].state is ModuleState.DISABLED
+        assert sim.emulator.currents_a[0] == 0.0
+        faults = [(k, f) for k, _, f in sink.events if k == "fault"]
+        assert faults == [("fault", {"node": 2, "cause": "feedback_missing"})]
+        # stays faulted, no silent retry: enabling is refused until clear
+        assert sim.loop.request_enable() is not None
+
+
+def test_position_limit_faults() -> None:
+    with _sim("modules.0.q_max_deg=5.0", "modules.0.q_min_deg=-5.0") as sim:
+        sim.loop.request_enable()
+        for _ in range(3000):
+            sim.loop.run_once()
+            if sim.loop.state is not RobotState.ENABLED:
+                break
+        assert sim.loop.state is RobotState.FAULT
+        assert "position" in sim.loop.fault_cause
+        assert np.degrees(sim.emulator.truth().q_rad[0]) < 6.0
+
+
+def test_module_fault_reaches_the_daemon() -> None:
+    with _sim() as sim:
+        sim.loop.request_enable()
+        for _ in range(20):
+            sim.loop.run_once()
+        sim.emulator.faults.add(Fault("overtemperature", 1, sim.emulator.now_s, duration_s=0.05))
+        for _ in range(5):
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.FAULT
+        assert "module_fault" in sim.loop.fault_cause
+        assert sim.emulator.twins[0].faults & FaultFlag.OVERTEMPERATURE
+
+
+def test_estop_and_clear() -> None:
+    with _sim() as sim:
+        sim.loop.request_enable()
+        for _ in range(20):
+            sim.loop.run_once()
+        sim.loop.estop()
+        assert _states(sim) == [ModuleState.FAULT] * 2
+        assert all(t.faults & FaultFlag.ESTOP for t in sim.emulator.twins)
+        assert sim.loop.request_enable() is not None
+        sim.loop.clear()
+        sim.loop.run_once()
+        assert _states(sim) == [ModuleState.DISABLED] * 2
+        assert sim.loop.request_enable() is None
+
+
+def test_lockstep_runs_are_bit_reproducible() -> None:
+    traces = []
+    for _ in range(2):
+        sink = RecordingSink(2000, 2)
+        with _sim(controller="rbf_robust", sink=sink) as sim:
+            sim.run(1.0)
+        traces.append(sink.trace())
+    for key in ("q_rad", "tau_cmd_nm", "tau_est_nm", "w_z", "w_d"):
+        assert np.array_equal(traces[0][key], traces[1][key]), key
+
+
+def test_parse_fault_cli_form() -> None:
+    f = parse_fault("drop_feedback:node=2,at=1.5,duration=0.01")
+    assert (f.kind, f.node, f.at_s, f.duration_s) == ("drop_feedback", 2, 1.5, 0.01)
+    with pytest.raises(ValueError, match="kind"):
+        parse_fault("melt:node=1")
+    with pytest.raises(ValueError, match="node"):
+        parse_fault("unplug:at=1")

@@ -1,0 +1,110 @@
+"""Fault injection for the emulator: what real modules and buses do on a bad day.
+
+Each fault is a window in simulated time on one node. The injector sits between
+the twins and the bus (outgoing frames) and between the arm and the twins
+(encoder readings), so the daemon sees exactly what a real fault would put on
+the wire, nothing more. Usable from config (`[[emulator.faults]]`), from the CLI
+(`--fault drop_feedback:node=2,at=1.0,duration=0.005`) and at run time
+(`emulator.faults.add(...)`, the documented test hook).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from drivers.protocol import FEEDBACK_BASE, FaultFlag
+
+FaultKind = Literal["drop_feedback", "unplug", "encoder_jump", "encoder_stuck", "overtemperature"]
+KINDS: tuple[str, ...] = ("drop_feedback", "unplug", "encoder_jump", "encoder_stuck", "overtemperature")
+
+
+@dataclass
+class Fault:
+    kind: FaultKind
+    node: int
+    at_s: float
+    duration_s: float = math.inf  # inf: until the end (unplugged for good, stuck for good)
+    counts: int = 0  # encoder_jump: motor counts added from at_s on
+
+    def active(self, now_s: float) -> bool:
+        return self.at_s <= now_s < self.at_s + self.duration_s
+
+
+def parse_fault(text: str) -> Fault:
+    """`kind:node=2,at=1.5,duration=0.01,counts=5000` → Fault (ValueError names the problem)."""
+    kind, _, rest = text.partition(":")
+    if kind not in KINDS:
+        raise ValueError(f"fault {text!r}: kind must be one of {', '.join(KINDS)}")
+    fields: dict[str, str] = {}
+    for part in filter(None, rest.split(",")):
+        key, sep, value = part.partition("=")
+        if not sep:
+            raise ValueError(f"fault {text!r}: expected key=value, got {part!r}")
+        fields[key.strip()] = value.strip()
+    unknown = set(fields) - {"node", "at", "duration", "counts"}
+    if unknown or "node" not in fields:
+        raise ValueError(f"fault {text!r}: needs node=N; allowed keys node, at, duration, counts")
+    return Fault(
+        kind,  # type: ignore[arg-type]
+        int(fields["node"]),
+        float(fields.get("at", 0.0)),
+        float(fields.get("duration", math.inf)),
+        int(fields.get("counts", 0)),
+    )
+
+
+class FaultInjector:
+    def __init__(self) -> None:
+        self.faults: list[Fault] = []
+        self.dropped_frames = 0
+        self._stuck: dict[int, tuple[int, int]] = {}
+        self._plugged: dict[int, bool] = {}
+
+    def add(self, fault: Fault) -> Fault:
+        self.faults.append(fault)
+        return fault
+
+    def clear(self) -> None:
+        self.faults.clear()
+
+    def _active(self, kind: str, node: int, now_s: float) -> Fault | None:
+        for f in self.faults:
+            if f.kind == kind and f.node == node and f.active(now_s):
+                return f
+        return None
+
+    def unplugged(self, node: int, now_s: float) -> bool:
+        return self._active("unplug", node, now_s) is not None
+
+    def replugged(self, node: int, now_s: float) -> bool:
+        """True once, at the first check after an unplug window ended (the module reboots)."""
+        now_unplugged = self.unplugged(node, now_s)
+        was = self._plugged.get(node, True) is False
+        self._plugged[node] = not now_unplugged
+        return was and not now_unplugged
+
+    def passes(self, node: int, arbitration_id: int, now_s: float) -> bool:
+        """Whether a frame the module sends reaches the bus."""
+        if self.unplugged(node, now_s) or (
+            arbitration_id == FEEDBACK_BASE + node and self._active("drop_feedback", node, now_s)
+        ):
+            self.dropped_frames += 1
+            return False
+        return True
+
+    def encoders(self, node: int, motor: int, link: int, now_s: float) -> tuple[int, int]:
+        """What the module's encoders report, given what the arm really did."""
+        jump = self._active("encoder_jump", node, now_s)
+        if jump is not None:
+            motor += jump.counts
+        if self._active("encoder_stuck", node, now_s) is not None:
+            motor, link = self._stuck.setdefault(node, (motor, link))
+        else:
+            self._stuck.pop(node, None)
+        return motor, link
+
+    def flags(self, node: int, now_s: float) -> FaultFlag:
+        """Conditions the module's own firmware detects (it latches them itself)."""
+        return FaultFlag.OVERTEMPERATURE if self._active("overtemperature", node, now_s) else FaultFlag.NONE
