@@ -8,6 +8,7 @@ the kernel has no SocketCAN (pointing at the userspace bus instead).
 from __future__ import annotations
 
 import errno
+import logging
 import socket
 import time
 from dataclasses import dataclass, field
@@ -68,6 +69,8 @@ def open_bus(config: BusConfig) -> can.BusABC:
     """Open the configured bus or raise BusOpenError with an actionable message."""
     kwargs = bus_kwargs(config)
     if config.interface == "socketcand":
+        # python-can logs every TCP read that splits a frame ("Got incomplete message"): harmless noise
+        logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
         err = _probe_tcp(config.host, config.port, config.connect_timeout_s)
         if err is not None:
             raise BusOpenError(

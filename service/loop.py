@@ -227,7 +227,7 @@ class ControlLoop:
         if violations and enabled:
             self.fault(violations)
             tau, current = self._zero, self._zero
-        elif violations:  # already disabled or faulted: keep reporting, do not re-fault
+        elif violations and self.state is RobotState.DISABLED:  # report, do not fault a disabled robot
             for v in violations:
                 if v.cause == "feedback_missing":
                     self._emit("warning", f"node {v.node}: {v.detail}", node=v.node, cause=v.cause)

@@ -55,7 +55,10 @@ class SinePd:
 
     def current(self, t: float, q: list[float], dq: list[float], g: list[float]) -> list[float]:
         ref = self.a * math.sin(self.w * t)
-        return [max(-1.4, min(1.4, 60.0 * (ref - qi) - 3.0 * dqi + gi)) for qi, dqi, gi in zip(q, dq, g, strict=True)]
+        return [
+            max(-1.4, min(1.4, 60.0 * (ref - qi) - 3.0 * dqi + gi))
+            for qi, dqi, gi in zip(q, dq, g, strict=True)
+        ]
 
 
 def _track(jb: JointBus, cycles: int, period_s: float, realtime_deadline: bool) -> float:
