@@ -12,6 +12,9 @@
   the inverse flexspline law (eq 12): τ_fc = tan(c_f k_f0 (w − Δθ_w/γ))/c_f. The tan argument is
   clamped to atan(c_f τ_max) < π/2, so a glitch can never produce an infinite torque.
 The kinematic error (eq 9) is unknown here: it is part of the uncertainty the controller handles.
+Only its value at the homing pose is known, as a commissioning constant (`torsion_zero_rad`: the
+torsion read with the gear unloaded), because eq 17's inverse amplifies a constant torsion offset
+into a torque error that grows with the torque (see `EstimatorParams.torsion_zero_rad`).
 Counts arrive already unwrapped (the host unwraps the 32-bit wire counts).
 """
 
@@ -55,6 +58,10 @@ class Estimator:
         self._cw = p.c_w_1_nm
         self._wg_rad = [1.0 / (g * p.c_w_1_nm * p.k_w0_nm_rad) for g in gamma]  # max Δθ_w/γ [link rad]
         self._arg_max = math.atan(p.c_f_1_nm * p.tau_fc_max_nm)
+        zero = list(p.torsion_zero_rad) or [0.0] * n
+        if len(zero) != n:
+            raise ValueError(f"{n} joints but {len(zero)} torsion_zero_rad entries")
+        self._zero_rad = zero
         self._alpha_dt = -1.0
         self._alpha = 1.0
         self.reset()
@@ -106,7 +113,8 @@ class Estimator:
             m = int(motor_counts[j])
             qj = m * self._motor_rad[j]
             q[j] = qj
-            tau[j] = self.torque_from_torsion_nm(qj - int(link_counts[j]) * self._link_rad[j], tau_w[j], j)
+            w = qj - int(link_counts[j]) * self._link_rad[j] - self._zero_rad[j]
+            tau[j] = self.torque_from_torsion_nm(w, tau_w[j], j)
             if prev is not None and alpha > 0.0:
                 raw = (m - prev[j]) * self._motor_rad[j] / dt_s
                 dq[j] += alpha * (raw - dq[j])

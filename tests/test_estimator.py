@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -22,7 +23,7 @@ MOTOR_RAD = 2 * math.pi / CPR / G  # one motor count, seen on the link
 LINK_RAD = 2 * math.pi / 2**BITS
 
 
-def _estimator(**kw: float) -> Estimator:
+def _estimator(**kw: Any) -> Estimator:
     return Estimator(EstimatorParams(**kw), PLANT, [CPR, CPR], [BITS, BITS])
 
 
@@ -156,3 +157,19 @@ def test_shape_errors() -> None:
         Estimator(P, PLANT, [CPR, CPR], [BITS, 40])
     with pytest.raises(ValueError, match="expected 2"):
         _estimator().update([0], [0, 0], np.zeros(2), 1e-3)
+
+
+def test_torsion_zero_calibration_is_subtracted_before_eq17() -> None:
+    """A commissioning offset of 4 link counts on joint 1: its torque reads as if the offset were absent."""
+    offset = 4 * LINK_RAD
+    plain = _estimator()
+    est = Estimator(EstimatorParams(torsion_zero_rad=[offset, 0.0]), PLANT, [CPR, CPR], [BITS, BITS])
+    m, lk = _counts(0.1, 20.0, 0.2)
+    s = est.update([m, m], [lk - 4, lk - 4], np.array([0.2, 0.2]), 1e-3)  # link reads 4 counts low
+    ref = plain.update([m, m], [lk, lk], np.array([0.2, 0.2]), 1e-3)
+    assert s.tau_fc_nm[0] == pytest.approx(ref.tau_fc_nm[0], abs=1e-9)
+    w = m * MOTOR_RAD - lk * LINK_RAD
+    assert s.tau_fc_nm[1] == pytest.approx(plain.torque_from_torsion_nm(w + offset, 0.2, 1), abs=1e-9)
+    assert s.tau_fc_nm[1] > ref.tau_fc_nm[1] + 8.0  # uncalibrated: 1.9e-4 rad at 20 N·m is +8.5 N·m
+    with pytest.raises(ValueError, match="torsion_zero_rad"):
+        Estimator(EstimatorParams(torsion_zero_rad=[offset]), PLANT, [CPR, CPR], [BITS, BITS])

@@ -144,6 +144,17 @@ class EstimatorParams(_Strict):
         le=1e4,
         description="|τ_fc| clamp; keeps the tan argument of eq 17 below π/2 [link N·m]",
     )
+    torsion_zero_rad: list[Annotated[float, Field(ge=-0.01, le=0.01)]] = Field(
+        default_factory=list,
+        description=(
+            "per joint: the dual-encoder torsion θ_m/γ − q read with the gear unloaded at the "
+            "homing pose, subtracted before eq 17 (commissioning calibration) [link rad]; empty = "
+            "zeros. Without it the kinematic error at the homing pose (≈ 1.7e-4 rad, 0.6 arcmin) "
+            "reads as torsion; through eq 17's stiffening (dτ/dw = k_f0(1 + c_f²τ²)) the estimate "
+            "then rises ≈ 1.2-1.7× faster than the true torque at 10-30 N·m, the τ_fc/γ "
+            "feed-forward over-compensates the gear load, and joint 1 limit-cycles"
+        ),
+    )
     velocity_cutoff_hz: float = Field(
         default=200.0,
         gt=0.0,
