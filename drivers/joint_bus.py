@@ -66,6 +66,8 @@ class BusCounters:
     malformed_frames: int = 0
     send_errors: int = 0
     consecutive_send_errors: int = 0
+    recv_errors: int = 0
+    reopens: int = 0
 
 
 class JointBus:
@@ -130,7 +132,21 @@ class JointBus:
             self._pump()
         return ok
 
+    def replace_bus(self, bus: can.BusABC) -> None:
+        """Swap in a reopened bus (after bus-off); unwrapping restarts from the next sample."""
+        self.bus = bus
+        self.counters.reopens += 1
+        self.counters.consecutive_send_errors = 0
+        self.reset_unwrapping()
+
     # -- receiving -------------------------------------------------------------------------
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout=timeout)
+        except can.CanError:
+            self.counters.recv_errors += 1
+            return None
+
     def _classify(self, msg: can.Message) -> DeviceFrame | None:
         self.counters.frames_rx += 1
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
@@ -150,7 +166,7 @@ class JointBus:
         """Take whatever is queued (late FEEDBACK, STATUS, EMCY…) before a new SYNC."""
         if self._pump is not None:
             self._pump()
-        while (msg := self.bus.recv(timeout=0.0)) is not None:
+        while (msg := self._recv(0.0)) is not None:
             frame = self._classify(msg)
             if isinstance(frame, Feedback):
                 self.counters.stale_feedback += 1
@@ -172,7 +188,7 @@ class JointBus:
         events, self.pending_events = self.pending_events, []
         while waiting:
             remaining = deadline_s - self._clock()
-            msg = self.bus.recv(timeout=0.0 if self._pump is not None else max(remaining, 0.0))
+            msg = self._recv(0.0 if self._pump is not None else max(remaining, 0.0))
             if msg is None:
                 if remaining <= 0.0 or self._pump is not None:
                     break  # pumped (lockstep): everything that will come is already queued
@@ -206,7 +222,7 @@ class JointBus:
             remaining = deadline - self._clock()
             if remaining <= 0.0:
                 break
-            msg = self.bus.recv(timeout=remaining)
+            msg = self._recv(remaining)
             if msg is None:
                 continue
             frame = self._classify(msg)

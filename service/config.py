@@ -62,6 +62,7 @@ class ModuleSection(Strict):
     q_min_deg: float = Field(-90.0, ge=-360.0, le=360.0)
     q_max_deg: float = Field(90.0, ge=-360.0, le=360.0)
     dq_max_rad_s: float = Field(3.0, gt=0.0)
+    max_torsion_mrad: float = Field(3.0, gt=0.0, description="larger |q_link − θ_m/γ| = encoder fault")
 
     @model_validator(mode="after")
     def _limits_ordered(self) -> ModuleSection:

@@ -43,6 +43,7 @@ def make_configured_controller(cfg: MrmConfig, name: str | None = None) -> Contr
 
 
 def joint_limits(cfg: MrmConfig) -> list[JointLimits]:
+    period = cfg.loop.period_s
     return [
         JointLimits(
             m.name,
@@ -51,6 +52,11 @@ def joint_limits(cfg: MrmConfig) -> list[JointLimits]:
             math.radians(m.q_min_deg),
             math.radians(m.q_max_deg),
             m.dq_max_rad_s,
+            motor_rad_per_count=2 * math.pi / m.motor_counts_per_rev / m.gear_ratio,
+            link_rad_per_count=2 * math.pi / (1 << m.link_bits),
+            # four times what the velocity limit allows in one period, plus two motor counts
+            max_jump_rad=4 * m.dq_max_rad_s * period + 4 * math.pi / m.motor_counts_per_rev / m.gear_ratio,
+            max_torsion_rad=m.max_torsion_mrad * 1e-3,
         )
         for m in cfg.modules
     ]
@@ -65,6 +71,7 @@ def build_loop(
     sink: TelemetrySink | None = None,
     controller: str | None = None,
     on_event: Callable[[LoopEvent], None] | None = None,
+    reopen_bus: Callable[[], can.BusABC] | None = None,
 ) -> ControlLoop:
     period = cfg.loop.period_s
     if clock is None:
@@ -91,6 +98,7 @@ def build_loop(
         feedback_deadline_fraction=cfg.loop.feedback_deadline_fraction,
         on_event=on_event,
         gc_control=isinstance(clock, RealtimeClock),
+        reopen_bus=reopen_bus,
     )
 
 

@@ -7,6 +7,7 @@ to a telemetry sink whose `offer` must not block.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import gc
 import math
@@ -16,10 +17,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import can
 import numpy as np
 
 from drivers.codec import Announce, DeviceFrame, Emcy, Status
-from drivers.joint_bus import CycleReadout, JointBus
+from drivers.identity import IdentityMismatch, check_identity
+from drivers.joint_bus import CycleReadout, JointBus, identity_of
 from drivers.protocol import FaultFlag, ModuleState, NmtCommand
 from service.clock import Clock
 from service.controllers.base import Controller, JointStates, Reference
@@ -27,6 +30,9 @@ from service.estimator import Estimator
 from service.safety import Safety, Violation
 from service.sample import CycleSample, TelemetrySink
 from service.stats import CycleStats
+
+REOPEN_BACKOFF_MIN_S = 0.1
+REOPEN_BACKOFF_MAX_S = 3.2
 
 
 class RobotState(enum.Enum):
@@ -64,6 +70,7 @@ class ControlLoop:
         feedback_deadline_fraction: float = 0.6,
         on_event: Callable[[LoopEvent], None] | None = None,
         gc_control: bool = False,
+        reopen_bus: Callable[[], can.BusABC] | None = None,
     ) -> None:
         self.bus = joint_bus
         self.controller = controller
@@ -85,6 +92,7 @@ class ControlLoop:
         self.module_state: dict[int, ModuleState] = {}
         self.module_faults: dict[int, FaultFlag] = {}
         self.announces: dict[int, Announce] = {}
+        self.identity_errors: dict[int, str] = {}  # node → mismatch message; blocks enabling
         self.cycle = 0
         self.t_enabled_s = 0.0  # controller time since the last enable
         self._tau_prev = np.zeros(self.n)
@@ -94,12 +102,18 @@ class ControlLoop:
         self._zero = np.zeros(self.n)
         self._last_est: JointStates | None = None
         self.commands: Callable[[ControlLoop], None] | None = None  # drains remote commands each cycle
+        self.reopen_bus = reopen_bus
+        self.bus_trouble = False  # faulted because the bus refused frames: try to reopen it
+        self._reopen_backoff_s = REOPEN_BACKOFF_MIN_S
+        self._reopen_next_s = 0.0
 
     # -- requests (from the CLI or the command API; applied at a cycle boundary) ------------
     def request_enable(self) -> str | None:
         """Enable at the next cycle; returns an error if the robot is in FAULT."""
         if self.state is RobotState.FAULT:
             return f"in FAULT ({self.fault_cause}): clear it first"
+        if self.identity_errors:
+            return "; ".join(self.identity_errors.values())
         self._enable_requested = True
         return None
 
@@ -175,15 +189,54 @@ class ControlLoop:
                     out.append(Violation(ev.node, "module_reset", f"module left ENABLED ({ev.state.name})"))
             elif isinstance(ev, Announce):
                 self.announces[ev.node] = ev
+                self._check_identity(ev)
                 if self.state is RobotState.ENABLED and ev.state is not ModuleState.ENABLED:
                     out.append(
                         Violation(ev.node, "module_reset", f"module announced itself in {ev.state.name}")
                     )
         return out
 
+    def _try_reopen(self) -> None:
+        """Bus-off or a dead interface: reopen with exponential backoff, then resume DISABLED."""
+        now = time.monotonic()
+        if self.reopen_bus is None or now < self._reopen_next_s:
+            return
+        with contextlib.suppress(Exception):  # the old bus is already broken; nothing to save
+            self.bus.bus.shutdown()
+        try:
+            self.bus.replace_bus(self.reopen_bus())
+        except Exception as exc:
+            self._emit("warning", f"bus reopen failed ({exc}); retry in {self._reopen_backoff_s:.1f} s")
+            self._reopen_next_s = now + self._reopen_backoff_s
+            self._reopen_backoff_s = min(2 * self._reopen_backoff_s, REOPEN_BACKOFF_MAX_S)
+            return
+        self.bus_trouble = False
+        self._reopen_backoff_s = REOPEN_BACKOFF_MIN_S
+        self.fault_cause = ""
+        self.safety.reset()
+        self._emit("info", "bus reopened; robot stays disabled until an explicit enable")
+        self._set_state(RobotState.DISABLED, "bus recovered")
+
+    def _check_identity(self, ann: Announce) -> None:
+        """Every ANNOUNCE (boot, replug, once a second) is checked against the configuration."""
+        spec = next((m for m in self.bus.modules if m.node == ann.node), None)
+        if spec is None:
+            return
+        try:
+            check_identity(ann.node, spec.name, identity_of(ann), spec.identity)
+        except IdentityMismatch as exc:
+            if self.identity_errors.get(ann.node) != str(exc):
+                self.identity_errors[ann.node] = str(exc)
+                self._emit("fault", str(exc), node=ann.node, cause="identity")
+            return
+        if self.identity_errors.pop(ann.node, None) is not None:
+            self._emit("info", f"node {ann.node} ({spec.name}): identity matches the configuration again")
+
     # -- one cycle ---------------------------------------------------------------------------
     def run_once(self) -> CycleSample:
         late_s = self.clock.wait()
+        if self.bus_trouble:
+            self._try_reopen()
         if self.commands is not None:
             self.commands(self)
         if self._enable_requested and self.state is RobotState.DISABLED:
@@ -194,6 +247,16 @@ class ControlLoop:
             self._set_state(RobotState.ENABLED, "enable requested")
         start_s = time.perf_counter()
         readout = self.bus.cycle_read(start_s + self.feedback_window_s)
+        if (
+            not self.bus_trouble
+            and self.state is not RobotState.ENABLED
+            and self.bus.counters.consecutive_send_errors >= self.send_error_limit
+        ):
+            self.bus_trouble = True
+            self._reopen_next_s = time.monotonic() + self._reopen_backoff_s
+            self._emit(
+                "warning", f"bus refuses frames ({self.bus.counters.consecutive_send_errors} in a row)"
+            )
         violations = self.safety.feedback(readout.missing_nodes)
         violations += self._module_events(readout.events)
         sample = self._compute(readout, violations)
@@ -214,6 +277,7 @@ class ControlLoop:
         if readout.complete:
             motor = [c for c in readout.motor_counts if c is not None]
             link = [c for c in readout.link_counts if c is not None]
+            violations += self.safety.encoders(motor, link)
             est = self.estimator.update(motor, link, self._tau_prev, dt)
             self._last_est = est
         tau = self._tau_prev
@@ -237,6 +301,8 @@ class ControlLoop:
                 self.fault(
                     [Violation(0, "send_errors", f"{self.bus.counters.consecutive_send_errors} in a row")]
                 )
+                self.bus_trouble = True
+                self._reopen_next_s = time.monotonic() + self._reopen_backoff_s
             self._tau_prev, self._current_prev = tau, current
             self.t_enabled_s += dt
         else:

@@ -24,6 +24,10 @@ class JointLimits:
     q_min_rad: float
     q_max_rad: float
     dq_max_rad_s: float
+    motor_rad_per_count: float = 0.0  # link radians per motor count (2π / cpr / γ)
+    link_rad_per_count: float = 0.0
+    max_jump_rad: float = math.inf  # per cycle, either encoder
+    max_torsion_rad: float = math.inf  # |q_link − θ_m/γ| beyond what the drive can carry
 
 
 @dataclass(frozen=True)
@@ -47,9 +51,11 @@ class Safety:
         self._limit_a = np.array([lim.current_limit_a for lim in self.limits])
         self._missing = [0] * len(self.limits)
         self.clamp_count = 0
+        self._prev_counts: tuple[list[int], list[int]] | None = None
 
     def reset(self) -> None:
         self._missing = [0] * len(self.limits)
+        self._prev_counts = None
 
     def feedback(self, missing_nodes: Sequence[int]) -> list[Violation]:
         """Count consecutive missing FEEDBACK per node; a violation at the limit."""
@@ -67,6 +73,28 @@ class Safety:
 
     def missing_streak(self, index: int) -> int:
         return self._missing[index]
+
+    def encoders(self, motor_counts: Sequence[int], link_counts: Sequence[int]) -> list[Violation]:
+        """Implausible encoder data: a jump no joint can make in one cycle, or a torsion no drive carries.
+
+        A stuck motor encoder shows up as a growing torsion while the link moves.
+        """
+        out: list[Violation] = []
+        prev = self._prev_counts
+        for i, lim in enumerate(self.limits):
+            m, k = motor_counts[i], link_counts[i]
+            torsion = k * lim.link_rad_per_count - m * lim.motor_rad_per_count
+            if abs(torsion) > lim.max_torsion_rad:
+                out.append(Violation(lim.node, "encoder", f"torsion {torsion * 1e3:.2f} mrad is implausible"))
+            elif prev is not None:
+                jump = max(
+                    abs(m - prev[0][i]) * lim.motor_rad_per_count,
+                    abs(k - prev[1][i]) * lim.link_rad_per_count,
+                )
+                if jump > lim.max_jump_rad:
+                    out.append(Violation(lim.node, "encoder", f"jump of {jump * 1e3:.2f} mrad in one cycle"))
+        self._prev_counts = (list(motor_counts), list(link_counts))
+        return out
 
     def check(self, q_rad: F64, dq_rad_s: F64, current_a: F64) -> SafetyVerdict:
         out: list[Violation] = []

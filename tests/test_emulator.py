@@ -184,7 +184,12 @@ def test_estimator_matches_true_torque_within_quantisation(tmp_path: Path) -> No
     truth = truth.replace('urdf = "urdf/mrm2.urdf"', f'urdf = "{ROOT / "config" / "urdf" / "mrm2.urdf"}"')
     path = tmp_path / "truth.toml"
     path.write_text(truth)
-    cfg = _cfg(f'emulator.truth="{path}"', "trajectory.amplitude_deg=[0.0, 0.0]")
+    # no kinematic error in this truth, so no torsion zero to calibrate either
+    cfg = _cfg(
+        f'emulator.truth="{path}"',
+        "trajectory.amplitude_deg=[0.0, 0.0]",
+        "estimator.torsion_zero_rad=[0.0, 0.0]",
+    )
     errors, bounds = [], []
     with Sim(cfg, controller="pd") as sim:
         sim.loop.request_enable()

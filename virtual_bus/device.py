@@ -157,6 +157,11 @@ class FirmwareTwin:
     # ------------------------------------------------------------------ public API
 
     @property
+    def watchdog_reference_s(self) -> float:
+        """When the watchdog last restarted: the last applied CURRENT_CMD, or ENABLE."""
+        return self._watchdog_ref_s
+
+    @property
     def fault_conditions(self) -> FaultFlag:
         """Causes that are still physically present (they block CLEAR_FAULT)."""
         return self._conditions

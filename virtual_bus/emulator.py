@@ -9,6 +9,7 @@ Two time sources:
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 import can
 
 from drivers.identity import ModuleIdentity
-from drivers.protocol import DLC, SYNC_ID, FaultFlag
+from drivers.protocol import DLC, SYNC_ID, FaultFlag, ModuleState
 from virtual_bus.arm import Arm, ArmState
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.faults import FaultInjector
@@ -29,6 +30,19 @@ class EmulatedModule:
     joint: int  # index of the arm joint this module drives
     identity: ModuleIdentity
     current_limit_a: float
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    """A module state change, in simulated time: how the fault tests measure reaction times."""
+
+    t_s: float
+    node: int
+    old: ModuleState
+    new: ModuleState
+    faults: FaultFlag
+    watchdog_reference_s: float
+    current_a: float
 
 
 @dataclass(slots=True)
@@ -87,6 +101,7 @@ class Emulator:
     stats: EmulatorStats = field(default_factory=EmulatorStats)
     frame_log: list[tuple[float, str, int, bytes]] = field(default_factory=list)
     faults: FaultInjector = field(default_factory=FaultInjector)
+    transitions: list[Transition] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         n = self.arm.n_joints
@@ -104,6 +119,23 @@ class Emulator:
             for m in self.modules
         ]
         self._tick_hooks: list[Callable[[Emulator], None]] = []
+        self._states = [t.state for t in self.twins]
+
+    def _note_transitions(self) -> None:
+        for i, twin in enumerate(self.twins):
+            if twin.state is not self._states[i]:
+                self.transitions.append(
+                    Transition(
+                        self.now_s,
+                        twin.node,
+                        self._states[i],
+                        twin.state,
+                        twin.faults,
+                        twin.watchdog_reference_s,
+                        self.currents_a[self.modules[i].joint],
+                    )
+                )
+                self._states[i] = twin.state
 
     # -- time --------------------------------------------------------------------------------
     @property
@@ -122,6 +154,7 @@ class Emulator:
         for twin in self.twins:
             self._module_faults(twin, now)
             self._send_all(twin.tick(now), twin.node)
+        self._note_transitions()
         for hook in self._tick_hooks:
             hook(self)
 
@@ -131,6 +164,9 @@ class Emulator:
         if not self.faults.faults:
             return
         if self.faults.replugged(twin.node, now):
+            wrong = self.faults.identity_gear_ratio(twin.node, now)
+            if wrong is not None:  # someone plugged in a different module
+                twin.identity = dataclasses.replace(twin.identity, gear_ratio=wrong)
             self._send_all(twin.boot(now), twin.node)
         flags = self.faults.flags(twin.node, now)
         active = twin.fault_conditions
@@ -151,7 +187,7 @@ class Emulator:
             try:
                 self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
                 self.stats.frames_out += 1
-            except can.CanError:
+            except (can.CanError, OSError):  # a dead bus must not kill the emulated modules
                 self.stats.send_errors += 1
 
     def boot(self) -> None:
@@ -172,6 +208,7 @@ class Emulator:
             if self.faults.faults and self.faults.unplugged(twin.node, now):
                 continue  # an unplugged module hears nothing
             self._send_all(twin.handle(msg.arbitration_id, data, now), twin.node)
+        self._note_transitions()
         if self.time_source == "sync" and msg.arbitration_id == SYNC_ID and len(data) == DLC["SYNC"]:
             self.stats.syncs += 1
             self._advance(self.period_s)

@@ -14,10 +14,21 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import can
+
 from drivers.protocol import FEEDBACK_BASE, FaultFlag
 
-FaultKind = Literal["drop_feedback", "unplug", "encoder_jump", "encoder_stuck", "overtemperature"]
-KINDS: tuple[str, ...] = ("drop_feedback", "unplug", "encoder_jump", "encoder_stuck", "overtemperature")
+FaultKind = Literal[
+    "drop_feedback", "unplug", "encoder_jump", "encoder_stuck", "overtemperature", "wrong_identity"
+]
+KINDS: tuple[str, ...] = (
+    "drop_feedback",
+    "unplug",
+    "encoder_jump",
+    "encoder_stuck",
+    "overtemperature",
+    "wrong_identity",  # after its next replug the module announces this gear ratio instead
+)
 
 
 @dataclass
@@ -27,6 +38,7 @@ class Fault:
     at_s: float
     duration_s: float = math.inf  # inf: until the end (unplugged for good, stuck for good)
     counts: int = 0  # encoder_jump: motor counts added from at_s on
+    gear_ratio: float = 100.0  # wrong_identity: what the replaced module announces
 
     def active(self, now_s: float) -> bool:
         return self.at_s <= now_s < self.at_s + self.duration_s
@@ -43,15 +55,16 @@ def parse_fault(text: str) -> Fault:
         if not sep:
             raise ValueError(f"fault {text!r}: expected key=value, got {part!r}")
         fields[key.strip()] = value.strip()
-    unknown = set(fields) - {"node", "at", "duration", "counts"}
+    unknown = set(fields) - {"node", "at", "duration", "counts", "gear_ratio"}
     if unknown or "node" not in fields:
-        raise ValueError(f"fault {text!r}: needs node=N; allowed keys node, at, duration, counts")
+        raise ValueError(f"fault {text!r}: needs node=N; allowed keys node, at, duration, counts, gear_ratio")
     return Fault(
         kind,  # type: ignore[arg-type]
         int(fields["node"]),
         float(fields.get("at", 0.0)),
         float(fields.get("duration", math.inf)),
         int(fields.get("counts", 0)),
+        float(fields.get("gear_ratio", 100.0)),
     )
 
 
@@ -99,12 +112,58 @@ class FaultInjector:
         jump = self._active("encoder_jump", node, now_s)
         if jump is not None:
             motor += jump.counts
-        if self._active("encoder_stuck", node, now_s) is not None:
-            motor, link = self._stuck.setdefault(node, (motor, link))
+        if self._active("encoder_stuck", node, now_s) is not None:  # the motor encoder stops counting
+            motor = self._stuck.setdefault(node, (motor, link))[0]
         else:
             self._stuck.pop(node, None)
         return motor, link
 
+    def identity_gear_ratio(self, node: int, now_s: float) -> float | None:
+        """The gear ratio a replaced module announces, if a wrong_identity fault is armed."""
+        f = self._active("wrong_identity", node, now_s)
+        return None if f is None else f.gear_ratio
+
     def flags(self, node: int, now_s: float) -> FaultFlag:
         """Conditions the module's own firmware detects (it latches them itself)."""
         return FaultFlag.OVERTEMPERATURE if self._active("overtemperature", node, now_s) else FaultFlag.NONE
+
+
+class FlakyBus(can.BusABC):
+    """A python-can bus whose controller fails: send errors and bus-off windows (test hook).
+
+    Wraps a real bus. `fail_sends(n)` makes the next n sends raise; `bus_off(True)` makes
+    every send and receive raise until `bus_off(False)`, like a CAN controller in bus-off.
+    """
+
+    def __init__(self, inner: can.BusABC) -> None:
+        self.inner = inner
+        self.channel_info = f"flaky({getattr(inner, 'channel_info', '?')})"
+        self._fail_next = 0
+        self._off = False
+        self.refused = 0
+        self._is_shutdown = True  # nothing of its own to shut down (python-can's __del__ checks this)
+
+    def fail_sends(self, n: int) -> None:
+        self._fail_next = n
+
+    def bus_off(self, off: bool) -> None:
+        self._off = off
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._off or self._fail_next > 0:
+            self._fail_next = max(0, self._fail_next - 1)
+            self.refused += 1
+            raise can.CanOperationError("bus-off" if self._off else "transmit buffer full")
+        self.inner.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self._off:
+            raise can.CanOperationError("bus-off")
+        msg: can.Message | None = self.inner.recv(timeout)
+        return msg
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.inner.recv(timeout), False
+
+    def shutdown(self) -> None:
+        """The wrapped bus stays open: a test reopens by wrapping it again."""

@@ -7,6 +7,8 @@ import json
 import sys
 from dataclasses import asdict
 
+import can
+
 from drivers.bus import open_bus
 from drivers.identity import IdentityMismatch
 from drivers.traffic_log import open_logged_bus
@@ -35,12 +37,16 @@ def main(args: argparse.Namespace) -> int:
 
         telemetry = Telemetry(cfg)
         sink = telemetry.sink
-    bus = (
-        open_logged_bus(cfg.bus.to_bus_config(), args.bus_log, args.bus_log_max_bytes)
-        if args.bus_log is not None
-        else open_bus(cfg.bus.to_bus_config())
+
+    def make_bus() -> can.BusABC:
+        if args.bus_log is not None:
+            return open_logged_bus(cfg.bus.to_bus_config(), args.bus_log, args.bus_log_max_bytes)
+        return open_bus(cfg.bus.to_bus_config())
+
+    bus = make_bus()
+    loop = build_loop(
+        cfg, bus, sink=sink, controller=args.controller, on_event=_print_event, reopen_bus=make_bus
     )
-    loop = build_loop(cfg, bus, sink=sink, controller=args.controller, on_event=_print_event)
     try:
         try:
             check_modules(loop, timeout_s=1.5)
@@ -65,7 +71,7 @@ def main(args: argparse.Namespace) -> int:
         loop.shutdown()
         if telemetry is not None:
             telemetry.close()
-        bus.shutdown()
+        loop.bus.bus.shutdown()
     stats: dict[str, object] = dict(loop.stats.summary(cfg.loop.period_s))
     stats.update(state=loop.state.value, **asdict(loop.bus.counters))
     print("cycle statistics: " + json.dumps(stats, indent=None, default=float), flush=True)

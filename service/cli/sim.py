@@ -65,6 +65,7 @@ class Sim:
     ) -> None:
         channel = f"mrm-sim-{os.getpid()}-{next(_channels)}"
         self.cfg = cfg
+        self.channel = channel  # the in-process bus: tests may open a third endpoint on it
         self.realtime = realtime
         self._emu_bus = open_bus(BusConfig("virtual", channel))
         self._host_bus = open_bus(BusConfig("virtual", channel))

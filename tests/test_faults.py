@@ -1,0 +1,323 @@
+"""Fault matrix (issue #6): each rule, its reaction, and how long it takes.
+
+Lockstep where timing must be exact (in cycles), real time where the rule is about
+wall time (SIGKILL → watchdog within 20 ms, measured by the emulator).
+"""
+
+from __future__ import annotations
+
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from drivers.bus import BusConfig, open_bus
+from drivers.protocol import FaultFlag, ModuleState
+from service.cli.sim import Sim, make_emulator
+from service.config import load_config
+from service.loop import RobotState
+from service.recording import RecordingSink
+from virtual_bus.faults import Fault, FlakyBus
+from virtual_bus.hub import HubConfig, HubThread
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = ROOT / "config" / "mrm2.toml"
+
+
+def _sim(*overrides: str, sink: RecordingSink | None = None, controller: str = "pd") -> Sim:
+    return Sim(load_config(CFG, ["emulator.settle_s=0.3", *overrides]), controller=controller, sink=sink)
+
+
+def _enabled(sim: Sim, cycles: int = 50) -> None:
+    assert sim.loop.request_enable() is None
+    for _ in range(cycles):
+        sim.loop.run_once()
+    assert sim.loop.state is RobotState.ENABLED
+
+
+def _until(sim: Sim, cond: object, limit: int) -> int:
+    for k in range(1, limit + 1):
+        sim.loop.run_once()
+        if cond():  # type: ignore[operator]
+            return k
+    return -1
+
+
+def test_unplug_then_replug_stays_disabled_until_explicit_enable() -> None:
+    sink = RecordingSink(5000, 2)
+    with _sim(sink=sink) as sim:
+        _enabled(sim)
+        t = sim.emulator.now_s
+        sim.emulator.faults.add(Fault("unplug", 2, t, duration_s=0.02))
+        assert _until(sim, lambda: sim.loop.state is RobotState.FAULT, 10) == 3
+        # replugged: the module reboots and announces itself; the daemon checks it and waits
+        assert (
+            _until(
+                sim, lambda: 2 in sim.loop.announces and sim.loop.announces[2].state.name != "ENABLED", 100
+            )
+            > 0
+        )
+        for _ in range(200):
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.FAULT and not sim.loop.identity_errors
+        assert sim.emulator.twins[1].state is ModuleState.DISABLED
+        sim.loop.clear()
+        for _ in range(50):
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.DISABLED  # no silent re-enable
+        assert [t.state for t in sim.emulator.twins] == [ModuleState.DISABLED] * 2
+        assert sim.loop.request_enable() is None
+        sim.loop.run_once()
+        assert sim.loop.state is RobotState.ENABLED
+
+
+def test_replugged_module_with_wrong_identity_is_refused() -> None:
+    sink = RecordingSink(5000, 2)
+    with _sim(sink=sink) as sim:
+        _enabled(sim)
+        t = sim.emulator.now_s
+        sim.emulator.faults.add(Fault("unplug", 2, t, duration_s=0.02))
+        sim.emulator.faults.add(Fault("wrong_identity", 2, t, gear_ratio=51.0))
+        for _ in range(300):
+            sim.loop.run_once()
+        assert 2 in sim.loop.identity_errors and "gear_ratio" in sim.loop.identity_errors[2]
+        sim.loop.clear()
+        err = sim.loop.request_enable()
+        assert err is not None and "node 2" in err and "gear_ratio" in err
+        assert any(f.get("cause") == "identity" for k, _, f in sink.events if k == "fault")
+
+
+def test_encoder_jump_faults_in_one_cycle() -> None:
+    with _sim() as sim:
+        _enabled(sim)
+        sim.emulator.faults.add(Fault("encoder_jump", 1, sim.emulator.now_s, counts=5000))
+        assert _until(sim, lambda: sim.loop.state is RobotState.FAULT, 5) == 1
+        assert "encoder" in sim.loop.fault_cause
+
+
+def test_stuck_encoder_while_moving_faults() -> None:
+    with _sim() as sim:
+        _enabled(sim, 500)  # moving along the sine
+        sim.emulator.faults.add(Fault("encoder_stuck", 1, sim.emulator.now_s))
+        # The link drifts away from the frozen motor count at the trajectory's pace (≈ 0.06 rad/s),
+        # so the torsion passes 3 mrad (the drive carries ≤ 2.1 mrad at full current) after ~0.5 s.
+        k = _until(sim, lambda: sim.loop.state is RobotState.FAULT, 1500)
+        assert 0 < k <= 1000, k
+        assert "encoder" in sim.loop.fault_cause
+
+
+def _flaky_sim(*overrides: str) -> tuple[Sim, FlakyBus]:
+    sim = _sim(*overrides)
+    flaky = FlakyBus(sim.loop.bus.bus)
+    sim.loop.bus.bus = flaky
+    sim.loop.reopen_bus = lambda: _reopen(flaky)
+    return sim, flaky
+
+
+def _reopen(flaky: FlakyBus) -> can.BusABC:
+    if flaky._off:  # the controller is still bus-off: opening fails, like a real interface
+        raise OSError("interface down")
+    return flaky
+
+
+def test_transient_send_errors_are_counted_and_retried() -> None:
+    sim, flaky = _flaky_sim()
+    with sim:
+        _enabled(sim)
+        flaky.fail_sends(2)
+        for _ in range(20):
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.ENABLED
+        assert sim.loop.bus.counters.send_errors == 2
+
+
+def test_persistent_send_errors_escalate_to_a_fault() -> None:
+    sim, flaky = _flaky_sim("loop.send_error_limit=6")
+    with sim:
+        _enabled(sim)
+        flaky.fail_sends(1000)
+        k = _until(sim, lambda: sim.loop.state is RobotState.FAULT, 10)
+        assert k == 2  # 3 frames a cycle (SYNC + 2 commands): the 6th failure is in cycle 2
+        assert "send_errors" in sim.loop.fault_cause
+
+
+def test_bus_off_is_reported_reopened_with_backoff_and_resumes_disabled() -> None:
+    sink = RecordingSink(100_000, 2)
+    sim, flaky = _flaky_sim("loop.send_error_limit=6")
+    sim.loop.sink = sink
+    with sim:
+        _enabled(sim)
+        flaky.bus_off(True)
+        assert _until(sim, lambda: sim.loop.state is RobotState.FAULT, 10) > 0
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.5:  # cycles keep running (lockstep), reopen attempts back off
+            sim.loop.run_once()
+        failed = [m for k, m, _ in sink.events if k == "warning" and "reopen failed" in m]
+        assert 1 <= len(failed) <= 4  # 0.1 s, 0.2 s, 0.4 s: backoff, not one attempt per cycle
+        flaky.bus_off(False)
+        assert _until(sim, lambda: sim.loop.state is RobotState.DISABLED, 100_000) > 0
+        assert sim.loop.bus.counters.reopens == 1
+        assert any("bus reopened" in m for k, m, _ in sink.events if k == "info")
+        sim.loop.clear()  # the modules latched WATCHDOG meanwhile
+        for _ in range(5):
+            sim.loop.run_once()
+        assert sim.loop.request_enable() is None
+
+
+def test_random_frame_storm_is_counted_and_ignored() -> None:
+    """10 foreign frames per 1 ms cycle (10 kHz): the run is bit-identical to a quiet one."""
+    ours = {0x000, 0x080} | {b + n for b in (0x080, 0x180, 0x200, 0x280, 0x700) for n in range(1, 128)}
+    foreign_ids = [i for i in range(0x800) if i not in ours]
+    rng = random.Random(5)
+    traces = []
+    for storm in (False, True):
+        sink = RecordingSink(2000, 2)
+        with _sim(sink=sink, controller="rbf_robust") as sim:
+            noise = open_bus(BusConfig("virtual", sim.channel))
+            try:
+                assert sim.loop.request_enable() is None
+                for _ in range(1500):
+                    if storm:
+                        for _ in range(10):
+                            fid = rng.choice(foreign_ids)
+                            dlc = rng.randrange(9)
+                            noise.send(
+                                can.Message(arbitration_id=fid, data=rng.randbytes(dlc), is_extended_id=False)
+                            )
+                    sim.loop.run_once()
+                foreign = sim.loop.bus.counters.foreign_frames
+            finally:
+                noise.shutdown()
+        traces.append((sink.trace(), foreign))
+    (quiet, f0), (noisy, f1) = traces
+    assert f1 - f0 >= 15_000
+    for key in ("q_rad", "tau_cmd_nm"):
+        assert np.array_equal(quiet[key], noisy[key]), key
+
+
+@pytest.fixture
+def hub() -> HubThread:
+    with HubThread(HubConfig(port=0)) as h:
+        yield h  # type: ignore[misc]
+
+
+def _wall_emulator(port: int, stop: threading.Event) -> tuple[object, threading.Thread]:
+    """A wall-time emulator in a thread of this process (so the test can read its transitions)."""
+    out: list[object] = []
+    started = threading.Event()
+
+    def run() -> None:
+        cfg = load_config(CFG, ["emulator.settle_s=0.3", f"bus.port={port}", 'emulator.time_source="wall"'])
+        bus = open_bus(cfg.bus.to_bus_config())
+        emu = make_emulator(cfg, bus)
+        out.append(emu)
+        emu.boot()
+        started.set()
+        try:
+            emu.run(stop)
+        finally:
+            emu.arm.close()
+            bus.shutdown()
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    assert started.wait(30), "emulator did not start"
+    return out[0], th
+
+
+def _daemon(port: int, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        # holding position with a soft PD: these tests are about the watchdog, not tracking,
+        # and must not trip the daemon's own limits on a loaded machine
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "run",
+            "--enable",
+            "--config",
+            str(CFG),
+            "--set",
+            f"bus.port={port}",
+            "--set",
+            "loop.feedback_deadline_fraction=0.9",
+            "--controller",
+            "pd",
+            "--set",
+            "controller.pd.lambda_=30",
+            "--set",
+            "trajectory.amplitude_deg=[0.0, 0.0]",
+            "--set",
+            "loop.missing_cycles_limit=100",
+            *extra,
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def _wait_enabled(emu: object, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if all(t.state is ModuleState.ENABLED for t in emu.twins):  # type: ignore[attr-defined]
+            return
+        time.sleep(0.01)  # polling the emulator's state with a deadline
+    raise AssertionError("modules never enabled")
+
+
+def test_sigkill_leaves_every_module_unpowered_within_20_ms(hub: HubThread) -> None:
+    stop = threading.Event()
+    emu, th = _wall_emulator(hub.port, stop)
+    proc = _daemon(hub.port)
+    try:
+        _wait_enabled(emu, 30)
+        time.sleep(0.3)  # let it run a while in real time before the kill (not synchronisation)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and not all(t.state is ModuleState.FAULT for t in emu.twins):  # type: ignore[attr-defined]
+            time.sleep(0.005)
+        trips = [tr for tr in emu.transitions if tr.new is ModuleState.FAULT]  # type: ignore[attr-defined]
+        assert sorted(tr.node for tr in trips) == [1, 2]
+        for tr in trips:
+            assert tr.faults & FaultFlag.WATCHDOG
+            assert tr.current_a == 0.0
+            reaction_s = tr.t_s - tr.watchdog_reference_s
+            assert 0.019 <= reaction_s <= 0.0205, reaction_s  # 20 ms, ± one physics step
+        assert all(c == 0.0 for c in emu.currents_a)  # type: ignore[attr-defined]
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.kill()
+        th.join(10)
+
+
+def test_sigterm_disables_on_the_wire_and_exits_0(hub: HubThread) -> None:
+    stop = threading.Event()
+    emu, th = _wall_emulator(hub.port, stop)
+    proc = _daemon(hub.port)
+    try:
+        _wait_enabled(emu, 30)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=20)
+        assert proc.returncode == 0, out
+        assert "cycle statistics" in out
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and not all(t.state is ModuleState.DISABLED for t in emu.twins):  # type: ignore[attr-defined]
+            time.sleep(0.005)
+        assert [t.state for t in emu.twins] == [ModuleState.DISABLED] * 2  # type: ignore[attr-defined]
+        assert not any(tr.faults & FaultFlag.WATCHDOG for tr in emu.transitions)  # type: ignore[attr-defined]
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.kill()
+        th.join(10)
