@@ -67,10 +67,7 @@ def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str,
         node: Any = data
         for i, part in enumerate(parts[:-1]):
             where = ".".join(parts[: i + 1])
-            if isinstance(node, list):
-                node = _list_item(node, part, where)
-            else:
-                node = node.setdefault(part, {})
+            node = _list_item(node, part, where) if isinstance(node, list) else node.setdefault(part, {})
             if not isinstance(node, dict | list):
                 raise ConfigError(f"--set {key}: {where} is a value, not a table")
         last = parts[-1]
