@@ -232,8 +232,8 @@ class Emulator:
             if self.time_source == "wall":
                 msg = self.bus.recv(timeout=step_s)
                 lag = (time.monotonic() - wall0) - (self.now_s - sim0)
-                if lag >= step_s:
-                    self._advance(step_s * int(lag / step_s))
+                for _ in range(int(lag / step_s)):  # catch up step by step: the twins tick (watchdog!) in between
+                    self._advance(step_s)
             else:
                 msg = self.bus.recv(timeout=0.1)
             if msg is not None:
