@@ -1,0 +1,113 @@
+"""`mrm-hil demo` (what `make demo` runs): the whole system, no hardware, no root.
+
+1. The paper's 36 s experiment (rbf_robust vs robust vs pd, lockstep, bit-reproducible)
+   with the paper-like parameters → results.json, figures 2-9, summary.md.
+2. Real-time HIL over the userspace bus, every part its own process as a user runs them:
+   `mrm-hil bus`, `mrm-hil emulate --time wall`, `mrm-hil dashboard --save hil.rrd`,
+   `mrm-hil run --enable --telemetry --bus-log` → the cycle statistics, a candump log
+   and a Rerun recording of the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+
+from service.cli.experiment import print_table, run_experiment
+from service.config import load_config
+
+PAPERLIKE = Path("config/mrm2-paperlike.toml")
+
+
+def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "service.cli", *args], stdout=log.open("wb"), stderr=subprocess.STDOUT
+    )
+
+
+def _wait_port(port: int, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)  # polling a port that is coming up, with a deadline
+    raise RuntimeError(f"nothing listens on 127.0.0.1:{port} after {timeout_s:g} s")
+
+
+def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 20.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
+def hil_run(config: Path, out: Path, seconds: float, console: Console) -> int:
+    cfg = load_config(config)
+    port = cfg.bus.port
+    sets = ["--config", str(config)]
+    console.print(
+        f"[bold]HIL[/bold]: bus 127.0.0.1:{port}, emulator in wall time, daemon at 1 kHz for {seconds:g} s"
+    )
+    bus = _spawn(["bus", "--port", str(port)], out / "bus.out")
+    procs = [bus]
+    try:
+        _wait_port(port, 15)
+        emu = _spawn(["emulate", *sets, "--time", "wall"], out / "emulate.out")
+        procs.append(emu)
+        dash = _spawn(["dashboard", "--no-viewer", "--save", str(out / "hil.rrd")], out / "dashboard.out")
+        procs.append(dash)
+        run = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "service.cli",
+                "run",
+                *sets,
+                "--enable",
+                "--telemetry",
+                "--duration",
+                str(seconds),
+                "--bus-log",
+                str(out / "bus.log"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=seconds + 120,
+        )
+        (out / "run.out").write_text(run.stdout + run.stderr)
+        console.print(run.stdout.strip().splitlines()[-1] if run.stdout.strip() else run.stderr[-2000:])
+        return run.returncode
+    finally:
+        for proc in reversed(procs):
+            _stop(proc)
+
+
+def main(args: argparse.Namespace) -> int:
+    console = Console()
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    config = args.config if args.config != Path("config/mrm2.toml") else PAPERLIKE
+    cfg = load_config(config, args.overrides)
+    console.print(f"[bold]experiment[/bold]: {config}, 36 s, three controllers, same trajectory and seed")
+    results = run_experiment(cfg, ["rbf_robust", "robust", "pd"], 36.0, out, console)
+    print_table(results, console)
+    from dashboards.report import write_report
+
+    write_report(out)
+    rc = hil_run(config, out, 20.0, console)
+    console.print(
+        f"\nwritten to {out}/: results.json, summary.md, fig2-9 PNGs, traces/, hil.rrd "
+        f"(view: .venv/bin/rerun {out}/hil.rrd), bus.log (candump), *.out process logs"
+    )
+    return rc
