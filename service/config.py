@@ -83,7 +83,7 @@ class LoopSection(Strict):
     rate_hz: float = Field(1000.0, gt=0.0, le=10_000.0)
     clock: Literal["realtime", "lockstep"] = "realtime"
     spin_s: float = Field(2e-4, ge=0.0, le=0.01, description="busy-wait the last part of each period")
-    feedback_deadline_fraction: float = Field(0.6, gt=0.0, lt=1.0, description="of the period, after SYNC")
+    feedback_deadline_fraction: float = Field(0.8, gt=0.0, lt=1.0, description="of the period, after SYNC")
     missing_cycles_limit: int = Field(
         3, ge=1, le=100, description="consecutive cycles without FEEDBACK → fault"
     )

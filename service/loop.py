@@ -190,7 +190,9 @@ class ControlLoop:
             elif isinstance(ev, Announce):
                 self.announces[ev.node] = ev
                 self._check_identity(ev)
-                if self.state is RobotState.ENABLED and ev.state is not ModuleState.ENABLED:
+                # a rebooted (or replugged) module announces itself in BOOT; a DISABLED announce may
+                # simply have left the module just before our ENABLE reached it
+                if self.state is RobotState.ENABLED and ev.state is ModuleState.BOOT:
                     out.append(
                         Violation(ev.node, "module_reset", f"module announced itself in {ev.state.name}")
                     )
