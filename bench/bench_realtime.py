@@ -1,0 +1,147 @@
+"""Real-time 1 kHz: the daemon against the emulator in another process, beside the VM's floor.
+
+1. floor: an empty loop on the daemon's own RealtimeClock (sleep, then spin the last 0.2 ms,
+   GC off) for the same duration, so the daemon's figures can be read against this VM.
+2. HIL: `mrm-hil bus` and `mrm-hil emulate --time wall` as subprocesses, the daemon (`rbf_robust`,
+   enabled, optional Zenoh telemetry) in this process over python-can's socketcand interface.
+Prints wake-up lateness, period jitter, compute latency (SYNC sent → last command sent) and
+deadline misses, split into those the daemon caused (compute overran the period) and the rest.
+Usage: python bench/bench_realtime.py [--seconds 60] [--telemetry]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drivers.bus import open_bus
+from service.clock import RealtimeClock
+from service.config import load_config
+from service.daemon import build_loop, check_modules
+from service.sample import TelemetrySink
+
+ROOT = Path(__file__).resolve().parents[1]
+PERIOD = 1e-3
+
+
+def floor(seconds: float) -> np.ndarray:
+    clock = RealtimeClock(PERIOD, 2e-4)
+    n = round(seconds / PERIOD)
+    late = np.zeros(n)
+    gc.collect()
+    gc.disable()
+    clock.start()
+    for k in range(n):
+        late[k] = clock.wait()
+    gc.enable()
+    return late
+
+
+def pct(x: np.ndarray) -> str:
+    p50, p99, p999 = np.percentile(x, [50, 99, 99.9]) * 1e6
+    return f"p50 {p50:8.1f}  p99 {p99:8.1f}  p99.9 {p999:8.1f}  max {x.max() * 1e6:9.1f} µs"
+
+
+def _wait_port(port: int) -> None:
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError("hub did not start")
+
+
+def hil(seconds: float, telemetry: bool, port: int) -> dict[str, np.ndarray | int | float]:
+    cfg = load_config(
+        ROOT / "config" / "mrm2.toml", [f"bus.port={port}", "loop.missing_cycles_limit=100"]
+    )
+    py = [sys.executable, "-m", "service.cli"]
+    bus = subprocess.Popen(
+        [*py, "bus", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    emu = None
+    try:
+        _wait_port(port)
+        emu = subprocess.Popen(
+            [*py, "emulate", "--time", "wall", "--set", f"bus.port={port}"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        sink: TelemetrySink = TelemetrySink()
+        tel = None
+        if telemetry:
+            from service.cli.telemetry_wiring import Telemetry
+
+            tel = Telemetry(cfg)
+            sink = tel.sink
+        can_bus = open_bus(cfg.bus.to_bus_config())
+        loop = build_loop(cfg, can_bus, sink=sink)
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                check_modules(loop, 1.0)
+                break
+            except LookupError:
+                if time.monotonic() > deadline:
+                    raise
+        loop.request_enable()
+        loop.run(seconds)
+        loop.shutdown()
+        if tel is not None:
+            tel.close()
+        can_bus.shutdown()
+        st = loop.stats
+        k = min(st.n, len(st._period))
+        return {
+            "period": st._period[:k].copy(),
+            "late": st._late[:k].copy(),
+            "latency": st._latency[:k].copy(),
+            "misses": st.deadline_misses,
+            "missing": st.missing_replies,
+            "cycles": st.cycles,
+            "state": loop.state.value,  # type: ignore[dict-item]
+        }
+    finally:
+        for p in (emu, bus):
+            if p is not None:
+                p.send_signal(signal.SIGTERM)
+                p.wait(10)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--telemetry", action="store_true")
+    ap.add_argument("--port", type=int, default=29611)
+    args = ap.parse_args()
+    fl = floor(args.seconds)
+    r = hil(args.seconds, args.telemetry, args.port)
+    period, late, latency = r["period"], r["late"], r["latency"]
+    assert isinstance(period, np.ndarray) and isinstance(late, np.ndarray) and isinstance(latency, np.ndarray)
+    jitter = np.abs(period - PERIOD)
+    overrun = int(np.count_nonzero(latency > PERIOD))  # the daemon's own work (bus round trip + compute)
+    print(f"{args.seconds:g} s at 1 kHz, telemetry {'on' if args.telemetry else 'off'}")
+    print(f"floor  wake lateness   {pct(fl)}   > 0.5 ms late: {np.mean(fl > 5e-4):.2%}")
+    print(f"daemon wake lateness   {pct(late)}   > 0.5 ms late: {np.mean(late > 5e-4):.2%}")
+    print(f"daemon period jitter   {pct(jitter)}")
+    print(f"daemon compute latency {pct(latency)}")
+    print(
+        f"deadline misses {r['misses']} of {r['cycles']} ({int(r['misses']) / int(r['cycles']):.2%}); "
+        f"caused by the daemon's own work (latency > period): {overrun} ({overrun / len(latency):.3%}); "
+        f"missing replies {r['missing']}; final state {r['state']}"
+    )
+    ratio = np.percentile(late, 99) / max(np.percentile(fl, 99), 1e-9)
+    print(f"p99 wake lateness daemon / floor = {ratio:.2f}")
+
+
+if __name__ == "__main__":
+    main()
