@@ -26,6 +26,7 @@ from drivers.bus import open_bus
 from service.clock import RealtimeClock
 from service.config import load_config
 from service.daemon import build_loop, check_modules
+from service.loop import LoopEvent
 from service.sample import TelemetrySink
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,9 +62,7 @@ def _wait_port(port: int) -> None:
 
 
 def hil(seconds: float, telemetry: bool, port: int) -> dict[str, np.ndarray | int | float]:
-    cfg = load_config(
-        ROOT / "config" / "mrm2.toml", [f"bus.port={port}", "loop.missing_cycles_limit=100"]
-    )
+    cfg = load_config(ROOT / "config" / "mrm2.toml", [f"bus.port={port}", "loop.missing_cycles_limit=100"])
     py = [sys.executable, "-m", "service.cli"]
     bus = subprocess.Popen(
         [*py, "bus", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
@@ -84,7 +83,8 @@ def hil(seconds: float, telemetry: bool, port: int) -> dict[str, np.ndarray | in
             tel = Telemetry(cfg)
             sink = tel.sink
         can_bus = open_bus(cfg.bus.to_bus_config())
-        loop = build_loop(cfg, can_bus, sink=sink)
+        events: list[LoopEvent] = []
+        loop = build_loop(cfg, can_bus, sink=sink, on_event=events.append)
         deadline = time.monotonic() + 30
         while True:
             try:
@@ -105,6 +105,8 @@ def hil(seconds: float, telemetry: bool, port: int) -> dict[str, np.ndarray | in
             "period": st._period[:k].copy(),
             "late": st._late[:k].copy(),
             "latency": st._latency[:k].copy(),
+            "compute": st._compute[:k].copy(),
+            "events": [e for e in events if e.kind in ("fault", "state")],
             "misses": st.deadline_misses,
             "missing": st.missing_replies,
             "cycles": st.cycles,
@@ -128,17 +130,23 @@ def main() -> None:
     period, late, latency = r["period"], r["late"], r["latency"]
     assert isinstance(period, np.ndarray) and isinstance(late, np.ndarray) and isinstance(latency, np.ndarray)
     jitter = np.abs(period - PERIOD)
-    overrun = int(np.count_nonzero(latency > PERIOD))  # the daemon's own work (bus round trip + compute)
+    compute = r["compute"]
+    assert isinstance(compute, np.ndarray)
+    budget = PERIOD * (1 - 0.8)  # what is left of the period after the feedback window
+    overrun = int(np.count_nonzero(compute > budget))  # misses the daemon's own work caused
     print(f"{args.seconds:g} s at 1 kHz, telemetry {'on' if args.telemetry else 'off'}")
     print(f"floor  wake lateness   {pct(fl)}   > 0.5 ms late: {np.mean(fl > 5e-4):.2%}")
     print(f"daemon wake lateness   {pct(late)}   > 0.5 ms late: {np.mean(late > 5e-4):.2%}")
     print(f"daemon period jitter   {pct(jitter)}")
-    print(f"daemon compute latency {pct(latency)}")
+    print(f"daemon SYNC→commands   {pct(latency)}  (bus round trip through the hub + compute)")
+    print(f"daemon own compute     {pct(compute)}  (FEEDBACK complete → commands sent)")
     print(
         f"deadline misses {r['misses']} of {r['cycles']} ({int(r['misses']) / int(r['cycles']):.2%}); "
-        f"caused by the daemon's own work (latency > period): {overrun} ({overrun / len(latency):.3%}); "
+        f"daemon's own work over its {budget * 1e6:.0f} µs budget: {overrun} ({overrun / len(latency):.3%}); "
         f"missing replies {r['missing']}; final state {r['state']}"
     )
+    for e in r["events"]:  # type: ignore[attr-defined]
+        print(f"  [{e.kind}] {e.message}")
     ratio = np.percentile(late, 99) / max(np.percentile(fl, 99), 1e-9)
     print(f"p99 wake lateness daemon / floor = {ratio:.2f}")
 

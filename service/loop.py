@@ -249,6 +249,7 @@ class ControlLoop:
             self._set_state(RobotState.ENABLED, "enable requested")
         start_s = time.perf_counter()
         readout = self.bus.cycle_read(start_s + self.feedback_window_s)
+        fed_s = time.perf_counter()
         if (
             not self.bus_trouble
             and self.state is not RobotState.ENABLED
@@ -262,9 +263,12 @@ class ControlLoop:
         violations = self.safety.feedback(readout.missing_nodes)
         violations += self._module_events(readout.events)
         sample = self._compute(readout, violations)
-        latency_s = time.perf_counter() - readout.sync_sent_s
-        missed = time.perf_counter() > self.clock.deadline_s()
-        period_s = self.stats.record(start_s, late_s, latency_s, missed, len(readout.missing_nodes))
+        done_s = time.perf_counter()
+        latency_s = done_s - readout.sync_sent_s
+        missed = done_s > self.clock.deadline_s()
+        period_s = self.stats.record(
+            start_s, late_s, latency_s, missed, len(readout.missing_nodes), compute_s=done_s - fed_s
+        )
         sample.period_s, sample.compute_latency_s, sample.deadline_missed = period_s, latency_s, missed
         self.cycle += 1
         self.sink.offer(sample)

@@ -31,13 +31,22 @@ class CycleStats:
         self._period = np.zeros(capacity)
         self._late = np.zeros(capacity)
         self._latency = np.zeros(capacity)
+        self._compute = np.zeros(capacity)  # the daemon's own work: FEEDBACK complete → commands sent
         self.n = 0
         self.deadline_misses = 0
         self.missing_replies = 0
         self.cycles = 0
         self._last_start: float | None = None
 
-    def record(self, start_s: float, late_s: float, latency_s: float, missed: bool, missing: int) -> float:
+    def record(
+        self,
+        start_s: float,
+        late_s: float,
+        latency_s: float,
+        missed: bool,
+        missing: int,
+        compute_s: float = 0.0,
+    ) -> float:
         """Add one cycle; returns its period (0 for the first)."""
         period = 0.0 if self._last_start is None else start_s - self._last_start
         self._last_start = start_s
@@ -49,13 +58,17 @@ class CycleStats:
             self._period[i] = period
             self._late[i] = late_s
             self._latency[i] = latency_s
+            self._compute[i] = compute_s
             self.n += 1
         return period
 
     def summary(self, nominal_period_s: float) -> dict[str, float | int]:
         k = min(self.n, self._cap)
         jitter = np.abs(self._period[:k] - nominal_period_s)
-        per, lat, late = (Percentiles.of(a) for a in (self._period[:k], self._latency[:k], self._late[:k]))
+        per, lat, late, comp = (
+            Percentiles.of(a)
+            for a in (self._period[:k], self._latency[:k], self._late[:k], self._compute[:k])
+        )
         jit = Percentiles.of(jitter)
         return {
             "cycles": self.cycles,
@@ -70,6 +83,9 @@ class CycleStats:
             "latency_p50_s": lat.p50,
             "latency_p99_s": lat.p99,
             "latency_max_s": lat.max,
+            "compute_p50_s": comp.p50,
+            "compute_p99_s": comp.p99,
+            "compute_max_s": comp.max,
             "deadline_misses": self.deadline_misses,
             "deadline_miss_fraction": self.deadline_misses / max(self.cycles, 1),
             "missing_replies": self.missing_replies,
