@@ -87,6 +87,9 @@ class ControlLoop:
         self.on_event = on_event
         self.gc_control = gc_control
         self.stats = CycleStats()
+        self._e_sq = np.zeros(self.n)  # Σ e² over enabled cycles with feedback: tracking RMS at exit
+        self._e_max = np.zeros(self.n)
+        self.enabled_cycles = 0
         self.state = RobotState.DISABLED
         self.fault_cause = ""
         self.module_state: dict[int, ModuleState] = {}
@@ -270,6 +273,10 @@ class ControlLoop:
             start_s, late_s, latency_s, missed, len(readout.missing_nodes), compute_s=done_s - fed_s
         )
         sample.period_s, sample.compute_latency_s, sample.deadline_missed = period_s, latency_s, missed
+        if sample.enabled and not readout.missing_nodes:
+            self._e_sq += sample.e_rad * sample.e_rad
+            np.maximum(self._e_max, np.abs(sample.e_rad), out=self._e_max)
+            self.enabled_cycles += 1
         self.cycle += 1
         self.sink.offer(sample)
         return sample
@@ -371,6 +378,15 @@ class ControlLoop:
             if self.gc_control and was_enabled:
                 gc.unfreeze()
                 gc.enable()
+
+    def tracking_summary(self) -> dict[str, object]:
+        """Tracking RMS and max per joint [deg] over the enabled cycles so far."""
+        n = max(self.enabled_cycles, 1)
+        return {
+            "enabled_s": self.enabled_cycles * self.period_s,
+            "tracking_rms_deg": [round(float(x), 5) for x in np.degrees(np.sqrt(self._e_sq / n))],
+            "tracking_max_deg": [round(float(x), 5) for x in np.degrees(self._e_max)],
+        }
 
     def shutdown(self) -> None:
         """Zero current and DISABLE on the wire: what SIGINT/SIGTERM does before exit 0."""

@@ -73,6 +73,6 @@ def main(args: argparse.Namespace) -> int:
             telemetry.close()
         loop.bus.bus.shutdown()
     stats: dict[str, object] = dict(loop.stats.summary(cfg.loop.period_s))
-    stats.update(state=loop.state.value, **asdict(loop.bus.counters))
+    stats.update(state=loop.state.value, **loop.tracking_summary(), **asdict(loop.bus.counters))
     print("cycle statistics: " + json.dumps(stats, indent=None, default=float), flush=True)
     return 0
