@@ -232,7 +232,8 @@ class Emulator:
             if self.time_source == "wall":
                 msg = self.bus.recv(timeout=step_s)
                 lag = (time.monotonic() - wall0) - (self.now_s - sim0)
-                for _ in range(int(lag / step_s)):  # catch up step by step: the twins tick (watchdog!) in between
+                # Catch up step by step: the twins tick (and their watchdogs run) in between.
+                for _ in range(int(lag / step_s)):
                     self._advance(step_s)
             else:
                 msg = self.bus.recv(timeout=0.1)
