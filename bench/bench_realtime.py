@@ -18,6 +18,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +62,20 @@ def _wait_port(port: int) -> None:
     raise RuntimeError("hub did not start")
 
 
-def hil(seconds: float, telemetry: bool, port: int) -> dict[str, np.ndarray | int | float]:
+@dataclass
+class HilRun:
+    period: np.ndarray
+    late: np.ndarray
+    latency: np.ndarray
+    compute: np.ndarray
+    events: list[LoopEvent]
+    misses: int
+    missing: int
+    cycles: int
+    state: str
+
+
+def hil(seconds: float, telemetry: bool, port: int) -> HilRun:
     cfg = load_config(ROOT / "config" / "mrm2.toml", [f"bus.port={port}", "loop.missing_cycles_limit=100"])
     py = [sys.executable, "-m", "service.cli"]
     bus = subprocess.Popen(
@@ -101,17 +115,17 @@ def hil(seconds: float, telemetry: bool, port: int) -> dict[str, np.ndarray | in
         can_bus.shutdown()
         st = loop.stats
         k = min(st.n, len(st._period))
-        return {
-            "period": st._period[:k].copy(),
-            "late": st._late[:k].copy(),
-            "latency": st._latency[:k].copy(),
-            "compute": st._compute[:k].copy(),
-            "events": [e for e in events if e.kind in ("fault", "state")],
-            "misses": st.deadline_misses,
-            "missing": st.missing_replies,
-            "cycles": st.cycles,
-            "state": loop.state.value,  # type: ignore[dict-item]
-        }
+        return HilRun(
+            period=st._period[:k].copy(),
+            late=st._late[:k].copy(),
+            latency=st._latency[:k].copy(),
+            compute=st._compute[:k].copy(),
+            events=[e for e in events if e.kind in ("fault", "state")],
+            misses=st.deadline_misses,
+            missing=st.missing_replies,
+            cycles=st.cycles,
+            state=loop.state.value,
+        )
     finally:
         for p in (emu, bus):
             if p is not None:
@@ -127,11 +141,8 @@ def main() -> None:
     args = ap.parse_args()
     fl = floor(args.seconds)
     r = hil(args.seconds, args.telemetry, args.port)
-    period, late, latency = r["period"], r["late"], r["latency"]
-    assert isinstance(period, np.ndarray) and isinstance(late, np.ndarray) and isinstance(latency, np.ndarray)
+    period, late, latency, compute = r.period, r.late, r.latency, r.compute
     jitter = np.abs(period - PERIOD)
-    compute = r["compute"]
-    assert isinstance(compute, np.ndarray)
     budget = PERIOD * (1 - 0.8)  # what is left of the period after the feedback window
     overrun = int(np.count_nonzero(compute > budget))  # misses the daemon's own work caused
     print(f"{args.seconds:g} s at 1 kHz, telemetry {'on' if args.telemetry else 'off'}")
@@ -141,11 +152,11 @@ def main() -> None:
     print(f"daemon SYNC→commands   {pct(latency)}  (bus round trip through the hub + compute)")
     print(f"daemon own compute     {pct(compute)}  (FEEDBACK complete → commands sent)")
     print(
-        f"deadline misses {r['misses']} of {r['cycles']} ({int(r['misses']) / int(r['cycles']):.2%}); "
+        f"deadline misses {r.misses} of {r.cycles} ({r.misses / max(r.cycles, 1):.2%}); "
         f"daemon's own work over its {budget * 1e6:.0f} µs budget: {overrun} ({overrun / len(latency):.3%}); "
-        f"missing replies {r['missing']}; final state {r['state']}"
+        f"missing replies {r.missing}; final state {r.state}"
     )
-    for e in r["events"]:  # type: ignore[attr-defined]
+    for e in r.events:
         print(f"  [{e.kind}] {e.message}")
     ratio = np.percentile(late, 99) / max(np.percentile(fl, 99), 1e-9)
     print(f"p99 wake lateness daemon / floor = {ratio:.2f}")

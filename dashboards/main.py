@@ -135,7 +135,11 @@ def run_dashboard(args: argparse.Namespace) -> int:
         opened.close()
     if args.progress:
         st = bridge.stats
-        print(f"progress samples={st.samples} batches={st.batches} events={st.events} final", flush=True)
+        print(
+            f"progress samples={st.samples} batches={st.batches} events={st.events} gaps={st.gaps} "
+            f"missing={st.missing_samples} restarts={st.restarts} bad={st.bad_payloads} final",
+            flush=True,
+        )
     print("dashboard: stopped", flush=True)
     return 0
 

@@ -89,6 +89,10 @@ class LoopSection(Strict):
     )
     send_error_limit: int = Field(10, ge=1, le=10_000, description="consecutive send errors → fault")
     status_every: int = Field(10, ge=1)
+    approach_threshold_deg: float = Field(
+        0.5, ge=0.0, le=180.0, description="blend into the trajectory on enable when farther away"
+    )
+    approach_speed_rad_s: float = Field(0.5, gt=0.0, le=10.0, description="peak speed the blend adds")
 
     @property
     def period_s(self) -> float:

@@ -99,6 +99,8 @@ def build_loop(
         on_event=on_event,
         gc_control=isinstance(clock, RealtimeClock),
         reopen_bus=reopen_bus,
+        approach_threshold_rad=math.radians(cfg.loop.approach_threshold_deg),
+        approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
     )
 
 

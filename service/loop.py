@@ -30,6 +30,7 @@ from service.estimator import Estimator
 from service.safety import Safety, Violation
 from service.sample import CycleSample, TelemetrySink
 from service.stats import CycleStats
+from service.trajectory import Approach
 
 REOPEN_BACKOFF_MIN_S = 0.1
 REOPEN_BACKOFF_MAX_S = 3.2
@@ -71,6 +72,8 @@ class ControlLoop:
         on_event: Callable[[LoopEvent], None] | None = None,
         gc_control: bool = False,
         reopen_bus: Callable[[], can.BusABC] | None = None,
+        approach_threshold_rad: float = math.inf,
+        approach_speed_rad_s: float = 0.5,
     ) -> None:
         self.bus = joint_bus
         self.controller = controller
@@ -98,6 +101,9 @@ class ControlLoop:
         self.identity_errors: dict[int, str] = {}  # node → mismatch message; blocks enabling
         self.cycle = 0
         self.t_enabled_s = 0.0  # controller time since the last enable
+        self.approach_threshold_rad = approach_threshold_rad
+        self.approach_speed_rad_s = approach_speed_rad_s
+        self.approach: Approach | None = None  # blend into the trajectory after this enable
         self._tau_prev = np.zeros(self.n)
         self._current_prev = np.zeros(self.n)
         self._enable_requested = False
@@ -249,7 +255,9 @@ class ControlLoop:
             self.bus.nmt(NmtCommand.ENABLE)
             self.controller.reset()
             self.t_enabled_s = 0.0
-            self._set_state(RobotState.ENABLED, "enable requested")
+            self.approach = self._approach_from_here()
+            how = f", blending in over {self.approach.duration_s:.2f} s" if self.approach else ""
+            self._set_state(RobotState.ENABLED, "enable requested" + how)
         start_s = time.perf_counter()
         readout = self.bus.cycle_read(start_s + self.feedback_window_s)
         fed_s = time.perf_counter()
@@ -286,6 +294,11 @@ class ControlLoop:
         enabled = self.state is RobotState.ENABLED
         t = self.t_enabled_s
         ref = self.trajectory.sample(t)
+        if self.approach is not None and enabled:
+            if self.approach.active(t):
+                ref = self.approach.apply(ref, t)
+            else:
+                self.approach = None
         est = self._last_est
         if readout.complete:
             motor = [c for c in readout.motor_counts if c is not None]
@@ -378,6 +391,15 @@ class ControlLoop:
             if self.gc_control and was_enabled:
                 gc.unfreeze()
                 gc.enable()
+
+    def _approach_from_here(self) -> Approach | None:
+        """An Approach when the arm is farther than the threshold from where the trajectory starts."""
+        if self._last_est is None:
+            return None
+        offset = self._last_est.q_rad - self.trajectory.sample(0.0).q_rad
+        if not np.all(np.isfinite(offset)) or float(np.max(np.abs(offset))) <= self.approach_threshold_rad:
+            return None
+        return Approach(offset, self.approach_speed_rad_s)
 
     def tracking_summary(self) -> dict[str, object]:
         """Tracking RMS and max per joint [deg] over the enabled cycles so far."""

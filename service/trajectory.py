@@ -13,7 +13,7 @@ import numpy as np
 from service.controllers.base import F64, Reference
 from service.controllers.params import TrajectoryParams
 
-__all__ = ["SineTrajectory", "TrajectoryParams"]
+__all__ = ["Approach", "SineTrajectory", "TrajectoryParams"]
 
 
 class SineTrajectory:
@@ -54,3 +54,34 @@ class SineTrajectory:
             dq[j] = a * w * c
             ddq[j] = -a * w * w * s
         return Reference(q_rad=np.array(q), dq_rad_s=np.array(dq), ddq_rad_s2=np.array(ddq))
+
+
+class Approach:
+    """A quintic blend from where the arm is to the trajectory, for the first seconds after enable.
+
+    WHY: the trajectory restarts at t = 0 on every enable, but after a fault the arm rests wherever
+    it stopped. Without a blend the first command is a step of that whole offset (tens of degrees),
+    which the controller answers with full current and the velocity limit answers with a fault.
+    The blend q_ref = q_d + Δ·s(t/T), s: 1 → 0 with zero slope and curvature at both ends, keeps
+    q̇ and q̈ exact for the feed-forward; T is chosen so that Δ adds at most `speed_rad_s`.
+    """
+
+    def __init__(self, offset_rad: F64, speed_rad_s: float, min_duration_s: float = 0.5) -> None:
+        self.offset_rad = np.asarray(offset_rad, dtype=np.float64).copy()
+        # A quintic's peak slope is 15/8 of the mean: T = 1.875 |Δ| / v.
+        self.duration_s = max(min_duration_s, 1.875 * float(np.max(np.abs(self.offset_rad))) / speed_rad_s)
+
+    def active(self, t_s: float) -> bool:
+        return t_s < self.duration_s
+
+    def apply(self, ref: Reference, t_s: float) -> Reference:
+        """The reference `ref` (sampled at t_s) shifted by the part of Δ not yet blended away."""
+        T = self.duration_s
+        x = min(max(t_s / T, 0.0), 1.0)
+        s = 1.0 - x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
+        ds = -30.0 * x * x * (1.0 - x) ** 2 / T
+        dds = -60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / (T * T)
+        d = self.offset_rad
+        return Reference(
+            q_rad=ref.q_rad + d * s, dq_rad_s=ref.dq_rad_s + d * ds, ddq_rad_s2=ref.ddq_rad_s2 + d * dds
+        )

@@ -141,3 +141,44 @@ def test_parse_fault_cli_form() -> None:
         parse_fault("melt:node=1")
     with pytest.raises(ValueError, match="node"):
         parse_fault("unplug:at=1")
+
+
+def _reenable_mid_stroke(*overrides: str) -> tuple[Sim, float]:
+    """Track 4 s (joint 2 near 15°), estop, clear, enable again: returns the sim and peak |q̇| after."""
+    sim = _sim(*overrides, controller="rbf_robust")
+    sim.loop.request_enable()
+    for _ in range(4000):
+        sim.loop.run_once()
+    assert sim.loop.state is RobotState.ENABLED
+    sim.loop.estop()
+    for _ in range(300):
+        sim.loop.run_once()
+    sim.loop.clear()
+    sim.loop.run_once()
+    assert abs(np.degrees(sim.emulator.truth().q_rad[1])) > 5.0  # far from where the trajectory starts
+    assert sim.loop.request_enable() is None
+    peak = 0.0
+    for _ in range(3000):
+        sim.loop.run_once()
+        peak = max(peak, float(np.max(np.abs(sim.emulator.truth().dq_rad_s))))
+        if sim.loop.state is not RobotState.ENABLED:
+            break
+    return sim, peak
+
+
+def test_enable_away_from_the_trajectory_blends_in_instead_of_stepping() -> None:
+    sim, peak = _reenable_mid_stroke()
+    with sim:
+        assert sim.loop.state is RobotState.ENABLED, sim.loop.fault_cause
+        assert peak < 1.0  # the blend adds ≤ 0.5 rad/s to a trajectory that moves ≤ 0.11 rad/s
+        e_deg = np.degrees(
+            np.abs(sim.emulator.truth().q_rad - sim.loop.trajectory.sample(sim.loop.t_enabled_s).q_rad)
+        )
+        assert e_deg.max() < 0.5  # 3 s later it is on the trajectory itself
+
+
+def test_without_the_blend_the_same_re_enable_is_a_step() -> None:
+    sim, peak = _reenable_mid_stroke("loop.approach_threshold_deg=180")
+    with sim:
+        assert peak > 2.0
+        assert sim.loop.state is RobotState.FAULT and "velocity" in sim.loop.fault_cause

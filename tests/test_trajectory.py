@@ -9,7 +9,7 @@ import pytest
 from pydantic import ValidationError
 
 from service.controllers.params import TrajectoryParams
-from service.trajectory import SineTrajectory
+from service.trajectory import Approach, SineTrajectory
 
 
 def test_defaults_are_eqs_63_64() -> None:
@@ -61,3 +61,31 @@ def test_params_validation() -> None:
         TrajectoryParams.model_validate({"omega_rad_s": [0.0, 1.0]})
     with pytest.raises(ValidationError, match="period"):
         TrajectoryParams.model_validate({"period": 3})
+
+
+def test_approach_blends_from_the_offset_to_the_trajectory_with_exact_derivatives() -> None:
+    traj = SineTrajectory.from_params(TrajectoryParams())
+    offset = np.radians([30.0, -12.0])
+    ap = Approach(offset, speed_rad_s=0.5)
+    assert ap.duration_s == pytest.approx(1.875 * math.radians(30.0) / 0.5)
+    start = ap.apply(traj.sample(0.0), 0.0)
+    assert start.q_rad.tolist() == pytest.approx((traj.sample(0.0).q_rad + offset).tolist(), abs=1e-15)
+    assert start.dq_rad_s.tolist() == pytest.approx(traj.sample(0.0).dq_rad_s.tolist(), abs=1e-15)
+    end = ap.apply(traj.sample(ap.duration_s), ap.duration_s)
+    assert end.q_rad.tolist() == pytest.approx(traj.sample(ap.duration_s).q_rad.tolist(), abs=1e-15)
+    assert not ap.active(ap.duration_s) and ap.active(0.0)
+    h = 1e-6
+    added_speed = []
+    for t in np.linspace(0.01, ap.duration_s - 0.01, 37):
+        lo, mid, hi = (ap.apply(traj.sample(x), x) for x in (t - h, t, t + h))
+        assert mid.dq_rad_s.tolist() == pytest.approx(((hi.q_rad - lo.q_rad) / (2 * h)).tolist(), abs=1e-6)
+        assert mid.ddq_rad_s2.tolist() == pytest.approx(
+            ((hi.dq_rad_s - lo.dq_rad_s) / (2 * h)).tolist(), abs=1e-5
+        )
+        added_speed.append(float(np.max(np.abs(mid.dq_rad_s - traj.sample(t).dq_rad_s))))
+    assert max(added_speed) <= 0.5 + 1e-9
+    assert max(added_speed) > 0.45  # the blend uses the speed it is given, not a timid fraction
+
+
+def test_a_short_offset_still_blends_over_the_minimum_duration() -> None:
+    assert Approach(np.radians([0.6, 0.0]), speed_rad_s=0.5).duration_s == 0.5

@@ -74,5 +74,7 @@ def main(args: argparse.Namespace) -> int:
         loop.bus.bus.shutdown()
     stats: dict[str, object] = dict(loop.stats.summary(cfg.loop.period_s))
     stats.update(state=loop.state.value, **loop.tracking_summary(), **asdict(loop.bus.counters))
+    if telemetry is not None:
+        stats["telemetry"] = asdict(telemetry.sink.stats_counters)
     print("cycle statistics: " + json.dumps(stats, indent=None, default=float), flush=True)
     return 0

@@ -29,8 +29,7 @@ class _Status:
                 "state": loop.state.value,
                 "controller": loop.controller.name,
                 "cycles": loop.cycle,
-                "fault": loop.fault_cause,
-                "stats": {k: v for k, v in loop.stats.summary(loop.period_s).items()},
+                "stats": {**loop.stats.summary(loop.period_s), "fault": loop.fault_cause},
             }
 
 
