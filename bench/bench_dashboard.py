@@ -61,6 +61,10 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime + stime, all threads
 
 
+def rss_mb(pid: int) -> float:
+    return int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -108,7 +112,10 @@ def main() -> int:
             return 1
         time.sleep(0.01)
     cpu0, t0 = cpu_s(dash.pid), time.monotonic()
+    rss: list[float] = []
     for k, p in enumerate(payloads):
+        if k % 20 == 0:
+            rss.append(rss_mb(dash.pid))
         # Absolute schedule: batch k leaves at t0 + 50 ms * (k + 1), like a 1 kHz loop's publisher.
         delay = t0 + 0.05 * (k + 1) - time.monotonic()
         if delay > 0:
@@ -127,6 +134,10 @@ def main() -> int:
     print(f"sink={a.sink} input=1000 samples/s (2 joints, 5 nodes) for {wall:.1f} s wall")
     print(f"dashboard CPU: {cpu:.2f} s = {100 * cpu / wall:.1f} % of one core")
     print(f"samples received: {last[0]} / {expected}; dashboard exit code {rc}")
+    half = len(rss) // 2
+    if half >= 2:
+        slope = (rss[-1] - rss[half]) / ((len(rss) - 1 - half) / 3600.0)
+        print(f"dashboard RSS {rss[0]:.0f} → {rss[half]:.0f} (half) → {rss[-1]:.0f} MB: {slope:+.0f} MB/h")
     return 0 if rc == 0 and last[0] == expected else 1
 
 

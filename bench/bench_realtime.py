@@ -6,13 +6,14 @@
    enabled, optional Zenoh telemetry) in this process over python-can's socketcand interface.
 Prints wake-up lateness, period jitter, compute latency (SYNC sent → last command sent) and
 deadline misses, split into those the daemon caused (compute overran the period) and the rest.
-Usage: python bench/bench_realtime.py [--seconds 60] [--telemetry]
+Usage: python bench/bench_realtime.py [--seconds 60] [--telemetry] [--rt-priority 80]
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import os
 import signal
 import socket
 import subprocess
@@ -28,6 +29,8 @@ from service.clock import RealtimeClock
 from service.config import load_config
 from service.daemon import build_loop, check_modules
 from service.loop import LoopEvent
+from service.recording import RecordingSink
+from service.rtsched import apply_realtime
 from service.sample import TelemetrySink
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,21 +78,24 @@ class HilRun:
     state: str
 
 
-def hil(seconds: float, telemetry: bool, port: int) -> HilRun:
+def hil(seconds: float, telemetry: bool, port: int, rt: int) -> HilRun:
     cfg = load_config(ROOT / "config" / "mrm2.toml", [f"bus.port={port}", "loop.missing_cycles_limit=100"])
     py = [sys.executable, "-m", "service.cli"]
     bus = subprocess.Popen(
-        [*py, "bus", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [*py, "bus", "--port", str(port), "--rt-priority", str(max(rt - 5, 0))],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     emu = None
+    emu_rt = str(max(rt - 10, 0))
     try:
         _wait_port(port)
         emu = subprocess.Popen(
-            [*py, "emulate", "--time", "wall", "--set", f"bus.port={port}"],
+            [*py, "emulate", "--time", "wall", "--set", f"bus.port={port}", "--rt-priority", emu_rt],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
-        sink: TelemetrySink = TelemetrySink()
+        sink: TelemetrySink = RecordingSink(round(seconds * 1000) + 10, len(cfg.modules))
         tel = None
         if telemetry:
             from service.cli.telemetry_wiring import Telemetry
@@ -107,12 +113,18 @@ def hil(seconds: float, telemetry: bool, port: int) -> HilRun:
             except LookupError:
                 if time.monotonic() > deadline:
                     raise
+        if rt:
+            apply_realtime(rt)
         loop.request_enable()
         loop.run(seconds)
+        if rt:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         loop.shutdown()
         if tel is not None:
             tel.close()
         can_bus.shutdown()
+        if isinstance(sink, RecordingSink):
+            sink.save(ROOT / "out" / "bench_realtime_trace.npz")
         st = loop.stats
         k = min(st.n, len(st._period))
         return HilRun(
@@ -138,14 +150,20 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--telemetry", action="store_true")
     ap.add_argument("--port", type=int, default=29611)
+    ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO: daemon N, bus N-5, emulator N-10")
     args = ap.parse_args()
+    if args.rt_priority:
+        apply_realtime(args.rt_priority)
     fl = floor(args.seconds)
-    r = hil(args.seconds, args.telemetry, args.port)
+    if args.rt_priority:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # Zenoh threads start normal
+    r = hil(args.seconds, args.telemetry, args.port, args.rt_priority)
     period, late, latency, compute = r.period, r.late, r.latency, r.compute
     jitter = np.abs(period - PERIOD)
     budget = PERIOD * (1 - 0.8)  # what is left of the period after the feedback window
     overrun = int(np.count_nonzero(compute > budget))  # misses the daemon's own work caused
-    print(f"{args.seconds:g} s at 1 kHz, telemetry {'on' if args.telemetry else 'off'}")
+    sched = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
+    print(f"{args.seconds:g} s at 1 kHz, telemetry {'on' if args.telemetry else 'off'}, {sched}")
     print(f"floor  wake lateness   {pct(fl)}   > 0.5 ms late: {np.mean(fl > 5e-4):.2%}")
     print(f"daemon wake lateness   {pct(late)}   > 0.5 ms late: {np.mean(late > 5e-4):.2%}")
     print(f"daemon period jitter   {pct(jitter)}")

@@ -13,6 +13,7 @@ from typing import Protocol
 
 class Clock(Protocol):
     period_s: float
+    wall: bool  # True: modules sample when SYNC arrives in wall time; False: one period per SYNC
 
     def start(self) -> None: ...
 
@@ -26,6 +27,8 @@ class Clock(Protocol):
 
 
 class RealtimeClock:
+    wall = True
+
     def __init__(self, period_s: float, spin_s: float = 2e-4) -> None:
         self.period_s = period_s
         self.spin_s = spin_s
@@ -56,6 +59,8 @@ class RealtimeClock:
 
 class LockstepClock:
     """Next cycle as soon as the commands are out; the emulator in `sync` time follows."""
+
+    wall = False
 
     def __init__(self, period_s: float) -> None:
         self.period_s = period_s

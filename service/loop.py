@@ -110,6 +110,8 @@ class ControlLoop:
         self._stop = threading.Event()
         self._zero = np.zeros(self.n)
         self._last_est: JointStates | None = None
+        self._est_cycle = -1  # cycle and SYNC time of the FEEDBACK the estimate was last updated from
+        self._est_sync_s = 0.0
         self.commands: Callable[[ControlLoop], None] | None = None  # drains remote commands each cycle
         self.reopen_bus = reopen_bus
         self.bus_trouble = False  # faulted because the bus refused frames: try to reopen it
@@ -174,6 +176,7 @@ class ControlLoop:
         self._enable_requested = False
         self._write_zero()
         self.bus.nmt(NmtCommand.DISABLE)
+        violations = list(dict.fromkeys(violations))  # EMCY and STATUS of one fault in one cycle: once
         causes = "; ".join(f"node {v.node}: {v.cause} ({v.detail})" for v in violations)
         if self.state is not RobotState.FAULT:
             self.fault_cause = causes
@@ -304,8 +307,9 @@ class ControlLoop:
             motor = [c for c in readout.motor_counts if c is not None]
             link = [c for c in readout.link_counts if c is not None]
             violations += self.safety.encoders(motor, link)
-            est = self.estimator.update(motor, link, self._tau_prev, dt)
+            est = self.estimator.update(motor, link, self._tau_prev, self._estimator_dt(readout))
             self._last_est = est
+            self._est_cycle, self._est_sync_s = self.cycle, readout.sync_sent_s
         tau = self._tau_prev
         current = self._current_prev
         if enabled and readout.complete and est is not None and not violations:
@@ -391,6 +395,19 @@ class ControlLoop:
             if self.gc_control and was_enabled:
                 gc.unfreeze()
                 gc.enable()
+
+    def _estimator_dt(self, readout: CycleReadout) -> float:
+        """Time the encoders moved since the FEEDBACK of the last estimate [s].
+
+        WHY not the nominal period: after missing FEEDBACK, or a cycle that started late, the counts
+        carry several periods of motion; divided by one period they read as a velocity spike that
+        trips the velocity limit (seen in real-time HIL after a 7-cycle gap: 2.3 rad/s at 0.1).
+        """
+        if self._est_cycle < 0:
+            return self.period_s
+        if self.clock.wall:
+            return max(readout.sync_sent_s - self._est_sync_s, 0.1 * self.period_s)
+        return (self.cycle - self._est_cycle) * self.period_s
 
     def _approach_from_here(self) -> Approach | None:
         """An Approach when the arm is farther than the threshold from where the trajectory starts."""

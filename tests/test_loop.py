@@ -182,3 +182,28 @@ def test_without_the_blend_the_same_re_enable_is_a_step() -> None:
     with sim:
         assert peak > 2.0
         assert sim.loop.state is RobotState.FAULT and "velocity" in sim.loop.fault_cause
+
+
+def test_velocity_after_a_feedback_gap_spans_the_whole_gap() -> None:
+    """Counts after a 6-cycle gap hold 7 periods of motion: the estimate is their mean velocity,
+    not 7× it (with the nominal period this case read 1.47 rad/s for a joint moving at 0.29)."""
+    with _sim("loop.missing_cycles_limit=20", controller="rbf_robust") as sim:
+        sim.loop.request_enable()
+        recent = []
+        for k in range(3000):
+            sim.loop.run_once()
+            if k >= 2800:
+                assert sim.loop._last_est is not None
+                recent.append(np.abs(sim.loop._last_est.dq_rad_s))
+        assert sim.loop._last_est is not None
+        q_before = sim.loop._last_est.q_rad.copy()
+        sim.emulator.faults.add(Fault("drop_feedback", 2, sim.emulator.now_s, duration_s=5.5e-3))
+        for _ in range(7):
+            sim.loop.run_once()
+        assert sim.loop.stats.missing_replies == 6
+        assert sim.loop.state is RobotState.ENABLED
+        est = sim.loop._last_est
+        mean_dq = (est.q_rad - q_before) / 7e-3
+        assert float(np.max(np.abs(mean_dq))) > 0.1  # moving
+        assert est.dq_rad_s == pytest.approx(mean_dq, rel=0.02, abs=1e-3)  # the filter's α ≈ 1 over 7 ms
+        assert np.all(np.abs(est.dq_rad_s) < 2 * np.max(recent, axis=0))

@@ -29,6 +29,16 @@ def _add_config(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_rt(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="SCHED_FIFO priority 1..99 for the 1 kHz thread (root or CAP_SYS_NICE); 0 = normal (default)",
+    )
+
+
 def _lazy(module: str, func: str) -> Handler:
     def run(args: argparse.Namespace) -> int:
         import importlib
@@ -44,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("bus", help="run the userspace CAN bus (socketcand protocol on 127.0.0.1)")
+    _add_rt(p)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=29536)
     p.add_argument("--channel", default="vcan0")
@@ -51,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=_lazy("service.cli.bus", "main"))
 
     p = sub.add_parser("emulate", help="run the module emulator (firmware twins + pybullet arm) on a bus")
+    _add_rt(p)
     _add_config(p)
     p.add_argument(
         "--bus", dest="bus_interface", help="override bus.interface (socketcand, virtual, socketcan)"
@@ -62,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=_lazy("service.cli.emulate", "main"))
 
     p = sub.add_parser("run", help="run the control daemon on the configured bus")
+    _add_rt(p)
     _add_config(p)
     p.add_argument("--enable", action="store_true", help="enable the modules at start (never implicit)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 from types import FrameType
 
 from drivers.bus import open_bus
 from service.cli.sim import make_emulator
 from service.config import load_config
+from service.rtsched import RealtimeUnavailable, apply_realtime
 from virtual_bus.emulator import Emulator
 
 
@@ -47,6 +49,14 @@ def main(args: argparse.Namespace) -> int:
         f"time {emu.time_source}, seed {cfg.emulator.seed}",
         flush=True,
     )
+    if args.rt_priority:
+        try:
+            print(f"mrm-hil emulate: {apply_realtime(args.rt_priority)}", flush=True)
+        except (RealtimeUnavailable, ValueError) as exc:
+            print(f"mrm-hil emulate: {exc}", file=sys.stderr)
+            emu.arm.close()
+            bus.shutdown()
+            return 2
     emu.boot()
     try:
         emu.run(stop, on_second=_status)

@@ -15,6 +15,7 @@ from drivers.traffic_log import open_logged_bus
 from service.config import load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
 from service.loop import LoopEvent
+from service.rtsched import RealtimeUnavailable, apply_realtime
 from service.sample import TelemetrySink
 
 
@@ -60,6 +61,12 @@ def main(args: argparse.Namespace) -> int:
         )
         if telemetry is not None:
             telemetry.attach(loop)
+        if args.rt_priority:
+            try:
+                print(f"mrm-hil run: {apply_realtime(args.rt_priority)}", flush=True)
+            except (RealtimeUnavailable, ValueError) as exc:
+                print(f"mrm-hil run: {exc}", file=sys.stderr)
+                return 2
         if args.enable:
             err = loop.request_enable()
             if err:
