@@ -124,7 +124,7 @@ def main() -> None:
     ap.add_argument("--warmup-s", type=float, default=60.0)
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "soak")
     args = ap.parse_args()
-    out: Path = args.out
+    out: Path = args.out.resolve()  # config paths are relative to the config file, not here
     out.mkdir(parents=True, exist_ok=True)
     seconds = args.minutes * 60.0
     bus_port, z_port = _free_port(), _free_port()

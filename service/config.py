@@ -125,6 +125,10 @@ class EmulatorSection(Strict):
     nodes: list[int] | None = Field(None, description="emulate only these node IDs (default: all modules)")
     watchdog_ms: float = Field(20.0, gt=0.0, le=10_000.0)
     settle_s: float = Field(1.0, ge=0.0, le=60.0, description="arm rests on its brakes this long before boot")
+    faults: list[str] = Field(
+        default_factory=list,
+        description="injected faults (the emulator parses them), e.g. unplug:node=2,at=1.0,duration=0.5",
+    )
 
 
 class MrmConfig(Strict):

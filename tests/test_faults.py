@@ -94,6 +94,51 @@ def test_replugged_module_with_wrong_identity_is_refused() -> None:
         assert any(f.get("cause") == "identity" for k, _, f in sink.events if k == "fault")
 
 
+def test_feedback_later_than_a_period_passes_for_the_next_cycles_reply() -> None:
+    """A known limit of the wire, pinned down: FEEDBACK carries no sequence number (protocol.md),
+    so replies that are consistently 1.5 periods late are taken as the next cycle's answer — the
+    estimate is one cycle old and only the first cycle counts as missing. A late reply that lands
+    after the fresh one is counted stale and dropped: next test."""
+    with _sim() as sim:
+        _enabled(sim)
+        sim.emulator.faults.add(Fault("delay_feedback", 2, sim.emulator.now_s, delay_s=1.5e-3))
+        for _ in range(20):
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.ENABLED
+        assert sim.loop.stats.missing_replies == 1
+        assert sim.loop.bus.counters.stale_feedback == 0
+
+
+def test_a_short_delay_burst_is_tolerated() -> None:
+    """Two replies 2 ms late: two cycles missing (held, not faulted), the late frames refused."""
+    with _sim() as sim:
+        _enabled(sim)
+        sim.emulator.faults.add(
+            Fault("delay_feedback", 2, sim.emulator.now_s, duration_s=1.5e-3, delay_s=2e-3)
+        )
+        for _ in range(20):
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.ENABLED
+        assert sim.loop.stats.missing_replies == 2
+        assert sim.loop.bus.counters.stale_feedback == 2
+
+
+def test_faults_from_config_and_cli_reach_the_emulator() -> None:
+    text = "unplug:node=2,at=0.35,duration=0.5"
+    with _sim(f'emulator.faults=["{text}"]') as sim:
+        assert sim.emulator.faults.faults == [Fault("unplug", 2, 0.35, duration_s=0.5)]
+    bad = subprocess.run(
+        [sys.executable, "-m", "service.cli", "sim", "--duration", "0.1", "--fault", "unplug:node=2,at=-1"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
+    assert bad.returncode == 2
+    assert "emulator.faults[0]" in bad.stderr and "at >= 0" in bad.stderr
+    assert "Traceback" not in bad.stderr
+
+
 def test_encoder_jump_faults_in_one_cycle() -> None:
     with _sim() as sim:
         _enabled(sim)

@@ -108,6 +108,7 @@ class Emulator:
         self.currents_a = [0.0] * n
         self.brakes = [True] * n
         self._latched: tuple[list[int], list[int]] | None = None
+        self._delayed: list[tuple[float, int, bytes]] = []  # (release time, id, data): delay_feedback
         self.twins = [
             FirmwareTwin(
                 m.node,
@@ -151,6 +152,8 @@ class Emulator:
         self.arm.advance(self.currents_a, duration_s)
         self._latched = None
         now = self.arm.t_s
+        if self._delayed:
+            self._release_delayed(now)
         for twin in self.twins:
             self._module_faults(twin, now)
             self._send_all(twin.tick(now), twin.node)
@@ -177,18 +180,31 @@ class Emulator:
             elif active & flag and not flags & flag:
                 twin.set_fault_condition(flag, False)
 
+    def _release_delayed(self, now: float) -> None:
+        due = [f for f in self._delayed if f[0] <= now]
+        self._delayed = [f for f in self._delayed if f[0] > now]
+        for _, arbitration_id, data in due:
+            self._send_frame(arbitration_id, data)
+
     def _send_all(self, frames: Sequence[tuple[int, bytes]], node: int | None = None) -> None:
         now = self.arm.t_s
         for arbitration_id, data in frames:
-            if node is not None and not self.faults.passes(node, arbitration_id, now):
-                continue
-            if self.record_frames:
-                self.frame_log.append((self.arm.t_s, "tx", arbitration_id, data))
-            try:
-                self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
-                self.stats.frames_out += 1
-            except (can.CanError, OSError):  # a dead bus must not kill the emulated modules
-                self.stats.send_errors += 1
+            if node is not None and self.faults.faults:
+                if not self.faults.passes(node, arbitration_id, now):
+                    continue
+                if (delay := self.faults.delay_s(node, arbitration_id, now)) > 0.0:
+                    self._delayed.append((now + delay, arbitration_id, data))
+                    continue
+            self._send_frame(arbitration_id, data)
+
+    def _send_frame(self, arbitration_id: int, data: bytes) -> None:
+        if self.record_frames:
+            self.frame_log.append((self.arm.t_s, "tx", arbitration_id, data))
+        try:
+            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+            self.stats.frames_out += 1
+        except (can.CanError, OSError):  # a dead bus must not kill the emulated modules
+            self.stats.send_errors += 1
 
     def boot(self) -> None:
         for twin in self.twins:

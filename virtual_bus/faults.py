@@ -3,7 +3,7 @@
 Each fault is a window in simulated time on one node. The injector sits between
 the twins and the bus (outgoing frames) and between the arm and the twins
 (encoder readings), so the daemon sees exactly what a real fault would put on
-the wire, nothing more. Usable from config (`[[emulator.faults]]`), from the CLI
+the wire, nothing more. Usable from config (`emulator.faults = ["..."]`), from the CLI
 (`--fault drop_feedback:node=2,at=1.0,duration=0.005`) and at run time
 (`emulator.faults.add(...)`, the documented test hook).
 """
@@ -19,10 +19,17 @@ import can
 from drivers.protocol import FEEDBACK_BASE, FaultFlag
 
 FaultKind = Literal[
-    "drop_feedback", "unplug", "encoder_jump", "encoder_stuck", "overtemperature", "wrong_identity"
+    "drop_feedback",
+    "delay_feedback",
+    "unplug",
+    "encoder_jump",
+    "encoder_stuck",
+    "overtemperature",
+    "wrong_identity",
 ]
 KINDS: tuple[str, ...] = (
     "drop_feedback",
+    "delay_feedback",  # FEEDBACK leaves `delay` seconds late (a congested bus, a slow module)
     "unplug",
     "encoder_jump",
     "encoder_stuck",
@@ -39,6 +46,7 @@ class Fault:
     duration_s: float = math.inf  # inf: until the end (unplugged for good, stuck for good)
     counts: int = 0  # encoder_jump: motor counts added from at_s on
     gear_ratio: float = 100.0  # wrong_identity: what the replaced module announces
+    delay_s: float = 0.0  # delay_feedback: how late each FEEDBACK leaves
 
     def active(self, now_s: float) -> bool:
         return self.at_s <= now_s < self.at_s + self.duration_s
@@ -55,17 +63,27 @@ def parse_fault(text: str) -> Fault:
         if not sep:
             raise ValueError(f"fault {text!r}: expected key=value, got {part!r}")
         fields[key.strip()] = value.strip()
-    unknown = set(fields) - {"node", "at", "duration", "counts", "gear_ratio"}
+    allowed = ("node", "at", "duration", "counts", "gear_ratio", "delay")
+    unknown = set(fields) - set(allowed)
     if unknown or "node" not in fields:
-        raise ValueError(f"fault {text!r}: needs node=N; allowed keys node, at, duration, counts, gear_ratio")
-    return Fault(
-        kind,  # type: ignore[arg-type]
-        int(fields["node"]),
-        float(fields.get("at", 0.0)),
-        float(fields.get("duration", math.inf)),
-        int(fields.get("counts", 0)),
-        float(fields.get("gear_ratio", 100.0)),
-    )
+        raise ValueError(f"fault {text!r}: needs node=N; allowed keys {', '.join(allowed)}")
+    try:
+        fault = Fault(
+            kind,  # type: ignore[arg-type]
+            int(fields["node"]),
+            float(fields.get("at", 0.0)),
+            float(fields.get("duration", math.inf)),
+            int(fields.get("counts", 0)),
+            float(fields.get("gear_ratio", 100.0)),
+            float(fields.get("delay", 0.0)),
+        )
+    except ValueError as exc:
+        raise ValueError(f"fault {text!r}: {exc}") from None
+    if fault.at_s < 0 or fault.duration_s <= 0 or fault.delay_s < 0 or not 1 <= fault.node <= 127:
+        raise ValueError(f"fault {text!r}: needs node 1..127, at >= 0, duration > 0, delay >= 0")
+    if kind == "delay_feedback" and fault.delay_s <= 0:
+        raise ValueError(f"fault {text!r}: delay_feedback needs delay=SECONDS > 0")
+    return fault
 
 
 class FaultInjector:
@@ -106,6 +124,13 @@ class FaultInjector:
             self.dropped_frames += 1
             return False
         return True
+
+    def delay_s(self, node: int, arbitration_id: int, now_s: float) -> float:
+        """How late a frame the module sends leaves (0: on time)."""
+        if arbitration_id != FEEDBACK_BASE + node:
+            return 0.0
+        f = self._active("delay_feedback", node, now_s)
+        return 0.0 if f is None else f.delay_s
 
     def encoders(self, node: int, motor: int, link: int, now_s: float) -> tuple[int, int]:
         """What the module's encoders report, given what the arm really did."""

@@ -39,6 +39,19 @@ def _add_rt(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_faults(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--fault",
+        dest="faults",
+        action="append",
+        default=[],
+        metavar="KIND:node=N,...",
+        help="inject a fault in the emulator (repeatable), e.g. drop_feedback:node=2,at=1.0,duration=0.005; "
+        "kinds: drop_feedback, delay_feedback (delay=S), unplug, encoder_jump (counts=N), encoder_stuck, "
+        "overtemperature, wrong_identity (gear_ratio=G); times in simulated seconds",
+    )
+
+
 def _lazy(module: str, func: str) -> Handler:
     def run(args: argparse.Namespace) -> int:
         import importlib
@@ -62,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=_lazy("service.cli.bus", "main"))
 
     p = sub.add_parser("emulate", help="run the module emulator (firmware twins + pybullet arm) on a bus")
+    _add_faults(p)
     _add_rt(p)
     _add_config(p)
     p.add_argument(
@@ -87,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=_lazy("service.cli.run", "main"))
 
     p = sub.add_parser("sim", help="emulator + daemon in one process on the in-process virtual bus")
+    _add_faults(p)
     _add_config(p)
     p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
     p.add_argument("--duration", type=float, default=36.0, help="simulated seconds (default: %(default)s)")

@@ -9,7 +9,7 @@ import threading
 from types import FrameType
 
 from drivers.bus import open_bus
-from service.cli.sim import make_emulator
+from service.cli.sim import configured_faults, make_emulator
 from service.config import load_config
 from service.rtsched import RealtimeUnavailable, apply_realtime
 from virtual_bus.emulator import Emulator
@@ -33,6 +33,8 @@ def main(args: argparse.Namespace) -> int:
     if args.time_source:
         overrides.append(f'emulator.time_source="{args.time_source}"')
     cfg = load_config(args.config, overrides)
+    cfg.emulator.faults.extend(args.faults)
+    configured_faults(cfg)  # a bad --fault stops here, before the bus is opened
     bus = open_bus(cfg.bus.to_bus_config())
     emu = make_emulator(cfg, bus)
     stop = threading.Event()

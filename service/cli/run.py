@@ -36,7 +36,11 @@ def main(args: argparse.Namespace) -> int:
     if cfg.telemetry.enabled:
         from service.cli.telemetry_wiring import Telemetry
 
-        telemetry = Telemetry(cfg)
+        try:
+            telemetry = Telemetry(cfg)
+        except (FileNotFoundError, ValueError) as exc:  # missing or unsafe Zenoh config
+            print(f"mrm-hil run: telemetry.zenoh_config: {exc}", file=sys.stderr)
+            return 2
         sink = telemetry.sink
 
     def make_bus() -> can.BusABC:

@@ -15,6 +15,7 @@ import threading
 from typing import Any
 
 from drivers.bus import BusConfig, open_bus
+from drivers.tomlconf import ConfigError
 from service.clock import Clock, LockstepClock, RealtimeClock
 from service.config import MrmConfig, load_config
 from service.daemon import build_loop, check_modules
@@ -22,6 +23,7 @@ from service.loop import ControlLoop
 from service.sample import TelemetrySink
 from virtual_bus.arm import Arm, load_truth
 from virtual_bus.emulator import EmulatedModule, Emulator
+from virtual_bus.faults import Fault, parse_fault
 
 _channels = itertools.count()
 
@@ -29,6 +31,7 @@ _channels = itertools.count()
 def make_emulator(
     cfg: MrmConfig, bus: Any, *, time_source: str | None = None, record_frames: bool = False
 ) -> Emulator:
+    faults = configured_faults(cfg)  # before pybullet starts: a bad entry starts nothing
     truth = load_truth(cfg.path(cfg.emulator.truth))
     arm = Arm(truth, seed=cfg.emulator.seed, urdf_path=None)
     arm.advance(
@@ -40,7 +43,7 @@ def make_emulator(
         for i, m in enumerate(cfg.modules)
         if m.node in nodes
     ]
-    return Emulator(
+    emulator = Emulator(
         bus,
         arm,
         modules,
@@ -49,6 +52,20 @@ def make_emulator(
         watchdog_s=cfg.emulator.watchdog_ms / 1e3,
         record_frames=record_frames,
     )
+    for fault in faults:
+        emulator.faults.add(fault)
+    return emulator
+
+
+def configured_faults(cfg: MrmConfig) -> list[Fault]:
+    """`emulator.faults` (and `--fault`) parsed; a bad entry is a ConfigError naming it (exit 2)."""
+    out = []
+    for i, text in enumerate(cfg.emulator.faults):
+        try:
+            out.append(parse_fault(text))
+        except ValueError as exc:
+            raise ConfigError(f"emulator.faults[{i}]: {exc}") from None
+    return out
 
 
 class Sim:
@@ -121,6 +138,7 @@ def main(args: argparse.Namespace) -> int:
     from service.recording import RecordingSink, joint_metrics
 
     cfg = load_config(args.config, args.overrides)
+    cfg.emulator.faults.extend(args.faults)
     n = round(args.duration / cfg.loop.period_s) + 10
     sink = RecordingSink(n, len(cfg.modules))
     with Sim(cfg, controller=args.controller, sink=sink, realtime=args.realtime) as sim:
