@@ -120,6 +120,13 @@ class Bridge:
         self._arms: dict[tuple[str, ...], ArmModel | None] = {}
         self._last_wall: dict[str, float] = {}
 
+    def switch_recording(self, rec: rr.RecordingStream) -> None:
+        """Continue on another RecordingStream (a new .rrd segment): blueprint and styles go again."""
+        self.flush()
+        self.rec = rec
+        self._layout.clear()
+        self._styled.clear()
+
     # ------------------------------------------------------------------ input
 
     def on_telemetry(self, key: str, payload: bytes, recv_unix_s: float | None = None) -> None:

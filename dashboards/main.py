@@ -39,6 +39,14 @@ def add_dashboard_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--save", type=Path, metavar="FILE.rrd", help="also record to this .rrd file")
     parser.add_argument("--no-viewer", action="store_true", help="no viewer at all (e.g. only --save)")
     parser.add_argument(
+        "--save-segment-min",
+        type=float,
+        default=10.0,
+        metavar="MIN",
+        help="with --save and no viewer: start FILE.001.rrd, FILE.002.rrd ... every MIN minutes, one "
+        "recording id, so `rerun FILE*.rrd` is one timeline (bounds memory; 0 = a single file)",
+    )
+    parser.add_argument(
         "--grpc-port", type=int, default=9876, help="Rerun gRPC port on 127.0.0.1 (default 9876)"
     )
     parser.add_argument(
@@ -70,6 +78,32 @@ def _resolve_urdf(path: Path) -> Path | None:
     return None
 
 
+class _Segments:
+    """When the next .rrd segment is due, and its name.
+
+    WHY: rerun-sdk 0.41 keeps memory per RecordingStream that grows with everything logged to it
+    (≈ 1 GB/h at 1 kHz here, also with a bare FileSink: upstream rerun-io/rerun#12623); a fresh
+    stream per segment releases it. The segments share one recording id.
+    """
+
+    def __init__(self, save: Path | None, minutes: float) -> None:
+        self.save = save
+        self.period_s = minutes * 60.0
+        self.index = 0
+        self.started = time.monotonic()
+
+    def due(self) -> bool:
+        if self.save is None or self.period_s <= 0:
+            return False
+        return time.monotonic() - self.started >= self.period_s
+
+    def next_path(self) -> Path:
+        assert self.save is not None
+        self.index += 1
+        self.started = time.monotonic()
+        return self.save.with_name(f"{self.save.stem}.{self.index:03d}{self.save.suffix}")
+
+
 def run_dashboard(args: argparse.Namespace) -> int:
     """Subscribe to telemetry and log it to Rerun until SIGTERM/SIGINT (or --duration)."""
     import rerun as rr
@@ -94,8 +128,10 @@ def run_dashboard(args: argparse.Namespace) -> int:
         web_port=args.web_port,
     )
     opened = sinks.start(plan)
-    rec = rr.RecordingStream("mrm-hil", recording_id=uuid.uuid4())
+    recording_id = uuid.uuid4()
+    rec = rr.RecordingStream("mrm-hil", recording_id=recording_id)
     opened.attach(rec)
+    segments = _Segments(plan.save, args.save_segment_min if plan.viewer == "none" else 0.0)
     flush_s = (args.flush_ms if args.flush_ms is not None else (250.0 if args.web else 100.0)) / 1e3
     bridge = Bridge(rec, urdf_path=_resolve_urdf(args.urdf), arm_hz=args.arm_hz, live=True)
     session = zenoh.open(zenoh_config(args.connect or [DEFAULT_CONNECT], config_file=args.zenoh_config))
@@ -124,8 +160,21 @@ def run_dashboard(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
+    def after_flush(st: BridgeStats) -> None:
+        nonlocal rec
+        if segments.due():
+            new = rr.RecordingStream("mrm-hil", recording_id=recording_id)
+            path = segments.next_path()
+            new.set_sinks(rr.FileSink(str(path)))
+            bridge.switch_recording(new)
+            old, rec = rec, new
+            old.flush(timeout_sec=10.0)
+            old.disconnect()  # the old segment gets its footer; its memory is released
+            print(f"dashboard: recording continues in {path}", flush=True)
+        progress(st)
+
     try:
-        run_loop(bridge, feed, stop, flush_period_s=flush_s, on_flush=progress)
+        run_loop(bridge, feed, stop, flush_period_s=flush_s, on_flush=after_flush)
     finally:
         feed.close()
         session.close()  # type: ignore[no-untyped-call]

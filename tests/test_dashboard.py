@@ -397,3 +397,39 @@ def test_dashboard_process_records_zenoh_telemetry_to_rrd(tmp_path: Path) -> Non
     assert "[fault] test fault" in joined and '"node": 2' in joined
     assert "bad telemetry payload" in joined
     assert "daemon mrm2 is alive" in joined
+
+
+def test_save_segments_split_the_recording_without_losing_rows(tmp_path: Path) -> None:
+    """--save-segment-min: a fresh RecordingStream per segment (bounds rerun's per-stream memory)."""
+    port = free_port()
+    rrd = tmp_path / "seg.rrd"
+    daemon = Daemon(port)
+    dash = Proc(
+        [
+            PY, "-m", "dashboards.main", "dashboard", "--connect", f"tcp/127.0.0.1:{port}",
+            "--save", str(rrd), "--save-segment-min", "0.01", "--progress", "--flush-ms", "50",
+        ]
+    )  # fmt: skip
+    try:
+        dash.wait_line(lambda s: "ready" in s)
+        daemon.wait_matched()
+        for payload in batches(0, 1000):
+            daemon.pubs["mrm2"].put(payload)
+        dash.wait_line(lambda s: progress_samples(s) >= 1000)
+        dash.wait_line(lambda s: "recording continues in" in s and "seg.001.rrd" in s)
+        for payload in batches(1000, 1000):
+            daemon.pubs["mrm2"].put(payload)
+        dash.wait_line(lambda s: progress_samples(s) >= 2000)
+    finally:
+        rc = dash.stop()
+        daemon.close()
+    assert rc == 0, "\n".join(dash.seen)
+    segments = [rrd, *sorted(tmp_path.glob("seg.[0-9][0-9][0-9].rrd"))]
+    assert segments[1] == tmp_path / "seg.001.rrd"
+    total = 0
+    ent = "/mrm2/joints/joint1/angle_deg"
+    for seg in segments:
+        verify = subprocess.run([RERUN, "rrd", "verify", str(seg)], env=ENV, capture_output=True, text=True)
+        assert verify.returncode == 0, verify.stdout + verify.stderr
+        total += len(read_rows(seg, [ent])[ent])
+    assert total == 2000
