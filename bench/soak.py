@@ -42,8 +42,9 @@ class Proc:
     popen: subprocess.Popen[str]
     log: Path
     rss_mb: list[float] = field(default_factory=list)
+    t_s: list[float] = field(default_factory=list)
 
-    def sample(self) -> tuple[float, float]:
+    def sample(self, t_s: float) -> tuple[float, float]:
         """(RSS [MB], CPU time user+system [s]) from /proc."""
         with open(f"/proc/{self.popen.pid}/statm") as f:
             rss = int(f.read().split()[1]) * PAGE / 1e6
@@ -51,6 +52,7 @@ class Proc:
             fields = f.read().rsplit(")", 1)[1].split()
         cpu = (int(fields[11]) + int(fields[12])) / TICK
         self.rss_mb.append(rss)
+        self.t_s.append(t_s)
         return rss, cpu
 
 
@@ -105,16 +107,15 @@ def _start(name: str, argv: list[str], out: Path) -> Proc:
     return Proc(name, p, log)
 
 
-def _growth(rss: list[float], warm: int) -> tuple[float, float, float]:
+def _growth(t_s: list[float], rss: list[float], warm_s: float) -> tuple[float, float, float]:
     """(RSS after warm-up, at the end, growth in MB per hour by least squares over the rest)."""
-    tail = rss[warm:] if len(rss) > warm + 2 else rss
-    n = len(tail)
+    pts = [(t, r) for t, r in zip(t_s, rss, strict=True) if t >= warm_s] or list(zip(t_s, rss, strict=True))
+    n = len(pts)
     if n < 2:
-        return tail[0], tail[-1], 0.0
-    xs = list(range(n))
-    mx, my = sum(xs) / n, sum(tail) / n
-    slope = sum((x - mx) * (y - my) for x, y in zip(xs, tail, strict=True)) / sum((x - mx) ** 2 for x in xs)
-    return tail[0], tail[-1], slope
+        return pts[0][1], pts[-1][1], 0.0
+    mx, my = sum(t for t, _ in pts) / n, sum(r for _, r in pts) / n
+    slope_s = sum((t - mx) * (r - my) for t, r in pts) / sum((t - mx) ** 2 for t, _ in pts)
+    return pts[0][1], pts[-1][1], slope_s * 3600.0
 
 
 def main() -> None:
@@ -153,7 +154,6 @@ def main() -> None:
         t0 = time.monotonic()
         faults: list[tuple[float, str]] = []
         rows: list[dict[str, Any]] = []
-        warm = max(1, round(args.warmup_s / args.sample_s))
         last_print = -60.0
         while daemon.popen.poll() is None:
             time.sleep(args.sample_s)  # the sampling period of a monitor, not a synchronisation
@@ -161,7 +161,7 @@ def main() -> None:
             row: dict[str, Any] = {"t_s": round(t, 1)}
             for p in procs:
                 if p.popen.poll() is None:
-                    row[f"{p.name}_rss_mb"], row[f"{p.name}_cpu_s"] = p.sample()
+                    row[f"{p.name}_rss_mb"], row[f"{p.name}_cpu_s"] = p.sample(t)
             try:
                 st = status_on(session, robot="mrm2", timeout_s=2.0)
                 state, stats = st.state, st.stats
@@ -209,13 +209,15 @@ def main() -> None:
     final = json.loads(m.group(1)) if m else {}
     dash_final = [ln for ln in dash.log.read_text().splitlines() if ln.endswith(" final")]
     rrd_cli = Path(sys.executable).with_name("rerun")
-    verify = subprocess.run([str(rrd_cli), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    segments = [rrd, *sorted(out.glob(f"{rrd.stem}.[0-9][0-9][0-9].rrd"))]  # --save rotates every 10 min
+    verify = subprocess.run(
+        [str(rrd_cli), "rrd", "verify", *map(str, segments)], capture_output=True, text=True
+    )
 
     print(f"\nsoak {args.minutes:g} min at 1 kHz, telemetry + dashboard (--save {rrd.name})")
     for p in procs:
         if p.rss_mb:
-            start, end, slope = _growth(p.rss_mb, warm)
-            per_h = slope * 3600.0 / args.sample_s
+            start, end, per_h = _growth(p.t_s, p.rss_mb, args.warmup_s)
             print(f"  RSS {p.name:9s} {start:7.1f} → {end:7.1f} MB after warm-up, trend {per_h:+.1f} MB/h")
     cycles = int(final.get("cycles", 0))
     misses = int(final.get("deadline_misses", 0))
@@ -230,7 +232,8 @@ def main() -> None:
     )
     print(f"  dashboard: {dash_final[-1] if dash_final else 'no final line'}")
     verdict = "OK" if verify.returncode == 0 else f"FAILED: {verify.stderr.strip()[-300:]}"
-    print(f"  rrd {rrd.stat().st_size / 1e6:.0f} MB, rerun rrd verify: {verdict}")
+    size_mb = sum(p.stat().st_size for p in segments) / 1e6
+    print(f"  rrd: {len(segments)} segment(s), {size_mb:.0f} MB, rerun rrd verify: {verdict}")
     print(f"  faults cleared and re-enabled over Zenoh: {len(faults)}")
     for t, cause in faults[:20]:
         print(f"    {t / 60:5.1f} min  {cause}")

@@ -124,8 +124,11 @@ class Bridge:
         """Continue on another RecordingStream (a new .rrd segment): blueprint and styles go again."""
         self.flush()
         self.rec = rec
-        self._layout.clear()
         self._styled.clear()
+        if self._layout:
+            rec.send_blueprint(bp.build_blueprint(self._layout, live=self.live))
+            for robot, (joint_names, nodes) in self._layout.items():
+                self._log_styles(robot, joint_names, nodes)
 
     # ------------------------------------------------------------------ input
 
@@ -277,13 +280,17 @@ class Bridge:
         if self._layout.get(robot) != layout:
             self._layout[robot] = layout
             self.rec.send_blueprint(bp.build_blueprint(self._layout, live=self.live))
-        for j in batch.joint_names:
+        self._log_styles(robot, batch.joint_names, batch.nodes)
+
+    def _log_styles(self, robot: str, joint_names: tuple[str, ...], nodes: int) -> None:
+        """Series colours and names (static), once per recording and robot."""
+        for j in joint_names:
             base = bp.joint_path(robot, j)
-            key = f"{base}#{batch.nodes}"
+            key = f"{base}#{nodes}"
             if key in self._styled:
                 continue
             self._styled.add(key)
-            for s in bp.joint_series(batch.nodes).values():
+            for s in bp.joint_series(nodes).values():
                 self.rec.log(f"{base}/{s.suffix}", bp.series_style(s), static=True)
         if robot not in self._styled:
             self._styled.add(robot)

@@ -93,6 +93,9 @@ class LoopSection(Strict):
         0.5, ge=0.0, le=180.0, description="blend into the trajectory on enable when farther away"
     )
     approach_speed_rad_s: float = Field(0.5, gt=0.0, le=10.0, description="peak speed the blend adds")
+    gil_switch_interval_s: float = Field(
+        2e-4, gt=0.0, le=0.1, description="Python's GIL switch interval while the real-time loop runs"
+    )
 
     @property
     def period_s(self) -> float:

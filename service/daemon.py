@@ -101,6 +101,7 @@ def build_loop(
         reopen_bus=reopen_bus,
         approach_threshold_rad=math.radians(cfg.loop.approach_threshold_deg),
         approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
+        gil_switch_interval_s=cfg.loop.gil_switch_interval_s if isinstance(clock, RealtimeClock) else None,
     )
 
 

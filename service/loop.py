@@ -11,6 +11,7 @@ import contextlib
 import enum
 import gc
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -74,6 +75,7 @@ class ControlLoop:
         reopen_bus: Callable[[], can.BusABC] | None = None,
         approach_threshold_rad: float = math.inf,
         approach_speed_rad_s: float = 0.5,
+        gil_switch_interval_s: float | None = None,
     ) -> None:
         self.bus = joint_bus
         self.controller = controller
@@ -104,6 +106,7 @@ class ControlLoop:
         self.approach_threshold_rad = approach_threshold_rad
         self.approach_speed_rad_s = approach_speed_rad_s
         self.approach: Approach | None = None  # blend into the trajectory after this enable
+        self.gil_switch_interval_s = gil_switch_interval_s
         self._tau_prev = np.zeros(self.n)
         self._current_prev = np.zeros(self.n)
         self._enable_requested = False
@@ -176,7 +179,8 @@ class ControlLoop:
         self._enable_requested = False
         self._write_zero()
         self.bus.nmt(NmtCommand.DISABLE)
-        violations = list(dict.fromkeys(violations))  # EMCY and STATUS of one fault in one cycle: once
+        # One line per (node, cause): EMCY + STATUS of one fault, or STATUS + ANNOUNCE of one reboot.
+        violations = list({(v.node, v.cause): v for v in reversed(violations)}.values())[::-1]
         causes = "; ".join(f"node {v.node}: {v.cause} ({v.detail})" for v in violations)
         if self.state is not RobotState.FAULT:
             self.fault_cause = causes
@@ -379,6 +383,11 @@ class ControlLoop:
         """Run cycles until stop() or `duration_s` of cycles; GC is kept out of the cycle."""
         n_cycles = None if duration_s is None else round(duration_s / self.period_s)
         was_enabled = gc.isenabled()
+        switch_interval_s = sys.getswitchinterval()
+        if self.gil_switch_interval_s is not None:
+            # WHY: a telemetry thread encoding a batch holds the GIL; the woken loop thread gets it
+            # back only at the next forced switch (5 ms by default, five control periods).
+            sys.setswitchinterval(self.gil_switch_interval_s)
         if self.gc_control:
             gc.collect()
             gc.freeze()
@@ -392,6 +401,7 @@ class ControlLoop:
                 if self.gc_control and self.cycle % 1000 == 0:
                     gc.collect(0)  # young generation only, between cycles
         finally:
+            sys.setswitchinterval(switch_interval_s)
             if self.gc_control and was_enabled:
                 gc.unfreeze()
                 gc.enable()

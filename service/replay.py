@@ -39,7 +39,7 @@ from service.controllers.base import Controller, JointStates
 from service.daemon import joint_limits, make_configured_controller, plant_model
 from service.estimator import Estimator
 from service.safety import Safety
-from service.trajectory import SineTrajectory
+from service.trajectory import Approach, SineTrajectory
 
 __all__ = ["ReplayResult", "ReplaySummary", "replay"]
 
@@ -130,8 +130,9 @@ class _Cycle:
 
 
 class _Replayer:
-    def __init__(self, cfg: MrmConfig, controller: Controller) -> None:
+    def __init__(self, cfg: MrmConfig, controller: Controller, clock: str) -> None:
         self.cfg = cfg
+        self.wall = clock == "realtime"  # how the recorded loop timed its estimator (ControlLoop)
         self.controller = controller
         self.nodes = [m.node for m in cfg.modules]
         self.index = {node: i for i, node in enumerate(self.nodes)}
@@ -152,6 +153,12 @@ class _Replayer:
         self.tau_prev = self.zero
         self.current_prev = self.zero
         self.t = 0.0
+        self.cycle_index = 0
+        self.est_cycle = -1
+        self.est_time_s = 0.0
+        self.last_est: JointStates | None = None
+        self.approach: Approach | None = None
+        self.approach_threshold_rad = math.radians(cfg.loop.approach_threshold_deg)
         self.enabled = False
         self.pending_enable = False
         self.first_time_s: float | None = None
@@ -234,6 +241,7 @@ class _Replayer:
                 self.enables += 1
                 self.controller.reset()
                 self.t = 0.0
+                self.approach = self._approach_from_here()
         none_i: list[int | None] = [None] * self.n
         none_f: list[float | None] = [None] * self.n
         return _Cycle(seq, time_s, list(none_i), list(none_i), none_f)
@@ -255,10 +263,19 @@ class _Replayer:
         if complete:
             motor = [c for c in cycle.motor if c is not None]
             link = [c for c in cycle.link if c is not None]
-            est = self.estimator.update(motor, link, self.tau_prev, self.dt)
+            est = self.estimator.update(motor, link, self.tau_prev, self._estimator_dt(cycle))
+            self.last_est = est
+            self.est_cycle, self.est_time_s = self.cycle_index, cycle.time_s
+        self.cycle_index += 1
         tau, current = self.tau_prev, self.current_prev
+        ref = self.trajectory.sample(t)
+        if self.approach is not None and enabled:
+            if self.approach.active(t):
+                ref = self.approach.apply(ref, t)
+            else:
+                self.approach = None
         if enabled and est is not None and not violations and not daemon_fault:
-            tau = self.controller.step(t, self.dt, est, self.trajectory.sample(t))
+            tau = self.controller.step(t, self.dt, est, ref)
             verdict = self.safety.check(est.q_rad, est.dq_rad_s, tau / self.kt)
             violations += verdict.violations
             current = verdict.current_a
@@ -285,6 +302,23 @@ class _Replayer:
         self.rows_tau.append(est.tau_fc_nm if est is not None else nan)
         self.rows_rec.append([math.nan if c is None else c for c in cycle.recorded])
         self.rows_rep.append(np.array(current, dtype=float))
+
+    def _estimator_dt(self, cycle: _Cycle) -> float:
+        """ControlLoop._estimator_dt, with the log's SYNC timestamps standing in for its clock."""
+        if self.est_cycle < 0:
+            return self.dt
+        if self.wall:
+            return max(cycle.time_s - self.est_time_s, 0.1 * self.dt)
+        return (self.cycle_index - self.est_cycle) * self.dt
+
+    def _approach_from_here(self) -> Approach | None:
+        """ControlLoop._approach_from_here."""
+        if self.last_est is None:
+            return None
+        offset = self.last_est.q_rad - self.trajectory.sample(0.0).q_rad
+        if not np.all(np.isfinite(offset)) or float(np.max(np.abs(offset))) <= self.approach_threshold_rad:
+            return None
+        return Approach(offset, self.cfg.loop.approach_speed_rad_s)
 
     def result(self, files: list[str]) -> ReplayResult:
         n = self.n
@@ -325,12 +359,19 @@ class _Replayer:
         )
 
 
-def replay(log_path: LogPaths, cfg: MrmConfig, controller: str | Controller | None = None) -> ReplayResult:
+def replay(
+    log_path: LogPaths,
+    cfg: MrmConfig,
+    controller: str | Controller | None = None,
+    *,
+    clock: str | None = None,
+) -> ReplayResult:
     """Replay a traffic log (one file, or a rotated set oldest first) offline.
 
     `cfg` must describe the recorded robot (modules, rate, estimator, trajectory, limits);
     `controller` is a law name (parameters from `cfg`), a ready Controller, or None for
-    `cfg.controller.name`. Nothing touches a bus.
+    `cfg.controller.name`. `clock` is how the recorded loop ran (`lockstep`: one period per
+    SYNC; `realtime`: the log's SYNC times); default `cfg.loop.clock`. Nothing touches a bus.
     """
     law = (
         make_configured_controller(cfg, controller)
@@ -338,7 +379,7 @@ def replay(log_path: LogPaths, cfg: MrmConfig, controller: str | Controller | No
         else controller
     )
     paths = [log_path] if isinstance(log_path, str | Path) else list(log_path)
-    r = _Replayer(cfg, law)
+    r = _Replayer(cfg, law, clock or cfg.loop.clock)
     cycle: _Cycle | None = None
     for msg in read_frames(paths):
         r.frames += 1

@@ -4,8 +4,10 @@ WHY: under normal (CFS) scheduling a 1 ms loop shares the CPU with everything el
 (the dashboard, a compiler, the other HIL processes), and a wake-up that comes late by a few
 hundred µs is a missed deadline. SCHED_FIFO makes the loop's thread preempt every normal task.
 Only the calling thread changes (and threads it starts later): threads started earlier (Zenoh,
-telemetry) stay at normal priority, so a stalled subscriber can never starve the loop. The
-kernel's RT throttling (95 % by default) keeps the machine usable if a bug made the loop spin.
+telemetry) stay at normal priority. That does not make the loop immune to them: a Python thread
+holding the GIL still delays the loop by up to the interpreter's switch interval (5 ms), which
+priority cannot preempt. The kernel's RT throttling (95 % by default) keeps the machine usable
+if a bug made the loop spin. Measured on a 2-vCPU VM it did not lower deadline misses (README).
 Memory is not locked (mlockall would pin every thread stack of the Zenoh runtime, tens of MB).
 """
 

@@ -126,7 +126,14 @@ def test_a_short_delay_burst_is_tolerated() -> None:
 def test_faults_from_config_and_cli_reach_the_emulator() -> None:
     text = "unplug:node=2,at=0.35,duration=0.5"
     with _sim(f'emulator.faults=["{text}"]') as sim:
-        assert sim.emulator.faults.faults == [Fault("unplug", 2, 0.35, duration_s=0.5)]
+        # `at` counts from boot: the arm has settled 0.3 s on its brakes before
+        assert sim.emulator.faults.faults == [Fault("unplug", 2, 0.3 + 0.35, duration_s=0.5)]
+        sim.loop.request_enable()
+        states = []
+        for _ in range(700):
+            states.append(sim.loop.run_once().enabled)
+        assert sim.loop.state is RobotState.FAULT  # the unplug happened, in the window it names
+        assert 0.349 < states.index(False, 1) * 1e-3 < 0.356
     bad = subprocess.run(
         [sys.executable, "-m", "service.cli", "sim", "--duration", "0.1", "--fault", "unplug:node=2,at=-1"],
         capture_output=True,
@@ -135,7 +142,7 @@ def test_faults_from_config_and_cli_reach_the_emulator() -> None:
         timeout=60,
     )
     assert bad.returncode == 2
-    assert "emulator.faults[0]" in bad.stderr and "at >= 0" in bad.stderr
+    assert "emulator.faults[0]" in bad.stderr and "finite at >= 0" in bad.stderr
     assert "Traceback" not in bad.stderr
 
 

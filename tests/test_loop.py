@@ -6,13 +6,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from drivers.protocol import FaultFlag, ModuleState
 from service.cli.sim import Sim
 from service.config import load_config
 from service.loop import RobotState
 from service.recording import RecordingSink
-from virtual_bus.faults import Fault, parse_fault
+from virtual_bus.faults import KINDS, Fault, parse_fault
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ROOT / "config" / "mrm2.toml"
@@ -141,6 +143,36 @@ def test_parse_fault_cli_form() -> None:
         parse_fault("melt:node=1")
     with pytest.raises(ValueError, match="node"):
         parse_fault("unplug:at=1")
+
+
+@given(
+    kind=st.sampled_from(KINDS),
+    node=st.integers(1, 127),
+    at=st.floats(0, 1e4),
+    duration=st.floats(1e-6, 1e4),
+    delay=st.floats(1e-6, 1.0),
+)
+def test_parse_fault_round_trips_every_valid_fault(
+    kind: str, node: int, at: float, duration: float, delay: float
+) -> None:
+    f = parse_fault(f"{kind}:node={node},at={at!r},duration={duration!r},delay={delay!r}")
+    assert (f.kind, f.node, f.at_s, f.duration_s, f.delay_s) == (kind, node, at, duration, delay)
+
+
+@given(st.text(max_size=80))
+def test_parse_fault_refuses_garbage_with_a_value_error_only(text: str) -> None:
+    try:
+        f = parse_fault(text)
+    except ValueError as exc:
+        assert repr(text) in str(exc) or "kind must be" in str(exc)
+        return
+    assert f.kind in KINDS and 1 <= f.node <= 127 and f.at_s >= 0 and f.duration_s > 0
+
+
+@pytest.mark.parametrize("bad", ["at=nan", "at=inf", "at=-1", "duration=0", "delay=inf", "delay=-1e-3"])
+def test_parse_fault_refuses_non_finite_and_negative_times(bad: str) -> None:
+    with pytest.raises(ValueError, match="finite"):
+        parse_fault(f"delay_feedback:node=1,delay=0.001,{bad}")
 
 
 def _reenable_mid_stroke(*overrides: str) -> tuple[Sim, float]:

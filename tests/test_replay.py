@@ -9,7 +9,6 @@ module fault (EMCY) that faults the daemon for a reason only the daemon could se
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import math
@@ -25,6 +24,7 @@ from drivers.bus import BusConfig, open_bus
 from drivers.codec import encode_current_cmd, encode_feedback, encode_nmt, encode_sync
 from drivers.protocol import FaultFlag, NmtCommand
 from drivers.traffic_log import LoggingBus
+from service.cli import build_parser
 from service.cli.replay import main as replay_main
 from service.clock import LockstepClock
 from service.config import MrmConfig, load_config
@@ -144,7 +144,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
 
 @pytest.fixture(scope="module")
 def replayed(recorded: Recorded) -> ReplayResult:
-    return replay(recorded.log, recorded.cfg)
+    return replay(recorded.log, recorded.cfg, clock="lockstep")  # as _record ran it
 
 
 def _fault_cycles(recorded: Recorded) -> list[int]:
@@ -200,14 +200,14 @@ def test_missing_feedback_holds_the_previous_current(replayed: ReplayResult) -> 
 
 
 def test_blf_log_replays_the_same(recorded: Recorded, replayed: ReplayResult) -> None:
-    other = replay(recorded.blf, recorded.cfg)
+    other = replay(recorded.blf, recorded.cfg, clock="lockstep")
     np.testing.assert_array_equal(other.current_replayed_a, replayed.current_replayed_a)
     np.testing.assert_array_equal(other.current_recorded_a, replayed.current_recorded_a)
     assert other.summary.frames == replayed.summary.frames
 
 
 def test_another_controller_gives_other_currents(recorded: Recorded, replayed: ReplayResult) -> None:
-    pd = replay(recorded.log, recorded.cfg, "pd")
+    pd = replay(recorded.log, recorded.cfg, "pd", clock="lockstep")
     assert pd.summary.controller == "pd"
     assert pd.summary.enabled_cycles == replayed.summary.enabled_cycles
     np.testing.assert_array_equal(pd.q_rad, replayed.q_rad)  # same measurements...
@@ -218,7 +218,20 @@ def test_cli_prints_the_summary_and_writes_arrays(
     recorded: Recorded, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "r.npz"
-    args = argparse.Namespace(log=recorded.log, config=CONFIG, overrides=OVERRIDES, controller=None, out=out)
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    args = build_parser().parse_args(
+        [
+            "replay",
+            str(recorded.log),
+            "--config",
+            str(CONFIG),
+            *sets,
+            "--clock",
+            "lockstep",
+            "--out",
+            str(out),
+        ]
+    )
     assert replay_main(args) == 0
     text = capsys.readouterr().out
     assert "470 cycles" in text and "max |diff|" in text

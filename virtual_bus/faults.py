@@ -79,8 +79,17 @@ def parse_fault(text: str) -> Fault:
         )
     except ValueError as exc:
         raise ValueError(f"fault {text!r}: {exc}") from None
-    if fault.at_s < 0 or fault.duration_s <= 0 or fault.delay_s < 0 or not 1 <= fault.node <= 127:
-        raise ValueError(f"fault {text!r}: needs node 1..127, at >= 0, duration > 0, delay >= 0")
+    finite = math.isfinite(fault.at_s) and math.isfinite(fault.delay_s) and not math.isnan(fault.duration_s)
+    if (
+        not finite
+        or fault.at_s < 0
+        or fault.duration_s <= 0
+        or fault.delay_s < 0
+        or not 1 <= fault.node <= 127
+    ):
+        raise ValueError(
+            f"fault {text!r}: needs node 1..127, finite at >= 0, duration > 0, finite delay >= 0"
+        )
     if kind == "delay_feedback" and fault.delay_s <= 0:
         raise ValueError(f"fault {text!r}: delay_feedback needs delay=SECONDS > 0")
     return fault

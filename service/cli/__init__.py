@@ -29,10 +29,17 @@ def _add_config(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _rt_priority(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"{value} is not in 0..99")
+    return value
+
+
 def _add_rt(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--rt-priority",
-        type=int,
+        type=_rt_priority,
         default=0,
         metavar="N",
         help="SCHED_FIFO priority 1..99 for the 1 kHz thread (root or CAP_SYS_NICE); 0 = normal (default)",
@@ -139,6 +146,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
     p.add_argument("--out", type=Path, default=None, metavar="FILE.npz", help="write the per-cycle arrays")
+    p.add_argument(
+        "--clock",
+        choices=["realtime", "lockstep"],
+        default=None,
+        help="how the recorded loop ran (default: loop.clock of the config; `mrm-hil sim` is lockstep)",
+    )
     p.set_defaults(handler=_lazy("service.cli.replay", "main"))
 
     p = sub.add_parser("ctl", help="send a command to a running daemon over Zenoh")

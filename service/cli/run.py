@@ -34,12 +34,14 @@ def main(args: argparse.Namespace) -> int:
     sink: TelemetrySink = TelemetrySink()
     telemetry = None
     if cfg.telemetry.enabled:
+        import zenoh
+
         from service.cli.telemetry_wiring import Telemetry
 
         try:
             telemetry = Telemetry(cfg)
-        except (FileNotFoundError, ValueError) as exc:  # missing or unsafe Zenoh config
-            print(f"mrm-hil run: telemetry.zenoh_config: {exc}", file=sys.stderr)
+        except (FileNotFoundError, ValueError, zenoh.ZError) as exc:  # missing/unsafe config, port taken
+            print(f"mrm-hil run: telemetry ({cfg.telemetry.zenoh_config}): {exc}", file=sys.stderr)
             return 2
         sink = telemetry.sink
 

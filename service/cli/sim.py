@@ -9,6 +9,7 @@ follows the wall clock in a thread and the daemon runs its real-time clock.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import os
 import threading
@@ -58,13 +59,22 @@ def make_emulator(
 
 
 def configured_faults(cfg: MrmConfig) -> list[Fault]:
-    """`emulator.faults` (and `--fault`) parsed; a bad entry is a ConfigError naming it (exit 2)."""
+    """`emulator.faults` (and `--fault`) parsed; a bad entry is a ConfigError naming it (exit 2).
+
+    Their `at` counts from the emulator's boot; the arm's clock has already run `settle_s` then.
+    """
     out = []
+    emulated = set(cfg.emulator.nodes or [m.node for m in cfg.modules])
     for i, text in enumerate(cfg.emulator.faults):
         try:
-            out.append(parse_fault(text))
+            fault = parse_fault(text)
         except ValueError as exc:
             raise ConfigError(f"emulator.faults[{i}]: {exc}") from None
+        if fault.node not in emulated:
+            raise ConfigError(
+                f"emulator.faults[{i}]: node {fault.node} is not emulated here ({sorted(emulated)})"
+            )
+        out.append(dataclasses.replace(fault, at_s=fault.at_s + cfg.emulator.settle_s))
     return out
 
 
