@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -239,3 +240,16 @@ def test_velocity_after_a_feedback_gap_spans_the_whole_gap() -> None:
         assert float(np.max(np.abs(mean_dq))) > 0.1  # moving
         assert est.dq_rad_s == pytest.approx(mean_dq, rel=0.02, abs=1e-3)  # the filter's α ≈ 1 over 7 ms
         assert np.all(np.abs(est.dq_rad_s) < 2 * np.max(recent, axis=0))
+
+
+def test_real_time_loop_shortens_the_gil_switch_interval_only_while_it_runs() -> None:
+    """A telemetry thread holding the GIL must hand it back within 0.2 ms, not Python's 5 ms."""
+    before = sys.getswitchinterval()
+    seen: list[float] = []
+    with Sim(load_config(CFG, ["emulator.settle_s=0.0"]), controller="pd", realtime=True) as sim:
+        sim.loop.run(0.02, on_cycle=lambda _: seen.append(sys.getswitchinterval()))
+    assert seen and all(x == pytest.approx(2e-4) for x in seen)
+    assert sys.getswitchinterval() == before
+    with _sim() as lockstep:  # lockstep runs are not real time: nothing to change
+        lockstep.loop.run(0.01, on_cycle=lambda _: seen.append(sys.getswitchinterval()))
+    assert seen[-1] == before
