@@ -97,6 +97,12 @@ class _Segments:
             return False
         return time.monotonic() - self.started >= self.period_s
 
+    def stale(self) -> list[Path]:
+        """Segments of an earlier run beside FILE.rrd (`rerun FILE*.rrd` would mix them in)."""
+        if self.save is None:
+            return []
+        return sorted(self.save.parent.glob(f"{self.save.stem}.[0-9][0-9][0-9]{self.save.suffix}"))
+
     def next_path(self) -> Path:
         assert self.save is not None
         self.index += 1
@@ -132,6 +138,11 @@ def run_dashboard(args: argparse.Namespace) -> int:
     rec = rr.RecordingStream("mrm-hil", recording_id=recording_id)
     opened.attach(rec)
     segments = _Segments(plan.save, args.save_segment_min if plan.viewer == "none" else 0.0)
+    if stale := segments.stale():
+        print(
+            f"dashboard: warning: older segments {', '.join(p.name for p in stale)} are not this run's",
+            flush=True,
+        )
     flush_s = (args.flush_ms if args.flush_ms is not None else (250.0 if args.web else 100.0)) / 1e3
     bridge = Bridge(rec, urdf_path=_resolve_urdf(args.urdf), arm_hz=args.arm_hz, live=True)
     session = zenoh.open(zenoh_config(args.connect or [DEFAULT_CONNECT], config_file=args.zenoh_config))
