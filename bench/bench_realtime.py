@@ -78,8 +78,9 @@ class HilRun:
     state: str
 
 
-def hil(seconds: float, telemetry: bool, port: int, rt: int) -> HilRun:
-    cfg = load_config(ROOT / "config" / "mrm2.toml", [f"bus.port={port}", "loop.missing_cycles_limit=100"])
+def hil(seconds: float, telemetry: bool, port: int, rt: int, overrides: list[str]) -> HilRun:
+    base = [f"bus.port={port}", "loop.missing_cycles_limit=100"]
+    cfg = load_config(ROOT / "config" / "mrm2.toml", [*base, *overrides])
     py = [sys.executable, "-m", "service.cli"]
     bus = subprocess.Popen(
         [*py, "bus", "--port", str(port), "--rt-priority", str(max(rt - 5, 0))],
@@ -151,19 +152,21 @@ def main() -> None:
     ap.add_argument("--telemetry", action="store_true")
     ap.add_argument("--port", type=int, default=29611)
     ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO: daemon N, bus N-5, emulator N-10")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="daemon config override")
     args = ap.parse_args()
     if args.rt_priority:
         apply_realtime(args.rt_priority)
     fl = floor(args.seconds)
     if args.rt_priority:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # Zenoh threads start normal
-    r = hil(args.seconds, args.telemetry, args.port, args.rt_priority)
+    r = hil(args.seconds, args.telemetry, args.port, args.rt_priority, args.overrides)
     period, late, latency, compute = r.period, r.late, r.latency, r.compute
     jitter = np.abs(period - PERIOD)
     budget = PERIOD * (1 - 0.8)  # what is left of the period after the feedback window
     overrun = int(np.count_nonzero(compute > budget))  # misses the daemon's own work caused
     sched = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
-    print(f"{args.seconds:g} s at 1 kHz, telemetry {'on' if args.telemetry else 'off'}, {sched}")
+    sets = " ".join(args.overrides)
+    print(f"{args.seconds:g} s at 1 kHz, telemetry {'on' if args.telemetry else 'off'}, {sched} {sets}")
     print(f"floor  wake lateness   {pct(fl)}   > 0.5 ms late: {np.mean(fl > 5e-4):.2%}")
     print(f"daemon wake lateness   {pct(late)}   > 0.5 ms late: {np.mean(late > 5e-4):.2%}")
     print(f"daemon period jitter   {pct(jitter)}")

@@ -28,10 +28,12 @@ class Percentiles:
 class CycleStats:
     def __init__(self, capacity: int = 1 << 20) -> None:
         self._cap = capacity
-        self._period = np.zeros(capacity)
-        self._late = np.zeros(capacity)
-        self._latency = np.zeros(capacity)
-        self._compute = np.zeros(capacity)  # the daemon's own work: FEEDBACK complete → commands sent
+        # np.full, not np.zeros: every page is touched now, so RSS does not creep up for the
+        # 17 minutes the ring takes to fill at 1 kHz (a soak would read that as a leak).
+        self._period = np.full(capacity, 0.0)
+        self._late = np.full(capacity, 0.0)
+        self._latency = np.full(capacity, 0.0)
+        self._compute = np.full(capacity, 0.0)  # the daemon's own work: FEEDBACK complete → commands sent
         self.n = 0
         self.deadline_misses = 0
         self.missing_replies = 0
