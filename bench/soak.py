@@ -107,6 +107,26 @@ def _start(name: str, argv: list[str], out: Path) -> Proc:
     return Proc(name, p, log)
 
 
+def _published(daemon_log: Path) -> int | None:
+    m = re.search(r"^cycle statistics: (.*)$", daemon_log.read_text(), re.M)
+    return int(json.loads(m.group(1)).get("telemetry", {}).get("published", 0)) if m else None
+
+
+def _dashboard_samples(dash_log: Path) -> int:
+    found = re.findall(r"^progress samples=(\d+)", dash_log.read_text(), re.M)
+    return int(found[-1]) if found else 0
+
+
+def _wait_dashboard_caught_up(daemon_log: Path, dash_log: Path, timeout_s: float) -> None:
+    """The dashboard may still be ingesting the daemon's last batches: wait for its count."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        published = _published(daemon_log)
+        if published is not None and _dashboard_samples(dash_log) >= published:
+            return
+        time.sleep(0.2)  # polling a log file written by another process
+
+
 def _growth(t_s: list[float], rss: list[float], warm_s: float) -> tuple[float, float, float]:
     """(RSS after warm-up, at the end, growth in MB per hour by least squares over the rest)."""
     pts = [(t, r) for t, r in zip(t_s, rss, strict=True) if t >= warm_s] or list(zip(t_s, rss, strict=True))
@@ -187,6 +207,7 @@ def main() -> None:
                     flush=True,
                 )
         close_session(session)
+        _wait_dashboard_caught_up(daemon.log, dash.log, timeout_s=30.0)
         dash.popen.send_signal(signal.SIGTERM)
         dash.popen.wait(60)
     finally:

@@ -50,8 +50,8 @@ class _Run:
     joint_names: tuple[str, ...]
     nodes: int
     last_seq: int
-    last_t_s: float
-    anchor_unix_s: float  # wall time of t_s = 0 for this run
+    anchor_unix_s: float  # wall time of seq = 0 for this run
+    period_s: float  # the loop's period: seq × period is the run's clock (t_s pauses while disabled)
     arm_stride: int
     misses: int = 0
     dropped_total: int = 0
@@ -184,11 +184,10 @@ class Bridge:
         robot = batch.robot
         n = batch.n_samples
         t_first = float(batch.t_s[0])
-        t_last = float(batch.t_s[-1])
         run = self._runs.get(robot)
+        # Only seq says "new daemon": t_s is controller time and restarts at 0 on every enable.
         restart = run is not None and (
             batch.seq_first <= run.last_seq
-            or t_first < run.last_t_s
             or batch.joint_names != run.joint_names
             or batch.nodes != run.nodes
         )
@@ -211,18 +210,19 @@ class Bridge:
                     f"[bridge] telemetry from {robot} from seq {batch.seq_first}",
                     "INFO",
                 )
-            anchor = recv_unix_s - (t_last if math.isfinite(t_last) else 0.0)
-            prev_wall = self._last_wall.get(robot, -math.inf)
-            if anchor + t_first <= prev_wall:  # keep the wall timeline monotonic across restarts
-                anchor = prev_wall + 1e-3 - t_first
             period = float(np.nanmedian(batch.period_s)) if np.isfinite(batch.period_s).any() else 1e-3
+            period = period if period > 0 else 1e-3
+            anchor = recv_unix_s - batch.seq_last * period
+            prev_wall = self._last_wall.get(robot, -math.inf)
+            if anchor + batch.seq_first * period <= prev_wall:  # monotonic across restarts
+                anchor = prev_wall + 1e-3 - batch.seq_first * period
             stride = max(1, round(1.0 / (self.arm_hz * period))) if self.arm_hz > 0 and period > 0 else 0
             run = _Run(
                 joint_names=batch.joint_names,
                 nodes=batch.nodes,
                 last_seq=batch.seq_first - 1,
-                last_t_s=t_first,
                 anchor_unix_s=anchor,
+                period_s=period,
                 arm_stride=stride,
                 dropped_total=batch.dropped_total,
                 index=0 if run is None else run.index + 1,
@@ -253,8 +253,8 @@ class Bridge:
         misses_cum = run.misses + np.cumsum(batch.deadline_missed).astype(np.float64)
         run.misses = int(misses_cum[-1])
         run.last_seq = batch.seq_last
-        run.last_t_s = t_last
-        wall = run.anchor_unix_s + batch.t_s
+        seq = np.arange(batch.seq_first, batch.seq_last + 1, dtype=np.float64)
+        wall = run.anchor_unix_s + seq * run.period_s
         self._last_wall[robot] = float(np.nanmax(wall)) if np.isfinite(wall).any() else recv_unix_s
         self._pending.setdefault(robot, _Pending()).segments.append(
             _Segment(batch, wall, misses_cum, run.arm_stride)

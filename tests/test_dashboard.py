@@ -7,6 +7,7 @@ a malformed payload, then SIGTERMs the dashboard and reads its .rrd back with Re
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -433,3 +434,31 @@ def test_save_segments_split_the_recording_without_losing_rows(tmp_path: Path) -
         assert verify.returncode == 0, verify.stdout + verify.stderr
         total += len(read_rows(seg, [ent])[ent])
     assert total == 2000
+
+
+def test_a_re_enable_is_not_a_restart_and_wall_time_keeps_running() -> None:
+    """t_s is controller time: it stands still while disabled and restarts at 0 on enable.
+    The bridge's clock is seq × period, and only seq going back means a new daemon."""
+    import rerun as rr
+
+    from dashboards.bridge import Bridge
+    from service.telemetry.schema import decode_batch
+
+    rec = rr.RecordingStream("test-bridge")
+    rec.memory_recording()
+    bridge = Bridge(rec, live=False, clock=lambda: 1000.0)
+    first = make_samples(0, 100)
+    disabled = [dataclasses.replace(s, t_s=first[-1].t_s, enabled=False) for s in make_samples(100, 100)]
+    again = [dataclasses.replace(s, t_s=(s.seq - 200) * 1e-3) for s in make_samples(200, 100)]
+    walls = []
+    for chunk in (first, disabled, again):
+        for k in range(0, 100, 25):
+            payload = encode_batch(
+                chunk[k : k + 25], robot="mrm2", joint_names=["joint1", "joint2"], dropped_total=0
+            )
+            bridge.ingest(decode_batch(payload), recv_unix_s=1000.0)
+            walls.append(bridge._pending["mrm2"].segments[-1].wall_s)
+    assert bridge.stats.restarts == 0 and bridge.stats.gaps == 0 and bridge.stats.samples == 300
+    wall = np.concatenate(walls)
+    np.testing.assert_allclose(np.diff(wall), 1e-3, rtol=1e-9)  # one period per cycle, disabled or not
+    bridge.flush()
