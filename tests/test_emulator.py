@@ -113,7 +113,12 @@ def _emulate_process(port: int, ready: mp.Event, stop: mp.Event) -> None:  # typ
     emu.boot()
     ready.set()  # type: ignore[attr-defined]
     done = threading.Event()
-    threading.Thread(target=lambda: (stop.wait(), done.set()), daemon=True).start()  # type: ignore[attr-defined]
+
+    def relay() -> None:
+        stop.wait()  # type: ignore[attr-defined]
+        done.set()
+
+    threading.Thread(target=relay, daemon=True).start()
     emu.run(done)
     emu.arm.close()
     bus.shutdown()

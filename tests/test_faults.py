@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -40,6 +41,11 @@ def _enabled(sim: Sim, cycles: int = 50) -> None:
     for _ in range(cycles):
         sim.loop.run_once()
     assert sim.loop.state is RobotState.ENABLED
+
+
+def _state(sim: Sim) -> RobotState:
+    """The loop's state, read through a call (a bare attribute stays narrowed by earlier asserts)."""
+    return sim.loop.state
 
 
 def _until(sim: Sim, cond: object, limit: int) -> int:
@@ -71,11 +77,11 @@ def test_unplug_then_replug_stays_disabled_until_explicit_enable() -> None:
         sim.loop.clear()
         for _ in range(50):
             sim.loop.run_once()
-        assert sim.loop.state is RobotState.DISABLED  # no silent re-enable
+        assert _state(sim) is RobotState.DISABLED  # no silent re-enable
         assert [t.state for t in sim.emulator.twins] == [ModuleState.DISABLED] * 2
         assert sim.loop.request_enable() is None
         sim.loop.run_once()
-        assert sim.loop.state is RobotState.ENABLED
+        assert _state(sim) is RobotState.ENABLED
 
 
 def test_replugged_module_with_wrong_identity_is_refused() -> None:
@@ -255,9 +261,9 @@ def test_random_frame_storm_is_counted_and_ignored() -> None:
 
 
 @pytest.fixture
-def hub() -> HubThread:
+def hub() -> Iterator[HubThread]:
     with HubThread(HubConfig(port=0)) as h:
-        yield h  # type: ignore[misc]
+        yield h
 
 
 def _wall_emulator(port: int, stop: threading.Event) -> tuple[object, threading.Thread]:

@@ -153,7 +153,10 @@ def test_gear_is_power_consistent_and_spring_energy_is_its_potential() -> None:
 
 def test_hot_path_agrees_with_the_separate_models() -> None:
     truth = ArmTruth().modules[0]
-    mk = lambda s: np.random.Generator(np.random.PCG64(s))  # noqa: E731
+
+    def mk(seed: int) -> np.random.Generator:
+        return np.random.Generator(np.random.PCG64(seed))
+
     act = JointActuator(truth, 2.5e-4, mk(1), mk(2))
     loop, drive, fric = (
         CurrentLoop(truth.motor, 2.5e-4, mk(2)),

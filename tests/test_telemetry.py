@@ -152,6 +152,7 @@ def test_decode_refuses_other_version_and_bad_shapes() -> None:
     good = json.loads(
         schema.encode_batch([make_sample(5, 0.0)], robot="r", joint_names=JOINTS, dropped_total=0)
     )
+    mutate: Callable[[dict[str, Any]], object]
     for mutate in (
         lambda m: m.update(schema=2),
         lambda m: m.update(seq_last=m["seq_last"] + 1),  # claims 2 samples, carries 1

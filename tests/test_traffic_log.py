@@ -223,4 +223,6 @@ def test_unknown_suffix_is_refused_and_the_bus_released(tmp_path: Path) -> None:
     channel = f"tl-bad-{os.getpid()}-{next(_chan)}"
     with pytest.raises(ValueError, match="unknown log format"):
         open_logged_bus(BusConfig("virtual", channel), tmp_path / "x.nope")
-    assert channel not in can.interfaces.virtual.channels
+    from can.interfaces import virtual
+
+    assert channel not in virtual.channels
