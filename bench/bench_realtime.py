@@ -76,9 +76,49 @@ class HilRun:
     missing: int
     cycles: int
     state: str
+    foreign: int
+    malformed: int
+    tracking_rms_deg: list[float]
 
 
-def hil(seconds: float, telemetry: bool, port: int, rt: int, overrides: list[str]) -> HilRun:
+def storm(port: int, rate_hz: float, seconds: float) -> None:
+    """Random frames on the bus at rate_hz: foreign IDs with any DLC, and our own IDs with a wrong
+    DLC. (A random frame on a FEEDBACK ID with DLC 8 is a valid FEEDBACK: CAN cannot tell.)"""
+    import random
+
+    import can
+
+    from drivers.bus import BusConfig
+    from drivers.protocol import DLC
+
+    bases = {0x080: DLC["EMCY"], 0x180: DLC["FEEDBACK"], 0x200: DLC["CURRENT_CMD"], 0x280: DLC["STATUS"]}
+    bases[0x700] = DLC["ANNOUNCE"]
+    own = {b + n: dlc for b, dlc in bases.items() for n in range(1, 128)}  # id → its one valid DLC
+    foreign = [i for i in range(0x800) if i not in own and i not in (0x000, 0x080)]
+    own_ids = sorted(own)
+    rng = random.Random(7)
+    bus = open_bus(BusConfig("socketcand", channel="vcan0", host="127.0.0.1", port=port))
+    t0 = time.monotonic()
+    k = 0
+    while (now := time.monotonic() - t0) < seconds:
+        for _ in range(int(now * rate_hz) - k):  # absolute schedule: bursts catch up after a stall
+            if rng.random() < 0.8:
+                fid, dlc = rng.choice(foreign), rng.randrange(9)
+            else:  # one of our IDs, any DLC but its own
+                fid = rng.choice(own_ids)
+                dlc = rng.choice([d for d in range(9) if d != own[fid]])
+            msg = can.Message(arbitration_id=fid, data=rng.randbytes(dlc))
+            msg.is_extended_id = False
+            bus.send(msg)
+            k += 1
+        time.sleep(5e-4)
+    bus.shutdown()
+    print(f"storm: {k} frames in {seconds:g} s", flush=True)
+
+
+def hil(
+    seconds: float, telemetry: bool, port: int, rt: int, overrides: list[str], storm_hz: float = 0.0
+) -> HilRun:
     base = [f"bus.port={port}", "loop.missing_cycles_limit=100"]
     cfg = load_config(ROOT / "config" / "mrm2.toml", [*base, *overrides])
     py = [sys.executable, "-m", "service.cli"]
@@ -116,8 +156,15 @@ def hil(seconds: float, telemetry: bool, port: int, rt: int, overrides: list[str
                     raise
         if rt:
             apply_realtime(rt)
+        noise = None
+        if storm_hz > 0:
+            noise = subprocess.Popen(
+                [sys.executable, __file__, "--storm-child", str(port), str(storm_hz), str(seconds)]
+            )
         loop.request_enable()
         loop.run(seconds)
+        if noise is not None:
+            noise.wait(30)
         if rt:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         loop.shutdown()
@@ -138,6 +185,9 @@ def hil(seconds: float, telemetry: bool, port: int, rt: int, overrides: list[str
             missing=st.missing_replies,
             cycles=st.cycles,
             state=loop.state.value,
+            foreign=loop.bus.counters.foreign_frames,
+            malformed=loop.bus.counters.malformed_frames,
+            tracking_rms_deg=list(loop.tracking_summary()["tracking_rms_deg"]),  # type: ignore[call-overload]
         )
     finally:
         for p in (emu, bus):
@@ -153,13 +203,18 @@ def main() -> None:
     ap.add_argument("--port", type=int, default=29611)
     ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO: daemon N, bus N-5, emulator N-10")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="daemon config override")
+    ap.add_argument("--storm-hz", type=float, default=0.0, help="random frames per second on the bus")
+    ap.add_argument("--storm-child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.storm_child:
+        storm(int(args.storm_child[0]), float(args.storm_child[1]), float(args.storm_child[2]))
+        return
     if args.rt_priority:
         apply_realtime(args.rt_priority)
     fl = floor(args.seconds)
     if args.rt_priority:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # Zenoh threads start normal
-    r = hil(args.seconds, args.telemetry, args.port, args.rt_priority, args.overrides)
+    r = hil(args.seconds, args.telemetry, args.port, args.rt_priority, args.overrides, args.storm_hz)
     period, late, latency, compute = r.period, r.late, r.latency, r.compute
     jitter = np.abs(period - PERIOD)
     budget = PERIOD * (1 - 0.8)  # what is left of the period after the feedback window
@@ -176,6 +231,10 @@ def main() -> None:
         f"deadline misses {r.misses} of {r.cycles} ({r.misses / max(r.cycles, 1):.2%}); "
         f"daemon's own work over its {budget * 1e6:.0f} µs budget: {overrun} ({overrun / len(latency):.3%}); "
         f"missing replies {r.missing}; final state {r.state}"
+    )
+    print(
+        f"foreign frames {r.foreign}, malformed {r.malformed} (storm {args.storm_hz:g} Hz); "
+        f"tracking RMS over enabled cycles {r.tracking_rms_deg} °"
     )
     for e in r.events:
         print(f"  [{e.kind}] {e.message}")
