@@ -413,6 +413,54 @@ def _producer(
     tel.close()
 
 
+def _offer_then_close(cfg: dict[str, Any], robot: str, n_cycles: int, out: Any) -> None:
+    """A daemon's last seconds: offer at ~1 kHz, then close() and exit at once (SIGTERM path)."""
+    tel = ZenohTelemetry(cfg, robot=robot, joint_names=JOINTS)
+    deadline = time.monotonic() + 20
+    while not tel.has_subscribers and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for seq in range(n_cycles):
+        tel.offer(make_sample(seq, seq * 1e-3))
+        time.sleep(1e-3)  # the producer's pace, not a synchronisation
+    tel.close()
+    out.put(("closed", tel.stats()))
+
+
+def test_the_last_batches_arrive_although_the_daemon_closes_right_after() -> None:
+    """close() publishes what is queued before the session goes: nothing lost on SIGTERM."""
+    port = free_port()
+    robot = "tail"
+    n_cycles = 2000
+    sess = open_session(loopback_connector(port))
+    seqs: list[tuple[int, int]] = []
+    last = threading.Event()
+
+    def on_batch(s: zenoh.Sample) -> None:
+        b = schema.decode_batch(s.payload.to_bytes())
+        seqs.append((b.seq_first, b.seq_last))
+        if b.seq_last == n_cycles - 1:
+            last.set()
+
+    _sub = sess.declare_subscriber(schema.telemetry_key(robot), on_batch)
+    out = CTX.Queue()
+    proc = CTX.Process(
+        target=_offer_then_close, args=(loopback_peer(port), robot, n_cycles, out), daemon=True
+    )
+    proc.start()
+    try:
+        stats = _get(out, "closed", 60)
+        proc.join(10)
+        assert stats["published"] == n_cycles and stats["dropped"] == 0
+        assert last.wait(5), (
+            f"the tail never arrived: got up to seq {max(s[1] for s in seqs) if seqs else None}"
+        )
+        assert sum(b - a + 1 for a, b in seqs) == n_cycles
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        close_session(sess)
+
+
 def _stall_subscriber(cfg: dict[str, Any], robot: str, ready: Any) -> None:
     sess = open_session(cfg)
     got = [0]
