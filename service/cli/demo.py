@@ -87,6 +87,14 @@ def hil_run(config: Path, out: Path, seconds: float, console: Console) -> int:
         )
         (out / "run.out").write_text(run.stdout + run.stderr)
         console.print(run.stdout.strip().splitlines()[-1] if run.stdout.strip() else run.stderr[-2000:])
+        faults = [ln for ln in run.stderr.splitlines() if ln.startswith("[fault]")]
+        if faults:
+            console.print(
+                f"[yellow]the HIL run ended in a fault[/yellow]: {faults[0].removeprefix('[fault] ')}. "
+                "The daemon did what its safety rules say (zero current, DISABLE). On a loaded "
+                "2-vCPU machine, three Python processes miss the 3-cycle FEEDBACK rule now and then: "
+                "see the README's Benchmarks section."
+            )
         return run.returncode
     finally:
         for proc in reversed(procs):
