@@ -36,6 +36,20 @@ def _rt_priority(text: str) -> int:
     return value
 
 
+def apply_rt_priority(prog: str, priority: int) -> bool:
+    """`--rt-priority` for the calling thread: True if applied or not asked; False (explained) if refused."""
+    if not priority:
+        return True
+    from service.rtsched import RealtimeUnavailable, apply_realtime
+
+    try:
+        print(f"{prog}: {apply_realtime(priority)}", flush=True)
+    except RealtimeUnavailable as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return False
+    return True
+
+
 def _add_rt(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--rt-priority",

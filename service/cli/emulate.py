@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import signal
-import sys
 import threading
 from types import FrameType
 
 from drivers.bus import open_bus
+from service.cli import apply_rt_priority
 from service.cli.sim import configured_faults, make_emulator
 from service.config import load_config
-from service.rtsched import RealtimeUnavailable, apply_realtime
 from virtual_bus.emulator import Emulator
 
 
@@ -35,6 +34,8 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides)
     cfg.emulator.faults.extend(args.faults)
     configured_faults(cfg)  # a bad --fault stops here, before the bus is opened
+    if not apply_rt_priority("mrm-hil emulate", args.rt_priority):
+        return 2
     bus = open_bus(cfg.bus.to_bus_config())
     emu = make_emulator(cfg, bus)
     stop = threading.Event()
@@ -51,14 +52,6 @@ def main(args: argparse.Namespace) -> int:
         f"time {emu.time_source}, seed {cfg.emulator.seed}",
         flush=True,
     )
-    if args.rt_priority:
-        try:
-            print(f"mrm-hil emulate: {apply_realtime(args.rt_priority)}", flush=True)
-        except (RealtimeUnavailable, ValueError) as exc:
-            print(f"mrm-hil emulate: {exc}", file=sys.stderr)
-            emu.arm.close()
-            bus.shutdown()
-            return 2
     emu.boot()
     try:
         emu.run(stop, on_second=_status)

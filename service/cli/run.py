@@ -12,10 +12,10 @@ import can
 from drivers.bus import open_bus
 from drivers.identity import IdentityMismatch
 from drivers.traffic_log import open_logged_bus
+from service.cli import apply_rt_priority
 from service.config import load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
 from service.loop import LoopEvent
-from service.rtsched import RealtimeUnavailable, apply_realtime
 from service.sample import TelemetrySink
 
 
@@ -67,12 +67,8 @@ def main(args: argparse.Namespace) -> int:
         )
         if telemetry is not None:
             telemetry.attach(loop)
-        if args.rt_priority:
-            try:
-                print(f"mrm-hil run: {apply_realtime(args.rt_priority)}", flush=True)
-            except (RealtimeUnavailable, ValueError) as exc:
-                print(f"mrm-hil run: {exc}", file=sys.stderr)
-                return 2
+        if not apply_rt_priority("mrm-hil run", args.rt_priority):  # after Zenoh's threads started
+            return 2
         if args.enable:
             err = loop.request_enable()
             if err:
