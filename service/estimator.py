@@ -136,3 +136,19 @@ class Estimator:
             arg = min(self._cfk * (x0 + dx), self._arg_max)
             out.append(math.tan(arg) * self._inv_cf - t)
         return np.array(out)
+
+
+def sample_interval_s(period_s: float, *, first: bool, wall: bool, cycles: int, elapsed_s: float) -> float:
+    """Time the encoders moved since the FEEDBACK of the previous estimate [s].
+
+    WHY not the nominal period: after missing FEEDBACK, or a cycle that started late, the counts
+    carry several periods of motion; divided by one period they read as a velocity spike that
+    trips the velocity limit (seen in real-time HIL after a 7-cycle gap: 2.3 rad/s at 0.1).
+    `wall`: modules sample when SYNC arrives, so the SYNC interval `elapsed_s` counts; otherwise
+    (lockstep) each SYNC is one period, `cycles` of them.
+    """
+    if first:
+        return period_s
+    if wall:
+        return max(elapsed_s, 0.1 * period_s)
+    return cycles * period_s

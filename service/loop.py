@@ -27,11 +27,11 @@ from drivers.joint_bus import CycleReadout, JointBus, identity_of
 from drivers.protocol import FaultFlag, ModuleState, NmtCommand
 from service.clock import Clock
 from service.controllers.base import Controller, JointStates, Reference
-from service.estimator import Estimator
+from service.estimator import Estimator, sample_interval_s
 from service.safety import Safety, Violation
 from service.sample import CycleSample, TelemetrySink
 from service.stats import CycleStats
-from service.trajectory import Approach
+from service.trajectory import Approach, through_approach
 
 REOPEN_BACKOFF_MIN_S = 0.1
 REOPEN_BACKOFF_MAX_S = 3.2
@@ -262,7 +262,12 @@ class ControlLoop:
             self.bus.nmt(NmtCommand.ENABLE)
             self.controller.reset()
             self.t_enabled_s = 0.0
-            self.approach = self._approach_from_here()
+            self.approach = Approach.from_position(
+                None if self._last_est is None else self._last_est.q_rad,
+                self.trajectory.sample(0.0),
+                threshold_rad=self.approach_threshold_rad,
+                speed_rad_s=self.approach_speed_rad_s,
+            )
             how = f", blending in over {self.approach.duration_s:.2f} s" if self.approach else ""
             self._set_state(RobotState.ENABLED, "enable requested" + how)
         start_s = time.perf_counter()
@@ -301,17 +306,14 @@ class ControlLoop:
         enabled = self.state is RobotState.ENABLED
         t = self.t_enabled_s
         ref = self.trajectory.sample(t)
-        if self.approach is not None and enabled:
-            if self.approach.active(t):
-                ref = self.approach.apply(ref, t)
-            else:
-                self.approach = None
+        if enabled:
+            ref, self.approach = through_approach(self.approach, ref, t)
         est = self._last_est
         if readout.complete:
             motor = [c for c in readout.motor_counts if c is not None]
             link = [c for c in readout.link_counts if c is not None]
             violations += self.safety.encoders(motor, link)
-            est = self.estimator.update(motor, link, self._tau_prev, self._estimator_dt(readout))
+            est = self.estimator.update(motor, link, self._tau_prev, self._sample_interval_s(readout))
             self._last_est = est
             self._est_cycle, self._est_sync_s = self.cycle, readout.sync_sent_s
         tau = self._tau_prev
@@ -406,27 +408,14 @@ class ControlLoop:
                 gc.unfreeze()
                 gc.enable()
 
-    def _estimator_dt(self, readout: CycleReadout) -> float:
-        """Time the encoders moved since the FEEDBACK of the last estimate [s].
-
-        WHY not the nominal period: after missing FEEDBACK, or a cycle that started late, the counts
-        carry several periods of motion; divided by one period they read as a velocity spike that
-        trips the velocity limit (seen in real-time HIL after a 7-cycle gap: 2.3 rad/s at 0.1).
-        """
-        if self._est_cycle < 0:
-            return self.period_s
-        if self.clock.wall:
-            return max(readout.sync_sent_s - self._est_sync_s, 0.1 * self.period_s)
-        return (self.cycle - self._est_cycle) * self.period_s
-
-    def _approach_from_here(self) -> Approach | None:
-        """An Approach when the arm is farther than the threshold from where the trajectory starts."""
-        if self._last_est is None:
-            return None
-        offset = self._last_est.q_rad - self.trajectory.sample(0.0).q_rad
-        if not np.all(np.isfinite(offset)) or float(np.max(np.abs(offset))) <= self.approach_threshold_rad:
-            return None
-        return Approach(offset, self.approach_speed_rad_s)
+    def _sample_interval_s(self, readout: CycleReadout) -> float:
+        return sample_interval_s(
+            self.period_s,
+            first=self._est_cycle < 0,
+            wall=self.clock.wall,
+            cycles=self.cycle - self._est_cycle,
+            elapsed_s=readout.sync_sent_s - self._est_sync_s,
+        )
 
     def tracking_summary(self) -> dict[str, object]:
         """Tracking RMS and max per joint [deg] over the enabled cycles so far."""

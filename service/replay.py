@@ -37,9 +37,9 @@ from drivers.unwrap import Unwrapper
 from service.config import MrmConfig
 from service.controllers.base import Controller, JointStates
 from service.daemon import joint_limits, make_configured_controller, plant_model
-from service.estimator import Estimator
+from service.estimator import Estimator, sample_interval_s
 from service.safety import Safety
-from service.trajectory import Approach, SineTrajectory
+from service.trajectory import Approach, SineTrajectory, through_approach
 
 __all__ = ["ReplayResult", "ReplaySummary", "replay"]
 
@@ -241,7 +241,12 @@ class _Replayer:
                 self.enables += 1
                 self.controller.reset()
                 self.t = 0.0
-                self.approach = self._approach_from_here()
+                self.approach = Approach.from_position(
+                    None if self.last_est is None else self.last_est.q_rad,
+                    self.trajectory.sample(0.0),
+                    threshold_rad=self.approach_threshold_rad,
+                    speed_rad_s=self.cfg.loop.approach_speed_rad_s,
+                )
         none_i: list[int | None] = [None] * self.n
         none_f: list[float | None] = [None] * self.n
         return _Cycle(seq, time_s, list(none_i), list(none_i), none_f)
@@ -263,17 +268,14 @@ class _Replayer:
         if complete:
             motor = [c for c in cycle.motor if c is not None]
             link = [c for c in cycle.link if c is not None]
-            est = self.estimator.update(motor, link, self.tau_prev, self._estimator_dt(cycle))
+            est = self.estimator.update(motor, link, self.tau_prev, self._sample_interval_s(cycle))
             self.last_est = est
             self.est_cycle, self.est_time_s = self.cycle_index, cycle.time_s
         self.cycle_index += 1
         tau, current = self.tau_prev, self.current_prev
         ref = self.trajectory.sample(t)
-        if self.approach is not None and enabled:
-            if self.approach.active(t):
-                ref = self.approach.apply(ref, t)
-            else:
-                self.approach = None
+        if enabled:
+            ref, self.approach = through_approach(self.approach, ref, t)
         if enabled and est is not None and not violations and not daemon_fault:
             tau = self.controller.step(t, self.dt, est, ref)
             verdict = self.safety.check(est.q_rad, est.dq_rad_s, tau / self.kt)
@@ -303,22 +305,15 @@ class _Replayer:
         self.rows_rec.append([math.nan if c is None else c for c in cycle.recorded])
         self.rows_rep.append(np.array(current, dtype=float))
 
-    def _estimator_dt(self, cycle: _Cycle) -> float:
-        """ControlLoop._estimator_dt, with the log's SYNC timestamps standing in for its clock."""
-        if self.est_cycle < 0:
-            return self.dt
-        if self.wall:
-            return max(cycle.time_s - self.est_time_s, 0.1 * self.dt)
-        return (self.cycle_index - self.est_cycle) * self.dt
-
-    def _approach_from_here(self) -> Approach | None:
-        """ControlLoop._approach_from_here."""
-        if self.last_est is None:
-            return None
-        offset = self.last_est.q_rad - self.trajectory.sample(0.0).q_rad
-        if not np.all(np.isfinite(offset)) or float(np.max(np.abs(offset))) <= self.approach_threshold_rad:
-            return None
-        return Approach(offset, self.cfg.loop.approach_speed_rad_s)
+    def _sample_interval_s(self, cycle: _Cycle) -> float:
+        """As ControlLoop, with the log's SYNC timestamps standing in for its clock."""
+        return sample_interval_s(
+            self.dt,
+            first=self.est_cycle < 0,
+            wall=self.wall,
+            cycles=self.cycle_index - self.est_cycle,
+            elapsed_s=cycle.time_s - self.est_time_s,
+        )
 
     def result(self, files: list[str]) -> ReplayResult:
         n = self.n

@@ -13,7 +13,7 @@ import numpy as np
 from service.controllers.base import F64, Reference
 from service.controllers.params import TrajectoryParams
 
-__all__ = ["Approach", "SineTrajectory", "TrajectoryParams"]
+__all__ = ["Approach", "SineTrajectory", "TrajectoryParams", "through_approach"]
 
 
 class SineTrajectory:
@@ -71,6 +71,19 @@ class Approach:
         # A quintic's peak slope is 15/8 of the mean: T = 1.875 |Δ| / v.
         self.duration_s = max(min_duration_s, 1.875 * float(np.max(np.abs(self.offset_rad))) / speed_rad_s)
 
+    @classmethod
+    def from_position(
+        cls, q_rad: F64 | None, start: Reference, *, threshold_rad: float, speed_rad_s: float
+    ) -> Approach | None:
+        """An Approach when the arm (q_rad; None: not known yet) is farther than threshold from the
+        trajectory's start."""
+        if q_rad is None:
+            return None
+        offset = q_rad - start.q_rad
+        if not np.all(np.isfinite(offset)) or float(np.max(np.abs(offset))) <= threshold_rad:
+            return None
+        return cls(offset, speed_rad_s)
+
     def active(self, t_s: float) -> bool:
         return t_s < self.duration_s
 
@@ -85,3 +98,12 @@ class Approach:
         return Reference(
             q_rad=ref.q_rad + d * s, dq_rad_s=ref.dq_rad_s + d * ds, ddq_rad_s2=ref.ddq_rad_s2 + d * dds
         )
+
+
+def through_approach(
+    approach: Approach | None, ref: Reference, t_s: float
+) -> tuple[Reference, Approach | None]:
+    """`ref` blended while the approach lasts; the approach is dropped once it has ended."""
+    if approach is None or not approach.active(t_s):
+        return ref, None
+    return approach.apply(ref, t_s), approach
