@@ -18,14 +18,14 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 install: $(STAMP)
 
-# System packages the browser test needs (Debian chromium). Root only; the
-# browser test says loudly when they are missing instead of passing.
+# System packages tests need: Debian chromium (browser test), openssl (throwaway
+# TLS certificates). Root only; those tests say loudly when they are missing.
 sysdeps:
-	@if [ -x /usr/bin/chromium ]; then echo "chromium present"; \
+	@if [ -x /usr/bin/chromium ] && command -v openssl >/dev/null; then echo "chromium, openssl present"; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
-	  || echo "WARNING: could not install chromium: the browser test will fail"; \
-	else echo "WARNING: not root: chromium not installed, the browser test will fail"; fi
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium openssl >/dev/null) \
+	  || echo "WARNING: could not install chromium/openssl: the browser and TLS tests will fail"; \
+	else echo "WARNING: not root: chromium/openssl not installed, the browser and TLS tests will fail"; fi
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -38,8 +38,9 @@ from test_security import (
     SECURE_VIEWER,
     LoopStandIn,
     _make_ca,
-    _openssl,
     free_port,
+    make_key_and_csr,
+    sign_server_cert,
 )
 
 from service.telemetry import client, schema
@@ -68,22 +69,8 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> RouterPki:
         )
     d = tmp_path_factory.mktemp("router-pki")
     ca_key, ca_pem = _make_ca(d, "mrm-router-test-ca")
-    _openssl(
-        "req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-        "-subj", "/CN=localhost", "-keyout", "router.key", "-out", "router.csr",
-        cwd=d,
-    )  # fmt: skip
-    (d / "router.ext").write_text(  # v3 + subjectAltName: rustls and verify_name_on_connect need both
-        "subjectAltName=DNS:localhost,IP:127.0.0.1\n"
-        "basicConstraints=critical,CA:FALSE\n"
-        "keyUsage=critical,digitalSignature\n"
-        "extendedKeyUsage=serverAuth\n"
-    )
-    _openssl(
-        "x509", "-req", "-in", "router.csr", "-CA", ca_pem.name, "-CAkey", ca_key.name,
-        "-CAcreateserial", "-days", "2", "-extfile", "router.ext", "-out", "router.pem",
-        cwd=d,
-    )  # fmt: skip
+    make_key_and_csr(d, "router")
+    sign_server_cert(d, "router", ca_key, ca_pem, "router", "DNS:localhost,IP:127.0.0.1")
     return RouterPki(ca_pem, d / "router.pem", d / "router.key")
 
 

@@ -104,26 +104,39 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
     d = tmp_path_factory.mktemp("pki")
     ca_key, ca_pem = _make_ca(d, "mrm-test-ca")
     _, other_ca_pem = _make_ca(d, "mrm-other-ca")
+    make_key_and_csr(d, "daemon")
+    sign_server_cert(d, "daemon", ca_key, ca_pem, "daemon", "DNS:localhost,IP:127.0.0.1")
+    sign_server_cert(d, "daemon", ca_key, ca_pem, "elsewhere", "DNS:robot-pc")
+    return Pki(ca_pem, d / "daemon.pem", d / "daemon.key", other_ca_pem)  # + elsewhere.pem beside them
+
+
+def make_key_and_csr(d: Path, stem: str) -> None:
+    """STEM.key (P-256) and STEM.csr for CN=localhost in d."""
     _openssl(
         "req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-        "-subj", "/CN=localhost", "-keyout", "daemon.key", "-out", "daemon.csr",
+        "-subj", "/CN=localhost", "-keyout", f"{stem}.key", "-out", f"{stem}.csr",
         cwd=d,
     )  # fmt: skip
-    # The extension file matters: without -extfile openssl writes an X.509 v1 certificate, which
-    # Zenoh's TLS (rustls) refuses, and clients check the dialled address against subjectAltName.
-    for name, san in (("daemon", "DNS:localhost,IP:127.0.0.1"), ("elsewhere", "DNS:robot-pc")):
-        (d / f"{name}.ext").write_text(
-            f"subjectAltName={san}\n"
-            "basicConstraints=critical,CA:FALSE\n"
-            "keyUsage=critical,digitalSignature\n"
-            "extendedKeyUsage=serverAuth\n"
-        )
-        _openssl(
-            "x509", "-req", "-in", "daemon.csr", "-CA", ca_pem.name, "-CAkey", ca_key.name,
-            "-CAcreateserial", "-days", "2", "-extfile", f"{name}.ext", "-out", f"{name}.pem",
-            cwd=d,
-        )  # fmt: skip
-    return Pki(ca_pem, d / "daemon.pem", d / "daemon.key", other_ca_pem)  # + elsewhere.pem beside them
+
+
+def sign_server_cert(d: Path, csr_stem: str, ca_key: Path, ca_pem: Path, out_stem: str, san: str) -> Path:
+    """OUT_STEM.pem: the CA's signature on CSR_STEM.csr for subjectAltName `san`, valid 2 days.
+
+    The extension file matters: without -extfile openssl writes an X.509 v1 certificate, which
+    Zenoh's TLS (rustls) refuses, and clients check the dialled address against subjectAltName.
+    """
+    (d / f"{out_stem}.ext").write_text(
+        f"subjectAltName={san}\n"
+        "basicConstraints=critical,CA:FALSE\n"
+        "keyUsage=critical,digitalSignature\n"
+        "extendedKeyUsage=serverAuth\n"
+    )
+    _openssl(
+        "x509", "-req", "-in", f"{csr_stem}.csr", "-CA", ca_pem.name, "-CAkey", ca_key.name,
+        "-CAcreateserial", "-days", "2", "-extfile", f"{out_stem}.ext", "-out", f"{out_stem}.pem",
+        cwd=d,
+    )  # fmt: skip
+    return d / f"{out_stem}.pem"
 
 
 # --------------------------------------------------------------------------- the daemon side
