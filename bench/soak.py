@@ -74,28 +74,14 @@ def _wait_port(port: int, timeout_s: float = 20.0) -> None:
 
 def _zenoh_files(out: Path, port: int) -> tuple[Path, Path]:
     """A peer listening on a free loopback port for the daemon, and a client config for us."""
-    peer = out / "zenoh-peer.json5"
-    peer.write_text(
-        json.dumps(
-            {
-                "mode": "peer",
-                "scouting": {"multicast": {"enabled": False}},
-                "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-                "connect": {"endpoints": []},
-            }
-        )
-    )
-    client = out / "zenoh-client.json5"
-    client.write_text(
-        json.dumps(
-            {
-                "mode": "client",
-                "scouting": {"multicast": {"enabled": False}},
-                "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-            }
-        )
-    )
-    return peer, client
+    endpoint = [f"tcp/127.0.0.1:{port}"]
+    paths = []
+    for mode, links in (("peer", {"listen": {"endpoints": endpoint}, "connect": {"endpoints": []}}),
+                        ("client", {"connect": {"endpoints": endpoint}})):  # fmt: skip
+        path = out / f"zenoh-{mode}.json5"
+        path.write_text(json.dumps({"mode": mode, "scouting": {"multicast": {"enabled": False}}, **links}))
+        paths.append(path)
+    return paths[0], paths[1]
 
 
 def _start(name: str, argv: list[str], out: Path) -> Proc:
