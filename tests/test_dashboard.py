@@ -408,7 +408,7 @@ def test_save_segments_split_the_recording_without_losing_rows(tmp_path: Path) -
     dash = Proc(
         [
             PY, "-m", "dashboards.main", "dashboard", "--connect", f"tcp/127.0.0.1:{port}",
-            "--save", str(rrd), "--save-segment-min", "0.01", "--progress", "--flush-ms", "50",
+            "--save", str(rrd), "--save-segment-min", "0.02", "--progress", "--flush-ms", "50",
         ]
     )  # fmt: skip
     try:
@@ -417,7 +417,8 @@ def test_save_segments_split_the_recording_without_losing_rows(tmp_path: Path) -
         for payload in batches(0, 1000):
             daemon.pubs["mrm2"].put(payload)
         dash.wait_line(lambda s: progress_samples(s) >= 1000)
-        dash.wait_line(lambda s: "recording continues in" in s and "seg.001.rrd" in s)
+        # The next rotation after those samples were ingested (on a slow machine others came first).
+        dash.wait_line(lambda s: "recording continues in" in s)
         for payload in batches(1000, 1000):
             daemon.pubs["mrm2"].put(payload)
         dash.wait_line(lambda s: progress_samples(s) >= 2000)
@@ -432,8 +433,18 @@ def test_save_segments_split_the_recording_without_losing_rows(tmp_path: Path) -
     for seg in segments:
         verify = subprocess.run([RERUN, "rrd", "verify", str(seg)], env=ENV, capture_output=True, text=True)
         assert verify.returncode == 0, verify.stdout + verify.stderr
-        total += len(read_rows(seg, [ent])[ent])
+        total += _rows_or_zero(seg, ent)
     assert total == 2000
+
+
+def _rows_or_zero(rrd: Path, entity: str) -> int:
+    """Rows of `entity`; 0 for a segment that rotated before any sample arrived (no time index)."""
+    try:
+        return len(read_rows(rrd, [entity])[entity])
+    except ValueError as exc:
+        if "does not exist" not in str(exc):
+            raise
+        return 0
 
 
 def test_a_re_enable_is_not_a_restart_and_wall_time_keeps_running() -> None:
