@@ -4,18 +4,22 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
 from drivers.bus import BusConfig, open_bus
+from drivers.codec import encode_current_cmd, encode_nmt, encode_sync
 from drivers.joint_bus import JointBus
-from drivers.protocol import NmtCommand
+from drivers.protocol import FaultFlag, ModuleState, NmtCommand
 from service.cli.sim import Sim, make_emulator
 from service.config import MrmConfig, load_config
+from virtual_bus.emulator import Emulator
 from virtual_bus.hub import HubConfig, HubThread
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -205,3 +209,68 @@ def test_estimator_matches_true_torque_within_quantisation(tmp_path: Path) -> No
             bounds.append(sim.loop.estimator.quantisation_bound_nm(true_tau))
     err, bound = np.array(errors[50:]), np.array(bounds[50:])
     assert np.all(err <= bound), f"max error {err.max(axis=0)} vs bound {bound.min(axis=0)}"
+
+
+def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
+    """The emulator process stalls 70 ms while the host keeps commanding every 1 ms (bus times).
+
+    Real modules would have seen a command every millisecond, so their 20 ms watchdog must not
+    trip: each frame acts at its bus timestamp, not when the stalled process reads it. (Before,
+    the emulator caught up 70 ms of physics first and every enabled module tripped its watchdog.)
+    """
+    cfg = _cfg('emulator.time_source="wall"')
+    emu_bus = open_bus(BusConfig("virtual", "emu-stall-test"))
+    host = can.Bus(interface="virtual", channel="emu-stall-test", preserve_timestamps=True, ignore_config=True)
+    emu = make_emulator(cfg, emu_bus)
+    stalled, resume, stop = threading.Event(), threading.Event(), threading.Event()
+    stall_epoch_s: list[float] = []
+
+    def put(frame: tuple[int, bytes], at_s: float) -> None:
+        arbitration_id, data = frame
+        host.send(can.Message(timestamp=at_s, arbitration_id=arbitration_id, data=data, is_extended_id=False))
+
+    def stall_once_enabled(e: Emulator) -> None:  # the first tick after every module took a command
+        if not stall_epoch_s and all(t.last_applied_seq == 1 for t in e.twins):
+            stall_epoch_s.append(time.time())
+            stalled.set()
+            resume.wait(10)
+
+    emu.boot()
+    emu.add_tick_hook(stall_once_enabled)
+    now = time.time()
+    put(encode_nmt(NmtCommand.ENABLE), now)
+    put(encode_sync(1), now)
+    for m in emu.modules:
+        put(encode_current_cmd(m.node, 0.1, 1), now)
+    th = threading.Thread(target=emu.run, args=(stop,), daemon=True)
+    th.start()
+    commands = 60
+    try:
+        assert stalled.wait(10), "the modules never took their first command"
+        t0 = stall_epoch_s[0]
+        for seq in range(2, commands + 1):  # what the host sent while the emulator was stalled
+            at_s = t0 + seq * 1e-3
+            put(encode_sync(seq), at_s)
+            for m in emu.modules:
+                put(encode_current_cmd(m.node, 0.1, seq), at_s + 1e-5)
+        while time.time() < t0 + 0.070:  # the stall outlasts the frames' bus times (the stimulus)
+            time.sleep(0.005)
+        resume.set()
+        deadline = time.monotonic() + 10
+        expected = commands * (1 + len(emu.modules)) + 1
+        while emu.stats.frames_in < expected and time.monotonic() < deadline:
+            time.sleep(0.005)  # polling the emulator's counter with a deadline
+        assert emu.stats.frames_in >= expected
+    finally:
+        resume.set()
+        stop.set()
+        th.join(10)
+        emu.arm.close()
+        emu_bus.shutdown()
+        host.shutdown()
+    for twin in emu.twins:
+        assert twin.last_applied_seq == commands, f"node {twin.node} applied up to seq {twin.last_applied_seq}"
+    for tr in emu.transitions:
+        if tr.new is ModuleState.FAULT:  # only once the commands stopped, 20 ms after the last one
+            assert tr.faults & FaultFlag.WATCHDOG
+            assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205

@@ -4,7 +4,8 @@ Two time sources:
 - `sync`: every SYNC advances exactly one control period (after the FEEDBACK reply,
   so a command computed from the samples at t_k acts from t_k+1, like the real bus).
   Deterministic and as fast as the CPU allows.
-- `wall`: physics follows the monotonic clock; commands act when they arrive.
+- `wall`: physics follows the monotonic clock; a frame acts at its bus timestamp (when the bus
+  carried it), so a stall of this process delays the replies but not the commands' effect.
 """
 
 from __future__ import annotations
@@ -242,12 +243,21 @@ class Emulator:
         """Serve until `stop` is set; `sync` blocks on frames, `wall` follows the monotonic clock."""
         step_s = self.arm.step_s
         wall0 = time.monotonic()
+        epoch_minus_monotonic_s = time.time() - wall0  # bus timestamps are epoch seconds
         sim0 = self.now_s
         next_report = wall0 + 1.0
         while not stop.is_set():
             if self.time_source == "wall":
                 msg = self.bus.recv(timeout=step_s)
-                lag = (time.monotonic() - wall0) - (self.now_s - sim0)
+                until = time.monotonic()
+                if msg is not None:
+                    # A frame acts at the time the bus carried it, not when this process got
+                    # round to reading it: a stall of the emulator must not look like a host
+                    # that stopped commanding (the watchdogs would trip) or move when a
+                    # command took effect. Never ahead of now; a frame older than the physics
+                    # (or with no timestamp) acts at once.
+                    until = min(until, msg.timestamp - epoch_minus_monotonic_s)
+                lag = (until - wall0) - (self.now_s - sim0)
                 # Catch up step by step: the twins tick (and their watchdogs run) in between.
                 for _ in range(int(lag / step_s)):
                     self._advance(step_s)
