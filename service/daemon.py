@@ -43,7 +43,6 @@ def make_configured_controller(cfg: MrmConfig, name: str | None = None) -> Contr
 
 
 def joint_limits(cfg: MrmConfig) -> list[JointLimits]:
-    period = cfg.loop.period_s
     return [
         JointLimits(
             m.name,
@@ -54,8 +53,9 @@ def joint_limits(cfg: MrmConfig) -> list[JointLimits]:
             m.dq_max_rad_s,
             motor_rad_per_count=2 * math.pi / m.motor_counts_per_rev / m.gear_ratio,
             link_rad_per_count=2 * math.pi / (1 << m.link_bits),
-            # four times what the velocity limit allows in one period, plus two motor counts
-            max_jump_rad=4 * m.dq_max_rad_s * period + 4 * math.pi / m.motor_counts_per_rev / m.gear_ratio,
+            # four times what the velocity limit allows, plus two motor counts
+            max_jump_rad_s=4 * m.dq_max_rad_s,
+            jump_slack_rad=4 * math.pi / m.motor_counts_per_rev / m.gear_ratio,
             max_torsion_rad=m.max_torsion_mrad * 1e-3,
         )
         for m in cfg.modules

@@ -312,8 +312,9 @@ class ControlLoop:
         if readout.complete:
             motor = [c for c in readout.motor_counts if c is not None]
             link = [c for c in readout.link_counts if c is not None]
-            violations += self.safety.encoders(motor, link)
-            est = self.estimator.update(motor, link, self._tau_prev, self._sample_interval_s(readout))
+            interval_s = self._sample_interval_s(readout)
+            violations += self.safety.encoders(motor, link, interval_s)
+            est = self.estimator.update(motor, link, self._tau_prev, interval_s)
             self._last_est = est
             self._est_cycle, self._est_sync_s = self.cycle, readout.sync_sent_s
         tau = self._tau_prev

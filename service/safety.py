@@ -26,7 +26,8 @@ class JointLimits:
     dq_max_rad_s: float
     motor_rad_per_count: float = 0.0  # link radians per motor count (2π / cpr / γ)
     link_rad_per_count: float = 0.0
-    max_jump_rad: float = math.inf  # per cycle, either encoder
+    max_jump_rad_s: float = math.inf  # either encoder: the fastest plausible move [link rad/s] ...
+    jump_slack_rad: float = 0.0  # ... plus this (quantisation), over the time between two samples
     max_torsion_rad: float = math.inf  # |q_link − θ_m/γ| beyond what the drive can carry
 
 
@@ -74,10 +75,14 @@ class Safety:
     def missing_streak(self, index: int) -> int:
         return self._missing[index]
 
-    def encoders(self, motor_counts: Sequence[int], link_counts: Sequence[int]) -> list[Violation]:
-        """Implausible encoder data: a jump no joint can make in one cycle, or a torsion no drive carries.
+    def encoders(
+        self, motor_counts: Sequence[int], link_counts: Sequence[int], interval_s: float
+    ) -> list[Violation]:
+        """Implausible encoder data: a jump no joint can make in `interval_s`, or a torsion no drive carries.
 
-        A stuck motor encoder shows up as a growing torsion while the link moves.
+        `interval_s` is the time since the previous sample (one period, or more after missing
+        FEEDBACK or a late cycle): judged per period, the motion over a legitimate gap read as a
+        glitch. A stuck motor encoder shows up as a growing torsion while the link moves.
         """
         out: list[Violation] = []
         prev = self._prev_counts
@@ -91,8 +96,12 @@ class Safety:
                     abs(m - prev[0][i]) * lim.motor_rad_per_count,
                     abs(k - prev[1][i]) * lim.link_rad_per_count,
                 )
-                if jump > lim.max_jump_rad:
-                    out.append(Violation(lim.node, "encoder", f"jump of {jump * 1e3:.2f} mrad in one cycle"))
+                if jump > lim.max_jump_rad_s * interval_s + lim.jump_slack_rad:
+                    out.append(
+                        Violation(
+                            lim.node, "encoder", f"jump of {jump * 1e3:.2f} mrad in {interval_s * 1e3:.1f} ms"
+                        )
+                    )
         self._prev_counts = (list(motor_counts), list(link_counts))
         return out
 

@@ -220,7 +220,9 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
     """
     cfg = _cfg('emulator.time_source="wall"')
     emu_bus = open_bus(BusConfig("virtual", "emu-stall-test"))
-    host = can.Bus(interface="virtual", channel="emu-stall-test", preserve_timestamps=True, ignore_config=True)
+    host = can.Bus(
+        interface="virtual", channel="emu-stall-test", preserve_timestamps=True, ignore_config=True
+    )
     emu = make_emulator(cfg, emu_bus)
     stalled, resume, stop = threading.Event(), threading.Event(), threading.Event()
     stall_epoch_s: list[float] = []
@@ -269,7 +271,7 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
         emu_bus.shutdown()
         host.shutdown()
     for twin in emu.twins:
-        assert twin.last_applied_seq == commands, f"node {twin.node} applied up to seq {twin.last_applied_seq}"
+        assert twin.last_applied_seq == commands, f"node {twin.node} stopped at seq {twin.last_applied_seq}"
     for tr in emu.transitions:
         if tr.new is ModuleState.FAULT:  # only once the commands stopped, 20 ms after the last one
             assert tr.faults & FaultFlag.WATCHDOG

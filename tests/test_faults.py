@@ -25,6 +25,7 @@ from service.cli.sim import Sim, make_emulator
 from service.config import load_config
 from service.loop import RobotState
 from service.recording import RecordingSink
+from service.safety import JointLimits, Safety
 from virtual_bus.faults import Fault, FlakyBus
 from virtual_bus.hub import HubConfig, HubThread
 
@@ -158,6 +159,22 @@ def test_encoder_jump_faults_in_one_cycle() -> None:
         sim.emulator.faults.add(Fault("encoder_jump", 1, sim.emulator.now_s, counts=5000))
         assert _until(sim, lambda: sim.loop.state is RobotState.FAULT, 5) == 1
         assert "encoder" in sim.loop.fault_cause
+
+
+def test_encoder_jump_limit_scales_with_the_time_since_the_previous_sample() -> None:
+    """10 mrad is a glitch within one period but a legitimate move over a 5 ms gap (missing
+    FEEDBACK or a late cycle): judged per period, real-time HIL faulted on such gaps."""
+    lim = JointLimits(
+        "joint1", 1, 2.0, -1.0, 1.0, 2.0, motor_rad_per_count=1e-5, link_rad_per_count=1e-5,
+        max_jump_rad_s=8.0, jump_slack_rad=2e-5,
+    )  # fmt: skip
+    after_gap, within_period = Safety([lim]), Safety([lim])
+    for safety in (after_gap, within_period):
+        assert safety.encoders([0], [0], 1e-3) == []
+    assert after_gap.encoders([1000], [1000], 5e-3) == []
+    (v,) = within_period.encoders([1000], [1000], 1e-3)
+    assert (v.node, v.cause) == (1, "encoder")
+    assert "10.00 mrad in 1.0 ms" in v.detail
 
 
 def test_stuck_encoder_while_moving_faults() -> None:
