@@ -217,7 +217,8 @@ def main() -> None:
     r = hil(args.seconds, args.telemetry, args.port, args.rt_priority, args.overrides, args.storm_hz)
     period, late, latency, compute = r.period, r.late, r.latency, r.compute
     jitter = np.abs(period - PERIOD)
-    budget = PERIOD * (1 - 0.8)  # what is left of the period after the feedback window
+    window = load_config(ROOT / "config" / "mrm2.toml", args.overrides).loop.feedback_deadline_fraction
+    budget = PERIOD * (1 - window)  # what is left of the period after the feedback window
     overrun = int(np.count_nonzero(compute > budget))  # misses the daemon's own work caused
     sched = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
     sets = " ".join(args.overrides)
@@ -240,6 +241,16 @@ def main() -> None:
         print(f"  [{e.kind}] {e.message}")
     ratio = np.percentile(late, 99) / max(np.percentile(fl, 99), 1e-9)
     print(f"p99 wake lateness daemon / floor = {ratio:.2f}")
+    # The goals as docs/design reads them on a shared VM: within 1.5x the floor, and < 0.1 % of
+    # cycles where the daemon's own work (not the bus round trip) overran; plus the issue's own.
+    own = overrun / max(len(latency), 1)
+    p99_jitter = np.percentile(jitter, 99)
+    print(
+        f"goals: p99 lateness <= 1.5x floor: {'met' if ratio <= 1.5 else 'NOT met'} ({ratio:.2f}x); "
+        f"own-work misses < 0.1 %: {'met' if own < 1e-3 else 'NOT met'} ({own:.3%}); "
+        f"p99 jitter <= 200 µs: {'met' if p99_jitter <= 2e-4 else 'NOT met'} ({p99_jitter * 1e6:.0f} µs); "
+        f"all misses < 0.1 %: {'met' if r.misses < 1e-3 * r.cycles else 'NOT met'}"
+    )
 
 
 if __name__ == "__main__":

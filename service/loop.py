@@ -115,6 +115,7 @@ class ControlLoop:
         self._last_est: JointStates | None = None
         self._est_cycle = -1  # cycle and SYNC time of the FEEDBACK the estimate was last updated from
         self._est_sync_s = 0.0
+        self._commands_sent_s = 0.0  # perf_counter time the last command of this cycle left
         self.commands: Callable[[ControlLoop], None] | None = None  # drains remote commands each cycle
         self.reopen_bus = reopen_bus
         self.bus_trouble = False  # faulted because the bus refused frames: try to reopen it
@@ -286,7 +287,7 @@ class ControlLoop:
         violations = self.safety.feedback(readout.missing_nodes)
         violations += self._module_events(readout.events)
         sample = self._compute(readout, violations)
-        done_s = time.perf_counter()
+        done_s = self._commands_sent_s  # the deadline is for the commands, not the telemetry sample
         latency_s = done_s - readout.sync_sent_s
         missed = done_s > self.clock.deadline_s()
         period_s = self.stats.record(
@@ -345,6 +346,7 @@ class ControlLoop:
         else:
             self._tau_prev, self._current_prev = self._zero, self._zero
             tau, current = self._zero, self._zero
+        self._commands_sent_s = time.perf_counter()
         return self._sample(readout, est, ref, tau, current)
 
     def _sample(
