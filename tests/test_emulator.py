@@ -276,3 +276,39 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
         if tr.new is ModuleState.FAULT:  # only once the commands stopped, 20 ms after the last one
             assert tr.faults & FaultFlag.WATCHDOG
             assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
+
+
+def test_a_reply_the_host_would_take_for_a_later_cycle_is_withheld() -> None:
+    """Wall time: a SYNC read more than a period after the bus carried it gets no FEEDBACK (it could
+    only reach the host after its next SYNC and pass as that cycle's sample: FEEDBACK has no seq)."""
+    cfg = _cfg('emulator.time_source="wall"')
+    emu_bus = open_bus(BusConfig("virtual", "emu-late-test"))
+    host = open_bus(BusConfig("virtual", "emu-late-test"))
+    emu = make_emulator(cfg, emu_bus)
+    try:
+        emu.boot()
+        while host.recv(0.0) is not None:  # boot frames
+            pass
+
+        def answered(sync_timestamp: float) -> set[int]:
+            arbitration_id, data = encode_sync(1)
+            emu.handle(
+                can.Message(
+                    timestamp=sync_timestamp, arbitration_id=arbitration_id, data=data, is_extended_id=False
+                )
+            )
+            ids = set()
+            while (msg := host.recv(0.0)) is not None:
+                ids.add(msg.arbitration_id)
+            return ids
+
+        feedback = {0x180 + m.node for m in emu.modules}
+        assert answered(time.time() - 5 * cfg.loop.period_s) & feedback == set()
+        assert emu.stats.late_feedback_withheld == len(feedback)
+        assert answered(time.time()) >= feedback  # read at once: answered
+        assert answered(0.0) >= feedback  # an interface without timestamps: never withheld
+        assert emu.stats.late_feedback_withheld == len(feedback)
+    finally:
+        emu.arm.close()
+        emu_bus.shutdown()
+        host.shutdown()

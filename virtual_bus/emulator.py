@@ -5,7 +5,8 @@ Two time sources:
   so a command computed from the samples at t_k acts from t_k+1, like the real bus).
   Deterministic and as fast as the CPU allows.
 - `wall`: physics follows the monotonic clock; a frame acts at its bus timestamp (when the bus
-  carried it), so a stall of this process delays the replies but not the commands' effect.
+  carried it), so a stall of this process delays the replies but not the commands' effect, and
+  a reply that could only arrive after the host's next SYNC is withheld (`_reply_too_late`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from dataclasses import dataclass, field
 import can
 
 from drivers.identity import ModuleIdentity
-from drivers.protocol import DLC, SYNC_ID, FaultFlag, ModuleState
+from drivers.protocol import DLC, FEEDBACK_BASE, SYNC_ID, FaultFlag, ModuleState
 from virtual_bus.arm import Arm, ArmState
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.faults import FaultInjector
@@ -52,6 +53,7 @@ class EmulatorStats:
     frames_out: int = 0
     syncs: int = 0
     send_errors: int = 0
+    late_feedback_withheld: int = 0  # wall time: replies to a SYNC more than a period old (see handle)
 
 
 class _JointPort:
@@ -122,6 +124,11 @@ class Emulator:
         ]
         self._tick_hooks: list[Callable[[Emulator], None]] = []
         self._states = [t.state for t in self.twins]
+        self._epoch_minus_monotonic_s = time.time() - time.monotonic()  # bus timestamps are epoch s
+
+    def _bus_time_s(self, msg: can.Message) -> float | None:
+        """When the bus carried `msg`, on the monotonic clock (None: the interface gave no time)."""
+        return msg.timestamp - self._epoch_minus_monotonic_s if msg.timestamp > 0.0 else None
 
     def _note_transitions(self) -> None:
         for i, twin in enumerate(self.twins):
@@ -221,14 +228,33 @@ class Emulator:
         now = self.now_s
         if self.time_source == "sync":
             self._latched = None
+        withhold = self._reply_too_late(msg)
         for twin in self.twins:
             if self.faults.faults and self.faults.unplugged(twin.node, now):
                 continue  # an unplugged module hears nothing
-            self._send_all(twin.handle(msg.arbitration_id, data, now), twin.node)
+            frames = twin.handle(msg.arbitration_id, data, now)
+            if withhold:
+                kept = [f for f in frames if f[0] != FEEDBACK_BASE + twin.node]
+                self.stats.late_feedback_withheld += len(frames) - len(kept)
+                frames = kept
+            self._send_all(frames, twin.node)
         self._note_transitions()
         if self.time_source == "sync" and msg.arbitration_id == SYNC_ID and len(data) == DLC["SYNC"]:
             self.stats.syncs += 1
             self._advance(self.period_s)
+
+    def _reply_too_late(self, msg: can.Message) -> bool:
+        """Wall time: is this a SYNC the bus carried more than a period ago (this process stalled)?
+
+        Real modules answer within microseconds. A reply this late would reach the host after
+        its next SYNC, and FEEDBACK carries no sequence number, so the host would take the old
+        sample for the new cycle (a velocity spike the safety rules then fault on). Withheld, it
+        counts as what it is for the host: a missing reply.
+        """
+        if self.time_source != "wall" or msg.arbitration_id != SYNC_ID:
+            return False
+        bus_s = self._bus_time_s(msg)
+        return bus_s is not None and time.monotonic() - bus_s > self.period_s
 
     def poll(self) -> int:
         """Handle every frame already queued (non-blocking). Lockstep co-simulation calls this."""
@@ -243,20 +269,20 @@ class Emulator:
         """Serve until `stop` is set; `sync` blocks on frames, `wall` follows the monotonic clock."""
         step_s = self.arm.step_s
         wall0 = time.monotonic()
-        epoch_minus_monotonic_s = time.time() - wall0  # bus timestamps are epoch seconds
         sim0 = self.now_s
         next_report = wall0 + 1.0
         while not stop.is_set():
             if self.time_source == "wall":
                 msg = self.bus.recv(timeout=step_s)
                 until = time.monotonic()
-                if msg is not None:
+                bus_s = None if msg is None else self._bus_time_s(msg)
+                if bus_s is not None:
                     # A frame acts at the time the bus carried it, not when this process got
                     # round to reading it: a stall of the emulator must not look like a host
                     # that stopped commanding (the watchdogs would trip) or move when a
                     # command took effect. Never ahead of now; a frame older than the physics
                     # (or with no timestamp) acts at once.
-                    until = min(until, msg.timestamp - epoch_minus_monotonic_s)
+                    until = min(until, bus_s)
                 lag = (until - wall0) - (self.now_s - sim0)
                 # Catch up step by step: the twins tick (and their watchdogs run) in between.
                 for _ in range(int(lag / step_s)):
