@@ -34,12 +34,13 @@ from service.rtsched import apply_realtime
 from service.sample import TelemetrySink
 
 ROOT = Path(__file__).resolve().parents[1]
-PERIOD = 1e-3
+CONFIG = ROOT / "config" / "mrm2.toml"
+EMULATOR_LOG = ROOT / "out" / "bench_realtime_emulator.log"
 
 
-def floor(seconds: float) -> np.ndarray:
-    clock = RealtimeClock(PERIOD, 2e-4)
-    n = round(seconds / PERIOD)
+def floor(seconds: float, period_s: float, spin_s: float) -> np.ndarray:
+    clock = RealtimeClock(period_s, spin_s)
+    n = round(seconds / period_s)
     late = np.zeros(n)
     gc.collect()
     gc.disable()
@@ -120,7 +121,7 @@ def hil(
     seconds: float, telemetry: bool, port: int, rt: int, overrides: list[str], storm_hz: float = 0.0
 ) -> HilRun:
     base = [f"bus.port={port}", "loop.missing_cycles_limit=100"]
-    cfg = load_config(ROOT / "config" / "mrm2.toml", [*base, *overrides])
+    cfg = load_config(CONFIG, [*base, *overrides])
     py = [sys.executable, "-m", "service.cli"]
     bus = subprocess.Popen(
         [*py, "bus", "--port", str(port), "--rt-priority", str(max(rt - 5, 0))],
@@ -131,10 +132,11 @@ def hil(
     emu_rt = str(max(rt - 10, 0))
     try:
         _wait_port(port)
-        emu = subprocess.Popen(
+        EMULATOR_LOG.parent.mkdir(exist_ok=True)
+        emu = subprocess.Popen(  # its status lines (late= counts withheld replies) go to the log
             [*py, "emulate", "--time", "wall", "--set", f"bus.port={port}", "--rt-priority", emu_rt],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
+            stdout=EMULATOR_LOG.open("w"),
+            stderr=subprocess.STDOUT,
         )
         sink: TelemetrySink = RecordingSink(round(seconds * 1000) + 10, len(cfg.modules))
         tel = None
@@ -211,18 +213,20 @@ def main() -> None:
         return
     if args.rt_priority:
         apply_realtime(args.rt_priority)
-    fl = floor(args.seconds)
+    cfg = load_config(CONFIG, args.overrides)
+    period_s = cfg.loop.period_s
+    fl = floor(args.seconds, period_s, cfg.loop.spin_s)
     if args.rt_priority:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # Zenoh threads start normal
     r = hil(args.seconds, args.telemetry, args.port, args.rt_priority, args.overrides, args.storm_hz)
     period, late, latency, compute = r.period, r.late, r.latency, r.compute
-    jitter = np.abs(period - PERIOD)
-    window = load_config(ROOT / "config" / "mrm2.toml", args.overrides).loop.feedback_deadline_fraction
-    budget = PERIOD * (1 - window)  # what is left of the period after the feedback window
+    jitter = np.abs(period - period_s)
+    budget = period_s * (1 - cfg.loop.feedback_deadline_fraction)  # the period after the feedback window
     overrun = int(np.count_nonzero(compute > budget))  # misses the daemon's own work caused
     sched = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
     sets = " ".join(args.overrides)
-    print(f"{args.seconds:g} s at 1 kHz, telemetry {'on' if args.telemetry else 'off'}, {sched} {sets}")
+    telemetry = "on" if args.telemetry else "off"
+    print(f"{args.seconds:g} s at {1 / period_s:g} Hz, telemetry {telemetry}, {sched} {sets}")
     print(f"floor  wake lateness   {pct(fl)}   > 0.5 ms late: {np.mean(fl > 5e-4):.2%}")
     print(f"daemon wake lateness   {pct(late)}   > 0.5 ms late: {np.mean(late > 5e-4):.2%}")
     print(f"daemon period jitter   {pct(jitter)}")
@@ -237,12 +241,16 @@ def main() -> None:
         f"foreign frames {r.foreign}, malformed {r.malformed} (storm {args.storm_hz:g} Hz); "
         f"tracking RMS over enabled cycles {r.tracking_rms_deg} °"
     )
+    status = [line for line in EMULATOR_LOG.read_text().splitlines() if line.startswith("t=")]
+    if status:
+        print(f"emulator, last status line: {status[-1]}")
     for e in r.events:
         print(f"  [{e.kind}] {e.message}")
     ratio = np.percentile(late, 99) / max(np.percentile(fl, 99), 1e-9)
     print(f"p99 wake lateness daemon / floor = {ratio:.2f}")
-    # The goals as docs/design reads them on a shared VM: within 1.5x the floor, and < 0.1 % of
-    # cycles where the daemon's own work (not the bus round trip) overran; plus the issue's own.
+    # The goals as the project's design notes read them on a shared VM: within 1.5x the floor, and
+    # < 0.1 % of cycles where the daemon's own work (not the bus round trip) overran; then the
+    # issue's own (p99 jitter <= 200 us, misses < 0.1 %).
     own = overrun / max(len(latency), 1)
     p99_jitter = np.percentile(jitter, 99)
     print(

@@ -146,7 +146,7 @@ class _Replayer:
             [m.link_bits for m in cfg.modules],
         )
         self.trajectory = SineTrajectory.from_params(cfg.trajectory)
-        self.safety = Safety(joint_limits(cfg), cfg.loop.missing_cycles_limit)
+        self.safety = Safety(joint_limits(cfg), cfg.loop.missing_cycles_limit, cfg.loop.period_s)
         self.unwrap_motor = [Unwrapper() for _ in self.nodes]
         self.unwrap_link = [Unwrapper() for _ in self.nodes]
         self.zero = np.zeros(self.n)
@@ -268,7 +268,9 @@ class _Replayer:
         if complete:
             motor = [c for c in cycle.motor if c is not None]
             link = [c for c in cycle.link if c is not None]
-            est = self.estimator.update(motor, link, self.tau_prev, self._sample_interval_s(cycle))
+            interval_s = self._sample_interval_s(cycle)
+            violations += self.safety.encoders(motor, link, interval_s)
+            est = self.estimator.update(motor, link, self.tau_prev, interval_s)
             self.last_est = est
             self.est_cycle, self.est_time_s = self.cycle_index, cycle.time_s
         self.cycle_index += 1

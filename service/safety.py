@@ -46,9 +46,14 @@ class SafetyVerdict:
 
 
 class Safety:
-    def __init__(self, limits: Sequence[JointLimits], missing_cycles_limit: int = 3) -> None:
+    def __init__(
+        self, limits: Sequence[JointLimits], missing_cycles_limit: int = 3, period_s: float = math.inf
+    ) -> None:
         self.limits = tuple(limits)
         self.missing_cycles_limit = missing_cycles_limit
+        # a jump is never judged over more than the FEEDBACK gap the loop tolerates: a long stall
+        # must not excuse any jump
+        self.max_jump_window_s = missing_cycles_limit * period_s
         self._limit_a = np.array([lim.current_limit_a for lim in self.limits])
         self._missing = [0] * len(self.limits)
         self.clamp_count = 0
@@ -81,10 +86,12 @@ class Safety:
         """Implausible encoder data: a jump no joint can make in `interval_s`, or a torsion no drive carries.
 
         `interval_s` is the time since the previous sample (one period, or more after missing
-        FEEDBACK or a late cycle): judged per period, the motion over a legitimate gap read as a
-        glitch. A stuck motor encoder shows up as a growing torsion while the link moves.
+        FEEDBACK or a late cycle; at most `max_jump_window_s` counts): judged per period, the
+        motion over a legitimate gap read as a glitch. A stuck motor encoder shows up as a growing
+        torsion while the link moves.
         """
         out: list[Violation] = []
+        window_s = min(interval_s, self.max_jump_window_s)
         prev = self._prev_counts
         for i, lim in enumerate(self.limits):
             m, k = motor_counts[i], link_counts[i]
@@ -96,7 +103,7 @@ class Safety:
                     abs(m - prev[0][i]) * lim.motor_rad_per_count,
                     abs(k - prev[1][i]) * lim.link_rad_per_count,
                 )
-                if jump > lim.max_jump_rad_s * interval_s + lim.jump_slack_rad:
+                if jump > lim.max_jump_rad_s * window_s + lim.jump_slack_rad:
                     out.append(
                         Violation(
                             lim.node, "encoder", f"jump of {jump * 1e3:.2f} mrad in {interval_s * 1e3:.1f} ms"

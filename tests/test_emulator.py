@@ -263,6 +263,8 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
         while emu.stats.frames_in < expected and time.monotonic() < deadline:
             time.sleep(0.005)  # polling the emulator's counter with a deadline
         assert emu.stats.frames_in >= expected
+        # the SYNCs the stalled emulator read late got no FEEDBACK: the host would misread it
+        assert emu.stats.late_feedback_withheld >= (commands - 1) * len(emu.modules)
     finally:
         resume.set()
         stop.set()
@@ -279,35 +281,44 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
 
 
 def test_a_reply_the_host_would_take_for_a_later_cycle_is_withheld() -> None:
-    """Wall time: a SYNC read more than a period after the bus carried it gets no FEEDBACK (it could
-    only reach the host after its next SYNC and pass as that cycle's sample: FEEDBACK has no seq)."""
+    """Wall time: a SYNC read after its reply deadline gets no FEEDBACK (it would reach the host after
+    its feedback window, or after its next SYNC and pass as that cycle's sample: FEEDBACK has no
+    seq). Ages come from the frames' own timestamps, whatever clock the interface stamps with."""
     cfg = _cfg('emulator.time_source="wall"')
     emu_bus = open_bus(BusConfig("virtual", "emu-late-test"))
     host = open_bus(BusConfig("virtual", "emu-late-test"))
     emu = make_emulator(cfg, emu_bus)
+    assert emu.reply_deadline_s == pytest.approx(cfg.loop.feedback_deadline_fraction * cfg.loop.period_s)
+    emu.reply_deadline_s = 0.1  # wide, so that a preempted test cannot turn "answered" into "late"
+    feedback = {0x180 + m.node for m in emu.modules}
     try:
         emu.boot()
         while host.recv(0.0) is not None:  # boot frames
             pass
 
-        def answered(sync_timestamp: float) -> set[int]:
+        def answered(timestamp: float, bus_s: float | None = None) -> bool:
             arbitration_id, data = encode_sync(1)
-            emu.handle(
-                can.Message(
-                    timestamp=sync_timestamp, arbitration_id=arbitration_id, data=data, is_extended_id=False
-                )
+            msg = can.Message(
+                timestamp=timestamp, arbitration_id=arbitration_id, data=data, is_extended_id=False
             )
+            emu.handle(msg, bus_s)
             ids = set()
-            while (msg := host.recv(0.0)) is not None:
-                ids.add(msg.arbitration_id)
-            return ids
+            while (reply := host.recv(0.0)) is not None:
+                ids.add(reply.arbitration_id)
+            return feedback <= ids
 
-        feedback = {0x180 + m.node for m in emu.modules}
-        assert answered(time.time() - 5 * cfg.loop.period_s) & feedback == set()
+        now = time.monotonic()
+        assert not answered(1.0, bus_s=now - 0.5)  # read 0.5 s after the bus carried it
         assert emu.stats.late_feedback_withheld == len(feedback)
-        assert answered(time.time()) >= feedback  # read at once: answered
-        assert answered(0.0) >= feedback  # an interface without timestamps: never withheld
-        assert emu.stats.late_feedback_withheld == len(feedback)
+        assert answered(1.0, bus_s=now - 0.01)
+        assert answered(0.0)  # an interface without timestamps: never withheld
+        # From the timestamps alone, on an adapter's clock (seconds since it opened): the first
+        # frame is the reference, one stamped 0.5 s before another read at once is late.
+        t0 = time.monotonic()
+        assert answered(12.0)
+        assert answered(12.0 + (time.monotonic() - t0))
+        assert not answered(12.0 + (time.monotonic() - t0) - 0.5)
+        assert emu.stats.late_feedback_withheld == 2 * len(feedback)
     finally:
         emu.arm.close()
         emu_bus.shutdown()

@@ -12,7 +12,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import can
@@ -25,7 +25,7 @@ from service.cli.sim import Sim, make_emulator
 from service.config import load_config
 from service.loop import RobotState
 from service.recording import RecordingSink
-from service.safety import JointLimits, Safety
+from service.safety import JointLimits, Safety, Violation
 from virtual_bus.faults import Fault, FlakyBus
 from virtual_bus.hub import HubConfig, HubThread
 
@@ -175,6 +175,30 @@ def test_encoder_jump_limit_scales_with_the_time_since_the_previous_sample() -> 
     (v,) = within_period.encoders([1000], [1000], 1e-3)
     assert (v.node, v.cause) == (1, "encoder")
     assert "10.00 mrad in 1.0 ms" in v.detail
+    # ... but never over more than the FEEDBACK gap the loop tolerates (3 periods here)
+    capped = Safety([lim], missing_cycles_limit=3, period_s=1e-3)
+    assert capped.encoders([0], [0], 1e-3) == []
+    (v,) = capped.encoders([3000], [3000], 0.1)  # 30 mrad: 8 rad/s × 3 ms + slack = 24 mrad
+    assert "30.00 mrad in 100.0 ms" in v.detail
+
+
+def test_the_loop_judges_encoder_jumps_over_the_whole_feedback_gap() -> None:
+    with _sim() as sim:
+        _enabled(sim)
+        seen: list[float] = []
+        judge = sim.loop.safety.encoders
+
+        def spy(motor: Sequence[int], link: Sequence[int], interval_s: float) -> list[Violation]:
+            seen.append(interval_s)
+            return judge(motor, link, interval_s)
+
+        sim.loop.safety.encoders = spy  # type: ignore[method-assign,assignment]
+        sim.emulator.faults.add(Fault("drop_feedback", 1, sim.emulator.now_s, duration_s=1.5e-3))
+        for _ in range(4):
+            sim.loop.run_once()
+        assert sim.loop.stats.missing_replies == 2
+        assert sim.loop.state is RobotState.ENABLED
+        assert seen == pytest.approx([3e-3, 1e-3])  # 2 cycles without a sample, then the gap's 3 periods
 
 
 def test_stuck_encoder_while_moving_faults() -> None:

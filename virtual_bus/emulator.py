@@ -24,6 +24,7 @@ from drivers.protocol import DLC, FEEDBACK_BASE, SYNC_ID, FaultFlag, ModuleState
 from virtual_bus.arm import Arm, ArmState
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.faults import FaultInjector
+from virtual_bus.frame_age import FrameAge
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,7 @@ class EmulatorStats:
     frames_out: int = 0
     syncs: int = 0
     send_errors: int = 0
-    late_feedback_withheld: int = 0  # wall time: replies to a SYNC more than a period old (see handle)
+    late_feedback_withheld: int = 0  # wall time: replies the host could only misread (_reply_too_late)
 
 
 class _JointPort:
@@ -100,6 +101,7 @@ class Emulator:
     period_s: float
     time_source: str = "sync"
     watchdog_s: float = 0.020
+    reply_deadline_s: float | None = None  # wall: no FEEDBACK to a SYNC older than this (None: 1 period)
     record_frames: bool = False
     stats: EmulatorStats = field(default_factory=EmulatorStats)
     frame_log: list[tuple[float, str, int, bytes]] = field(default_factory=list)
@@ -124,11 +126,15 @@ class Emulator:
         ]
         self._tick_hooks: list[Callable[[Emulator], None]] = []
         self._states = [t.state for t in self.twins]
-        self._epoch_minus_monotonic_s = time.time() - time.monotonic()  # bus timestamps are epoch s
+        self._frame_age = FrameAge()
+        if self.reply_deadline_s is None:
+            self.reply_deadline_s = self.period_s
 
-    def _bus_time_s(self, msg: can.Message) -> float | None:
+    def bus_time_s(self, msg: can.Message) -> float | None:
         """When the bus carried `msg`, on the monotonic clock (None: the interface gave no time)."""
-        return msg.timestamp - self._epoch_minus_monotonic_s if msg.timestamp > 0.0 else None
+        now = time.monotonic()
+        age = self._frame_age.age_s(msg.timestamp, now)
+        return None if age is None else now - age
 
     def _note_transitions(self) -> None:
         for i, twin in enumerate(self.twins):
@@ -218,7 +224,8 @@ class Emulator:
         for twin in self.twins:
             self._send_all(twin.boot(self.now_s), twin.node)
 
-    def handle(self, msg: can.Message) -> None:
+    def handle(self, msg: can.Message, bus_s: float | None = None) -> None:
+        """Act on one frame; `bus_s`: when the bus carried it (monotonic), if the caller knows."""
         self.stats.frames_in += 1
         data = bytes(msg.data)
         if self.record_frames:
@@ -228,7 +235,7 @@ class Emulator:
         now = self.now_s
         if self.time_source == "sync":
             self._latched = None
-        withhold = self._reply_too_late(msg)
+        withhold = self._reply_too_late(msg, bus_s)
         for twin in self.twins:
             if self.faults.faults and self.faults.unplugged(twin.node, now):
                 continue  # an unplugged module hears nothing
@@ -243,18 +250,20 @@ class Emulator:
             self.stats.syncs += 1
             self._advance(self.period_s)
 
-    def _reply_too_late(self, msg: can.Message) -> bool:
-        """Wall time: is this a SYNC the bus carried more than a period ago (this process stalled)?
+    def _reply_too_late(self, msg: can.Message, bus_s: float | None) -> bool:
+        """Wall time: is this a SYNC older than `reply_deadline_s` (this process stalled)?
 
-        Real modules answer within microseconds. A reply this late would reach the host after
-        its next SYNC, and FEEDBACK carries no sequence number, so the host would take the old
-        sample for the new cycle (a velocity spike the safety rules then fault on). Withheld, it
-        counts as what it is for the host: a missing reply.
+        Real modules answer within microseconds. A reply sent after the host's feedback window
+        closed is of no use to it for that cycle, and one that reaches it after its next SYNC is
+        taken for the new cycle's sample (FEEDBACK carries no sequence number): a velocity spike
+        the safety rules then fault on. Withheld, it counts as what it is: a missing reply.
         """
         if self.time_source != "wall" or msg.arbitration_id != SYNC_ID:
             return False
-        bus_s = self._bus_time_s(msg)
-        return bus_s is not None and time.monotonic() - bus_s > self.period_s
+        if bus_s is None:
+            bus_s = self.bus_time_s(msg)
+        assert self.reply_deadline_s is not None
+        return bus_s is not None and time.monotonic() - bus_s > self.reply_deadline_s
 
     def poll(self) -> int:
         """Handle every frame already queued (non-blocking). Lockstep co-simulation calls this."""
@@ -275,7 +284,9 @@ class Emulator:
             if self.time_source == "wall":
                 msg = self.bus.recv(timeout=step_s)
                 until = time.monotonic()
-                bus_s = None if msg is None else self._bus_time_s(msg)
+                if msg is None:  # a frame that came while this process was away from recv
+                    msg = self.bus.recv(timeout=0.0)
+                bus_s = None if msg is None else self.bus_time_s(msg)
                 if bus_s is not None:
                     # A frame acts at the time the bus carried it, not when this process got
                     # round to reading it: a stall of the emulator must not look like a host
@@ -288,9 +299,9 @@ class Emulator:
                 for _ in range(int(lag / step_s)):
                     self._advance(step_s)
             else:
-                msg = self.bus.recv(timeout=0.1)
+                msg, bus_s = self.bus.recv(timeout=0.1), None
             if msg is not None:
-                self.handle(msg)
+                self.handle(msg, bus_s)
             if on_second is not None and time.monotonic() >= next_report:
                 next_report += 1.0
                 on_second(self)
