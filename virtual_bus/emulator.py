@@ -4,9 +4,10 @@ Two time sources:
 - `sync`: every SYNC advances exactly one control period (after the FEEDBACK reply,
   so a command computed from the samples at t_k acts from t_k+1, like the real bus).
   Deterministic and as fast as the CPU allows.
-- `wall`: physics follows the monotonic clock; a frame acts at its bus timestamp (when the bus
-  carried it), so a stall of this process delays the replies but not the commands' effect, and
-  a reply that could only arrive after the host's next SYNC is withheld (`_reply_too_late`).
+- `wall`: physics follows the monotonic clock; a frame acts when the bus carried it (its age
+  from its timestamp, `FrameAge`), so a stall of this process delays the replies but not the
+  commands' effect, and no FEEDBACK answers a SYNC read after the host's feedback window
+  (`_reply_too_late`).
 """
 
 from __future__ import annotations
