@@ -87,29 +87,16 @@ def storm(port: int, rate_hz: float, seconds: float) -> None:
     DLC. (A random frame on a FEEDBACK ID with DLC 8 is a valid FEEDBACK: CAN cannot tell.)"""
     import random
 
-    import can
-
     from drivers.bus import BusConfig
-    from drivers.protocol import DLC
+    from virtual_bus.faults import storm_frame
 
-    bases = {0x080: DLC["EMCY"], 0x180: DLC["FEEDBACK"], 0x200: DLC["CURRENT_CMD"], 0x280: DLC["STATUS"]}
-    bases[0x700] = DLC["ANNOUNCE"]
-    own = {b + n: dlc for b, dlc in bases.items() for n in range(1, 128)}  # id → its one valid DLC
-    foreign = [i for i in range(0x800) if i not in own and i not in (0x000, 0x080)]
-    own_ids = sorted(own)
     rng = random.Random(7)
     bus = open_bus(BusConfig("socketcand", channel="vcan0", host="127.0.0.1", port=port))
     t0 = time.monotonic()
     k = 0
     while (now := time.monotonic() - t0) < seconds:
         for _ in range(int(now * rate_hz) - k):  # absolute schedule: bursts catch up after a stall
-            if rng.random() < 0.8:
-                fid, dlc = rng.choice(foreign), rng.randrange(9)
-            else:  # one of our IDs, any DLC but its own
-                fid = rng.choice(own_ids)
-                dlc = rng.choice([d for d in range(9) if d != own[fid]])
-            msg = can.Message(arbitration_id=fid, data=rng.randbytes(dlc))
-            msg.is_extended_id = False
+            msg = storm_frame(rng, wrong_dlc_share=0.2)
             bus.send(msg)
             k += 1
         time.sleep(5e-4)

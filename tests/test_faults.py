@@ -26,7 +26,7 @@ from service.config import load_config
 from service.loop import RobotState
 from service.recording import RecordingSink
 from service.safety import JointLimits, Safety, Violation
-from virtual_bus.faults import Fault, FlakyBus
+from virtual_bus.faults import Fault, FlakyBus, storm_frame
 from virtual_bus.hub import HubConfig, HubThread
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -272,8 +272,6 @@ def test_bus_off_is_reported_reopened_with_backoff_and_resumes_disabled() -> Non
 
 def test_random_frame_storm_is_counted_and_ignored() -> None:
     """10 foreign frames per 1 ms cycle (10 kHz): the run is bit-identical to a quiet one."""
-    ours = {0x000, 0x080} | {b + n for b in (0x080, 0x180, 0x200, 0x280, 0x700) for n in range(1, 128)}
-    foreign_ids = [i for i in range(0x800) if i not in ours]
     rng = random.Random(5)
     traces = []
     for storm in (False, True):
@@ -285,11 +283,7 @@ def test_random_frame_storm_is_counted_and_ignored() -> None:
                 for _ in range(1500):
                     if storm:
                         for _ in range(10):
-                            fid = rng.choice(foreign_ids)
-                            dlc = rng.randrange(9)
-                            noise.send(
-                                can.Message(arbitration_id=fid, data=rng.randbytes(dlc), is_extended_id=False)
-                            )
+                            noise.send(storm_frame(rng))
                     sim.loop.run_once()
                 foreign = sim.loop.bus.counters.foreign_frames
             finally:

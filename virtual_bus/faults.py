@@ -11,12 +11,23 @@ the wire, nothing more. Usable from config (`emulator.faults = ["..."]`), from t
 from __future__ import annotations
 
 import math
+import random
 from dataclasses import dataclass
 from typing import Literal
 
 import can
 
-from drivers.protocol import FEEDBACK_BASE, FaultFlag
+from drivers.protocol import (
+    ANNOUNCE_BASE,
+    CURRENT_CMD_BASE,
+    DLC,
+    EMCY_BASE,
+    FEEDBACK_BASE,
+    NMT_ID,
+    STATUS_BASE,
+    SYNC_ID,
+    FaultFlag,
+)
 
 FaultKind = Literal[
     "drop_feedback",
@@ -201,3 +212,31 @@ class FlakyBus(can.BusABC):
 
     def shutdown(self) -> None:
         """The wrapped bus stays open: a test reopens by wrapping it again."""
+
+
+# Every ID of this protocol (nodes 1..127) with the one DLC it may have, and every other 11-bit ID.
+_OWN_DLC = {
+    base + node: DLC[name]
+    for base, name in (
+        (EMCY_BASE, "EMCY"),
+        (FEEDBACK_BASE, "FEEDBACK"),
+        (CURRENT_CMD_BASE, "CURRENT_CMD"),
+        (STATUS_BASE, "STATUS"),
+        (ANNOUNCE_BASE, "ANNOUNCE"),
+    )
+    for node in range(1, 128)
+}
+_OWN_IDS = sorted(_OWN_DLC)
+_FOREIGN_IDS = [i for i in range(0x800) if i not in _OWN_DLC and i not in (NMT_ID, SYNC_ID)]
+
+
+def storm_frame(rng: random.Random, wrong_dlc_share: float = 0.0) -> can.Message:
+    """One frame of a random storm: a foreign ID with any DLC and data, or (with probability
+    `wrong_dlc_share`) one of our IDs with any DLC but its own. A random frame on our ID with
+    the right DLC would be a valid frame: CAN cannot tell, so the storm never sends one."""
+    if wrong_dlc_share > 0.0 and rng.random() < wrong_dlc_share:
+        fid = rng.choice(_OWN_IDS)
+        dlc = rng.choice([d for d in range(9) if d != _OWN_DLC[fid]])
+    else:
+        fid, dlc = rng.choice(_FOREIGN_IDS), rng.randrange(9)
+    return can.Message(arbitration_id=fid, data=rng.randbytes(dlc), is_extended_id=False)
