@@ -15,7 +15,6 @@ import argparse
 import gc
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dashboards.sinks import wait_port
 from drivers.bus import open_bus
 from service.clock import RealtimeClock
 from service.config import load_config
@@ -54,16 +54,6 @@ def floor(seconds: float, period_s: float, spin_s: float) -> np.ndarray:
 def pct(x: np.ndarray) -> str:
     p50, p99, p999 = np.percentile(x, [50, 99, 99.9]) * 1e6
     return f"p50 {p50:8.1f}  p99 {p99:8.1f}  p99.9 {p999:8.1f}  max {x.max() * 1e6:9.1f} µs"
-
-
-def _wait_port(port: int) -> None:
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError("hub did not start")
 
 
 @dataclass
@@ -118,7 +108,7 @@ def hil(
     emu = None
     emu_rt = str(max(rt - 10, 0))
     try:
-        _wait_port(port)
+        wait_port(port, 20.0)
         EMULATOR_LOG.parent.mkdir(exist_ok=True)
         emu = subprocess.Popen(  # its status lines (late= counts withheld replies) go to the log
             [*py, "emulate", "--time", "wall", "--set", f"bus.port={port}", "--rt-priority", emu_rt],

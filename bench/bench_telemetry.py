@@ -15,7 +15,6 @@ import argparse
 import gc
 import math
 import multiprocessing as mp
-import socket
 import threading
 import time
 from array import array
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from dashboards.sinks import free_port
 from service.sample import CycleSample, TelemetrySink
 from service.telemetry import schema
 from service.telemetry.publisher import ZenohTelemetry
@@ -32,12 +32,6 @@ from service.telemetry.session import close_session, loopback_connector, loopbac
 JOINTS = ("joint1", "joint2")
 NODES = 5
 PERIOD_S = 1e-3
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def sample(seq: int, t_s: float) -> CycleSample:

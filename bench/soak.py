@@ -17,10 +17,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -28,12 +26,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from procstat import cpu_s, rss_mb
+
+from dashboards.sinks import free_port, wait_port
 from service.telemetry.client import ctl_on, status_on
 from service.telemetry.session import close_session, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGE = os.sysconf("SC_PAGE_SIZE")
-TICK = os.sysconf("SC_CLK_TCK")
 
 
 @dataclass
@@ -46,30 +45,10 @@ class Proc:
 
     def sample(self, t_s: float) -> tuple[float, float]:
         """(RSS [MB], CPU time user+system [s]) from /proc."""
-        with open(f"/proc/{self.popen.pid}/statm") as f:
-            rss = int(f.read().split()[1]) * PAGE / 1e6
-        with open(f"/proc/{self.popen.pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        cpu = (int(fields[11]) + int(fields[12])) / TICK
+        rss, cpu = rss_mb(self.popen.pid), cpu_s(self.popen.pid)
         self.rss_mb.append(rss)
         self.t_s.append(t_s)
         return rss, cpu
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_port(port: int, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError(f"nothing listens on 127.0.0.1:{port}")
 
 
 def _zenoh_files(out: Path, port: int) -> tuple[Path, Path]:
@@ -134,7 +113,7 @@ def main() -> None:
     out: Path = args.out.resolve()  # config paths are relative to the config file, not here
     out.mkdir(parents=True, exist_ok=True)
     seconds = args.minutes * 60.0
-    bus_port, z_port = _free_port(), _free_port()
+    bus_port, z_port = free_port(), free_port()
     peer, client = _zenoh_files(out, z_port)
     rrd = out / "soak.rrd"
     bus_set = ["--set", f"bus.port={bus_port}"]
@@ -142,14 +121,14 @@ def main() -> None:
     procs: list[Proc] = []
     try:
         procs.append(_start("bus", ["bus", "--port", str(bus_port)], out))
-        _wait_port(bus_port)
+        wait_port(bus_port, 20.0)
         procs.append(_start("emulate", ["emulate", "--time", "wall", *bus_set], out))
         tel_set = ["--set", f"telemetry.zenoh_config={peer}"]
         daemon = _start(
             "run", ["run", "--enable", "--telemetry", "--duration", str(seconds), *bus_set, *tel_set], out
         )
         procs.append(daemon)
-        _wait_port(z_port)
+        wait_port(z_port, 20.0)
         dash = _start(
             "dashboard",
             ["dashboard", "--save", str(rrd), "--connect", f"tcp/127.0.0.1:{z_port}", "--progress"],
