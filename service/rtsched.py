@@ -36,10 +36,3 @@ def apply_realtime(priority: int) -> str:
             "/etc/security/limits.conf; or leave the priority at 0 (normal scheduling)"
         ) from exc
     return f"SCHED_FIFO priority {priority}"
-
-
-def current_policy() -> str:
-    """The calling thread's policy and priority, e.g. 'SCHED_FIFO 80' or 'SCHED_OTHER 0'."""
-    names = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR"}
-    policy = os.sched_getscheduler(0)
-    return f"{names.get(policy, str(policy))} {os.sched_getparam(0).sched_priority}"

@@ -101,33 +101,33 @@ def test_replugged_module_with_wrong_identity_is_refused() -> None:
         assert any(f.get("cause") == "identity" for k, _, f in sink.events if k == "fault")
 
 
+def _twenty_cycles_with_delayed_feedback(**fault: float) -> tuple[int, int]:
+    """(missing replies, stale FEEDBACK) over 20 cycles with node 2's FEEDBACK delayed; the
+    robot must stay enabled throughout."""
+    with _sim() as sim:
+        _enabled(sim)
+        sim.emulator.faults.add(Fault("delay_feedback", 2, sim.emulator.now_s, **fault))  # type: ignore[arg-type]
+        for _ in range(20):
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.ENABLED
+        return sim.loop.stats.missing_replies, sim.loop.bus.counters.stale_feedback
+
+
 def test_feedback_later_than_a_period_passes_for_the_next_cycles_reply() -> None:
     """A known limit of the wire, pinned down: FEEDBACK carries no sequence number (protocol.md),
     so replies that are consistently 1.5 periods late are taken as the next cycle's answer — the
     estimate is one cycle old and only the first cycle counts as missing. A late reply that lands
     after the fresh one is counted stale and dropped: next test."""
-    with _sim() as sim:
-        _enabled(sim)
-        sim.emulator.faults.add(Fault("delay_feedback", 2, sim.emulator.now_s, delay_s=1.5e-3))
-        for _ in range(20):
-            sim.loop.run_once()
-        assert sim.loop.state is RobotState.ENABLED
-        assert sim.loop.stats.missing_replies == 1
-        assert sim.loop.bus.counters.stale_feedback == 0
+    missing, stale = _twenty_cycles_with_delayed_feedback(delay_s=1.5e-3)
+    assert missing == 1
+    assert stale == 0
 
 
 def test_a_short_delay_burst_is_tolerated() -> None:
     """Two replies 2 ms late: two cycles missing (held, not faulted), the late frames refused."""
-    with _sim() as sim:
-        _enabled(sim)
-        sim.emulator.faults.add(
-            Fault("delay_feedback", 2, sim.emulator.now_s, duration_s=1.5e-3, delay_s=2e-3)
-        )
-        for _ in range(20):
-            sim.loop.run_once()
-        assert sim.loop.state is RobotState.ENABLED
-        assert sim.loop.stats.missing_replies == 2
-        assert sim.loop.bus.counters.stale_feedback == 2
+    missing, stale = _twenty_cycles_with_delayed_feedback(duration_s=1.5e-3, delay_s=2e-3)
+    assert missing == 2
+    assert stale == 2
 
 
 def test_faults_from_config_and_cli_reach_the_emulator() -> None:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import can
 
@@ -31,22 +31,14 @@ from drivers.protocol import (
 
 FaultKind = Literal[
     "drop_feedback",
-    "delay_feedback",
-    "unplug",
-    "encoder_jump",
-    "encoder_stuck",
-    "overtemperature",
-    "wrong_identity",
-]
-KINDS: tuple[str, ...] = (
-    "drop_feedback",
     "delay_feedback",  # FEEDBACK leaves `delay` seconds late (a congested bus, a slow module)
     "unplug",
     "encoder_jump",
     "encoder_stuck",
     "overtemperature",
     "wrong_identity",  # after its next replug the module announces this gear ratio instead
-)
+]
+KINDS: tuple[str, ...] = get_args(FaultKind)
 
 
 @dataclass
