@@ -15,7 +15,7 @@ from typing import Any
 
 from drivers import codec
 from drivers.dbc import FAULT_SIGNAL_PREFIX, load_database, message_name
-from drivers.protocol import FaultFlag, ModuleState, NmtCommand
+from drivers.protocol import PROTOCOL_VERSION, FaultFlag, ModuleState, NmtCommand
 
 FAULTS = FaultFlag.OVERCURRENT | FaultFlag.STALE_COMMAND
 
@@ -46,8 +46,8 @@ CASES: list[
     (
         "FEEDBACK",
         message_name("FEEDBACK", 1),
-        lambda: codec.encode_feedback(1, 123456, -654321),
-        {"MotorCount": 123456, "LinkCount": -654321},
+        lambda: codec.encode_feedback(1, 123456, -654321, 513),
+        {"MotorCount": 123456, "LinkCount": -654321, "Seq": 513},
         codec.decode_device_frame,
     ),
     (
@@ -70,7 +70,7 @@ CASES: list[
         lambda: codec.encode_announce(1, ModuleState.DISABLED, 101.0, 2000, 17, 0.321),
         {
             "State": 1,
-            "ProtocolVersion": 1,
+            "ProtocolVersion": PROTOCOL_VERSION,
             "GearRatio": 101.0,
             "MotorCountsPerRev": 2000,
             "LinkBits": 17,

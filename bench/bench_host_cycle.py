@@ -20,23 +20,9 @@ from drivers.joint_bus import JointBus, ModuleSpec
 from drivers.protocol import NmtCommand
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.hub import HubConfig, HubThread
+from virtual_bus.ports import SyntheticPort
 
 IDENT = ModuleIdentity(101.0, 2000, 17, 0.321)
-
-
-class Port:
-    def __init__(self) -> None:
-        self.n = 0
-
-    def read_encoders(self) -> tuple[int, int]:
-        self.n += 1
-        return self.n, self.n
-
-    def apply_current(self, current_a: float) -> None:
-        pass
-
-    def set_brake(self, engaged: bool) -> None:
-        pass
 
 
 def _serve(bus: can.BusABC, twins: list[FirmwareTwin], stop: threading.Event | None) -> None:
@@ -75,7 +61,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cycles", type=int, default=5000)
     args = ap.parse_args()
-    twins = [FirmwareTwin(n, IDENT, Port(), current_limit_a=1.5, watchdog_s=10.0) for n in (1, 2)]
+    twins = [FirmwareTwin(n, IDENT, SyntheticPort(), current_limit_a=1.5, watchdog_s=10.0) for n in (1, 2)]
     dev = open_bus(BusConfig("virtual", "bench-cycle"))
     host = open_bus(BusConfig("virtual", "bench-cycle"))
     for tw in twins:
@@ -95,7 +81,9 @@ def main() -> None:
     with HubThread(HubConfig(port=0)) as hub:
         dev = open_bus(BusConfig("socketcand", "vcan0", port=hub.port))
         host = open_bus(BusConfig("socketcand", "vcan0", port=hub.port))
-        twins = [FirmwareTwin(n, IDENT, Port(), current_limit_a=1.5, watchdog_s=10.0) for n in (1, 2)]
+        twins = [
+            FirmwareTwin(n, IDENT, SyntheticPort(), current_limit_a=1.5, watchdog_s=10.0) for n in (1, 2)
+        ]
         for tw in twins:
             for fid, data in tw.boot(0.0):
                 dev.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))

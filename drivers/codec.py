@@ -6,8 +6,12 @@ The hot path is precompiled `struct` layouts; `tests/test_codec.py` proves them 
 equal to cantools on `joint_module.dbc`, so the DBC stays the one readable contract.
 
 Receivers: `decode_*` returns None for an identifier this protocol does not use (foreign
-traffic on a shared bus) and raises ProtocolError for one of our identifiers with a wrong DLC
-or an undefined enum value / fault bit. Reserved bytes are sent as 0 and ignored on receipt.
+traffic on a shared bus) and raises ProtocolError for one of our identifiers with a wrong DLC.
+A state report (STATUS, EMCY, ANNOUNCE) is never rejected for a value this version does not
+define: reserved fault bits are kept in `faults` (FaultFlag keeps unknown bits), an undefined
+state decodes as `state=None` with the wire value in `state_raw` — dropping such a report would
+hide a module in FAULT from the host. Reserved bytes are sent as 0 and ignored on receipt.
+Host frames (NMT with an undefined command) are still rejected: a module must not guess an order.
 Only 11-bit data frames are ours: drop extended, remote and error frames before decoding.
 """
 
@@ -22,10 +26,13 @@ from typing import SupportsIndex
 
 from drivers.protocol import (
     ANNOUNCE_BASE,
+    COUNT_BITS,
+    COUNT_MODULO,
     CURRENT_CMD_BASE,
     CURRENT_SCALE_A,
     DLC,
     EMCY_BASE,
+    FAULT_WORD_MASK,
     FEEDBACK_BASE,
     GEAR_RATIO_SCALE,
     MAX_NODE_ID,
@@ -64,8 +71,10 @@ __all__ = [
     "encode_nmt",
     "encode_status",
     "encode_sync",
+    "fault_names",
     "frame_name",
-    "wrap_i32",
+    "state_name",
+    "wrap_count",
 ]
 
 
@@ -97,35 +106,51 @@ class CurrentCmd:
 @dataclass(frozen=True, slots=True)
 class Feedback:
     node: int
-    motor_count: int  # signed i32 as on the wire (wrapped); the host unwraps
+    motor_count: int  # signed i24 as on the wire (wrapped); the host unwraps
     link_count: int
+    seq: int  # the SYNC these counts were latched at
 
 
 @dataclass(frozen=True, slots=True)
 class Status:
     node: int
-    state: ModuleState
-    faults: FaultFlag
+    state: ModuleState | None  # None: a state this protocol version does not define (see state_raw)
+    faults: FaultFlag  # may carry reserved bits (FaultFlag keeps them)
     current_a: float
     seq: int
+    state_raw: int = -1  # the wire value; -1 when built from a known state
+
+    def __post_init__(self) -> None:
+        if self.state_raw < 0 and self.state is not None:
+            object.__setattr__(self, "state_raw", int(self.state))
 
 
 @dataclass(frozen=True, slots=True)
 class Emcy:
     node: int
     faults: FaultFlag
-    state: ModuleState
+    state: ModuleState | None
+    state_raw: int = -1
+
+    def __post_init__(self) -> None:
+        if self.state_raw < 0 and self.state is not None:
+            object.__setattr__(self, "state_raw", int(self.state))
 
 
 @dataclass(frozen=True, slots=True)
 class Announce:
     node: int
     protocol_version: int
-    state: ModuleState
+    state: ModuleState | None
     gear_ratio: float
     motor_counts_per_rev: int
     link_bits: int
     torque_constant_nm_per_a: float
+    state_raw: int = -1
+
+    def __post_init__(self) -> None:
+        if self.state_raw < 0 and self.state is not None:
+            object.__setattr__(self, "state_raw", int(self.state))
 
 
 HostFrame = Nmt | Sync | CurrentCmd
@@ -139,7 +164,8 @@ STRUCTS: dict[str, struct.Struct] = {
     "NMT": struct.Struct("<BB"),  # command, target
     "SYNC": struct.Struct("<H"),  # seq
     "EMCY": struct.Struct("<HBx"),  # faults, state, reserved
-    "FEEDBACK": struct.Struct("<ii"),  # motor count, link count
+    # motor count i24 (low u16, high i8), link count i24 (same), seq: struct has no 3-byte integer
+    "FEEDBACK": struct.Struct("<HbHbH"),
     "CURRENT_CMD": struct.Struct("<hH"),  # current (1e-4 A), seq
     "STATUS": struct.Struct("<BxHhH"),  # state, reserved, faults, current, seq
     "ANNOUNCE": struct.Struct("<BHHBH"),  # version<<4 | state, gear x100, counts/rev, link bits, kt
@@ -151,7 +177,7 @@ _NMT, _SYNC, _EMCY, _FEEDBACK = STRUCTS["NMT"], STRUCTS["SYNC"], STRUCTS["EMCY"]
 _CURRENT_CMD, _STATUS, _ANNOUNCE = STRUCTS["CURRENT_CMD"], STRUCTS["STATUS"], STRUCTS["ANNOUNCE"]
 
 _I16_MIN, _I16_MAX = -(1 << 15), (1 << 15) - 1
-_I32_MIN, _I32_MAX = -(1 << 31), (1 << 31) - 1
+_COUNT_MIN, _COUNT_MAX = -(1 << (COUNT_BITS - 1)), (1 << (COUNT_BITS - 1)) - 1
 _U16_MAX = 0xFFFF
 _SEQ_MAX = SEQ_MODULO - 1
 # Encoding divides by the LSB exactly like cantools (round((value - offset) / scale)), so both
@@ -165,16 +191,30 @@ _KT_LSB = TORQUE_CONSTANT_SCALE_NM_PER_A
 # Enum lookups by raw value: a dict/tuple lookup is much cheaper than calling the enum class.
 _STATES: dict[int, ModuleState] = {int(s): s for s in ModuleState}
 _COMMANDS: dict[int, NmtCommand] = {int(c): c for c in NmtCommand}
-_FAULT_MASK = int(sum(FaultFlag))  # 0x00FF: bits 8..15 are undefined in version 1
+_FAULT_MASK = int(sum(FaultFlag))  # 0x00FF: bits 8..15 are reserved (kept on decode)
 _FAULTS: tuple[FaultFlag, ...] = tuple(FaultFlag(i) for i in range(_FAULT_MASK + 1))
 
 
 # --------------------------------------------------------------------------- helpers
 
 
-def wrap_i32(count: int) -> int:
-    """Two's-complement wrap of any integer into i32, as a 32-bit encoder counter does."""
-    return ((count + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)
+def wrap_count(count: int) -> int:
+    """Two's-complement wrap of any integer into the wire's i24, as a 24-bit encoder counter does."""
+    half = 1 << (COUNT_BITS - 1)
+    return ((count + half) & (COUNT_MODULO - 1)) - half
+
+
+def fault_names(faults: int) -> str:
+    """`OVERTEMPERATURE+ESTOP`, reserved bits as `bit8`; `none` for 0 (for messages and logs)."""
+    raw = int(faults)
+    names = [f.name for f in FaultFlag if f.value and raw & f.value and f.name]
+    names += [f"bit{b}" for b in range(16) if raw >> b & 1 and not (1 << b) & _FAULT_MASK]
+    return "+".join(names) if names else "none"
+
+
+def state_name(state: ModuleState | None, state_raw: int) -> str:
+    """`FAULT`, or `undefined(7)` for a state this version does not know."""
+    return state.name if state is not None else f"undefined({state_raw})"
 
 
 def frame_name(arbitration_id: int) -> str | None:
@@ -250,7 +290,7 @@ def _state_field(state: object) -> _Field:
 
 
 def _faults_field(faults: object) -> _Field:
-    return _Field("faults", faults, 0, _FAULT_MASK)
+    return _Field("faults", faults, 0, FAULT_WORD_MASK)
 
 
 def _current_field(current_a: object) -> _Field:
@@ -302,20 +342,22 @@ def encode_current_cmd(node: int, current_a: float, seq: int) -> tuple[int, byte
 # --------------------------------------------------------------------------- device side: encode
 
 
-def encode_feedback(node: int, motor_count: int, link_count: int) -> tuple[int, bytes]:
-    """FEEDBACK; counts must already be wrapped into i32 (see wrap_i32)."""
+def encode_feedback(node: int, motor_count: int, link_count: int, seq: int) -> tuple[int, bytes]:
+    """FEEDBACK latched at SYNC(seq); counts must already be wrapped into i24 (see wrap_count)."""
     try:
-        node = operator.index(node)
+        node, m, k = operator.index(node), operator.index(motor_count), operator.index(link_count)
         if 1 <= node <= MAX_NODE_ID:
-            return FEEDBACK_BASE + node, _FEEDBACK.pack(motor_count, link_count)
+            # the high byte of each count is signed: struct rejects anything outside i24
+            return FEEDBACK_BASE + node, _FEEDBACK.pack(m & 0xFFFF, m >> 16, k & 0xFFFF, k >> 16, seq)
     except _ENCODE_ERRORS:
         pass
     raise _explain(
         "FEEDBACK",
         node,
         (
-            _Field("motor_count", motor_count, _I32_MIN, _I32_MAX),
-            _Field("link_count", link_count, _I32_MIN, _I32_MAX),
+            _Field("motor_count", motor_count, _COUNT_MIN, _COUNT_MAX),
+            _Field("link_count", link_count, _COUNT_MIN, _COUNT_MAX),
+            _seq_field(seq),
         ),
     )
 
@@ -326,7 +368,7 @@ def encode_status(
     """STATUS; the measured current is rounded to the nearest 1e-4 A."""
     try:
         node, fault_bits = operator.index(node), operator.index(faults)  # int ops, not Flag ops (10x)
-        if 1 <= node <= MAX_NODE_ID and state in _STATES and not fault_bits & ~_FAULT_MASK:
+        if 1 <= node <= MAX_NODE_ID and state in _STATES and not fault_bits & ~FAULT_WORD_MASK:
             data = _STATUS.pack(_STATES[state], fault_bits, round(current_a / CURRENT_SCALE_A), seq)
             return STATUS_BASE + node, data
     except _ENCODE_ERRORS:
@@ -338,7 +380,7 @@ def encode_status(
 def encode_emcy(node: int, faults: FaultFlag, state: ModuleState) -> tuple[int, bytes]:
     try:
         node, fault_bits = operator.index(node), operator.index(faults)
-        if 1 <= node <= MAX_NODE_ID and state in _STATES and not fault_bits & ~_FAULT_MASK:
+        if 1 <= node <= MAX_NODE_ID and state in _STATES and not fault_bits & ~FAULT_WORD_MASK:
             return EMCY_BASE + node, _EMCY.pack(fault_bits, _STATES[state])
     except _ENCODE_ERRORS:
         pass
@@ -387,54 +429,46 @@ def _dlc_error(frame: str, node: int | None, data: Payload) -> ProtocolError:
     return ProtocolError(f"{where}: DLC {len(data)}, expected {DLC[frame]}")
 
 
-def _state(frame: str, node: int, raw: int) -> ModuleState:
-    state = _STATES.get(raw)
-    if state is None:
-        raise ProtocolError(f"{frame} node {node}: undefined state {raw}")
-    return state
-
-
-def _faults(frame: str, node: int, raw: int) -> FaultFlag:
-    if raw > _FAULT_MASK:
-        raise ProtocolError(f"{frame} node {node}: undefined fault bits 0x{raw & ~_FAULT_MASK:04X}")
-    return _FAULTS[raw]
+def _faults(raw: int) -> FaultFlag:
+    # reserved bits are kept (IntFlag's KEEP boundary): a receiver that drops them could miss a fault
+    return _FAULTS[raw] if raw <= _FAULT_MASK else FaultFlag(raw)
 
 
 def _decode_feedback(node: int, data: Payload) -> Feedback:
     if len(data) != 8:
         raise _dlc_error("FEEDBACK", node, data)
-    motor, link = _FEEDBACK.unpack(data)
-    return Feedback(node, motor, link)
+    m_lo, m_hi, k_lo, k_hi, seq = _FEEDBACK.unpack(data)
+    return Feedback(node, m_lo | m_hi << 16, k_lo | k_hi << 16, seq)
 
 
 def _decode_status(node: int, data: Payload) -> Status:
     if len(data) != 8:
         raise _dlc_error("STATUS", node, data)
     state, faults, current, seq = _STATUS.unpack(data)
-    return Status(
-        node, _state("STATUS", node, state), _faults("STATUS", node, faults), current / _CURRENT_PER_A, seq
-    )
+    return Status(node, _STATES.get(state), _faults(faults), current / _CURRENT_PER_A, seq, state)
 
 
 def _decode_emcy(node: int, data: Payload) -> Emcy:
     if len(data) != 4:
         raise _dlc_error("EMCY", node, data)
     faults, state = _EMCY.unpack(data)
-    return Emcy(node, _faults("EMCY", node, faults), _state("EMCY", node, state))
+    return Emcy(node, _faults(faults), _STATES.get(state), state)
 
 
 def _decode_announce(node: int, data: Payload) -> Announce:
     if len(data) != 8:
         raise _dlc_error("ANNOUNCE", node, data)
     head, gear, counts, link_bits, kt = _ANNOUNCE.unpack(data)
+    state = head & 0x0F
     return Announce(
         node,
         head >> 4,
-        _state("ANNOUNCE", node, head & 0x0F),
+        _STATES.get(state),
         gear / GEAR_RATIO_SCALE,
         counts,
         link_bits,
         kt / _KT_PER_NM_PER_A,
+        state,
     )
 
 
@@ -496,12 +530,12 @@ def encode_frame(frame: HostFrame | DeviceFrame) -> tuple[int, bytes]:
             return encode_sync(seq)
         case CurrentCmd(node, current_a, seq):
             return encode_current_cmd(node, current_a, seq)
-        case Feedback(node, motor_count, link_count):
-            return encode_feedback(node, motor_count, link_count)
-        case Status(node, state, faults, current_a, seq):
+        case Feedback(node, motor_count, link_count, seq):
+            return encode_feedback(node, motor_count, link_count, seq)
+        case Status(node, ModuleState() as state, faults, current_a, seq):
             return encode_status(node, state, faults, current_a, seq)
-        case Emcy(node, faults, state):
+        case Emcy(node, faults, ModuleState() as state):
             return encode_emcy(node, faults, state)
-        case Announce(node, version, state, gear, counts, link_bits, kt):
+        case Announce(node, version, ModuleState() as state, gear, counts, link_bits, kt):
             return encode_announce(node, state, gear, counts, link_bits, kt, version)
     raise ProtocolError(f"not a protocol frame: {frame!r}")

@@ -21,6 +21,7 @@ from cantools.database.can import Database
 
 from drivers.protocol import (
     ANNOUNCE_BASE,
+    COUNT_BITS,
     CURRENT_CMD_BASE,
     DLC,
     EMCY_BASE,
@@ -137,7 +138,7 @@ def _state(start: int, length: int) -> _Sig:
     return _Sig("State", start, length, maximum=_STATE_MAX, comment="module state", choices=_STATE_CHOICES)
 
 
-_I32_MIN, _I32_MAX = str(-(1 << 31)), str((1 << 31) - 1)
+_COUNT_MIN, _COUNT_MAX = str(-(1 << (COUNT_BITS - 1))), str((1 << (COUNT_BITS - 1)) - 1)
 
 _LAYOUT: dict[str, tuple[str, list[_Sig]]] = {
     "NMT": (
@@ -156,22 +157,23 @@ _LAYOUT: dict[str, tuple[str, list[_Sig]]] = {
         ],
     ),
     "SYNC": (
-        "Cycle start: modules latch both encoders and answer with FEEDBACK",
-        [_seq(0, "cycle sequence, wraps at 65536")],
+        "Cycle start: modules latch both encoders, apply the pending command, answer FEEDBACK",
+        [_seq(0, "host period index, wraps at 65536 (steps by more than 1 after a skipped period)")],
     ),
     "EMCY": (
         "Sent once when a new fault appears",
         [*_fault_bits(0), _state(16, 8)],
     ),
     "FEEDBACK": (
-        "Encoder counts latched at the last SYNC (wrap as 32-bit integers)",
+        "Encoder counts latched at SYNC Seq (each wraps as a 24-bit integer)",
         [
-            _Sig("MotorCount", 0, 32, True, "1", _I32_MIN, _I32_MAX, "counts", "motor encoder count"),
-            _Sig("LinkCount", 32, 32, True, "1", _I32_MIN, _I32_MAX, "counts", "link encoder count"),
+            _Sig("MotorCount", 0, 24, True, "1", _COUNT_MIN, _COUNT_MAX, "counts", "motor encoder count"),
+            _Sig("LinkCount", 24, 24, True, "1", _COUNT_MIN, _COUNT_MAX, "counts", "link encoder count"),
+            _seq(48, "sequence of the SYNC the counts were latched at"),
         ],
     ),
     "CURRENT_CMD": (
-        "Motor current command answering one SYNC",
+        "Motor current command answering one SYNC; applied at the next SYNC",
         [_current(0, "commanded motor current"), _seq(16, "sequence of the SYNC it answers")],
     ),
     "STATUS": (

@@ -1,7 +1,9 @@
 """The host side of one control cycle on the joint-module bus.
 
 SYNC out, FEEDBACK in until a deadline, CURRENT_CMD out. A module that did not
-answer is reported missing; its value is never invented or carried over.
+answer is reported missing; its value is never invented or carried over. FEEDBACK
+carries the sequence of the SYNC it was latched at (protocol v2), so a late reply to an
+earlier SYNC is counted as stale and never read as this cycle's sample.
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ class CycleReadout:
 class BusCounters:
     frames_rx: int = 0
     feedback_rx: int = 0
-    stale_feedback: int = 0  # FEEDBACK that arrived after its cycle's deadline
+    stale_feedback: int = 0  # FEEDBACK for an earlier SYNC (arrived after its cycle's window)
     duplicate_feedback: int = 0
     foreign_frames: int = 0  # not of this protocol, or from unconfigured nodes
     malformed_frames: int = 0
@@ -173,10 +175,15 @@ class JointBus:
             elif frame is not None:
                 self.pending_events.append(frame)
 
-    def cycle_read(self, deadline_s: float) -> CycleReadout:
-        """Send SYNC(seq+1) and collect FEEDBACK until every node answered or `deadline_s` (clock time)."""
+    def cycle_read(self, deadline_s: float, seq: int | None = None) -> CycleReadout:
+        """Send SYNC(seq) and collect its FEEDBACK until every node answered or `deadline_s` (clock time).
+
+        `seq` is the host's period index (mod 65536); None: the last one + 1. A real-time host
+        that skipped periods passes the index of the period it is in, so the sequence says how
+        much time passed between two SYNCs.
+        """
         self.drain()
-        self._seq = (self._seq + 1) % SEQ_MODULO
+        self._seq = (self._seq + 1) % SEQ_MODULO if seq is None else seq % SEQ_MODULO
         sent_s = self._clock()
         self._send(encode_sync(self._seq))
         if self._pump is not None:
@@ -198,6 +205,9 @@ class JointBus:
                 continue
             if isinstance(frame, Feedback):
                 i = self._index[frame.node]
+                if frame.seq != self._seq:
+                    self.counters.stale_feedback += 1
+                    continue
                 if motor[i] is not None:
                     self.counters.duplicate_feedback += 1
                     continue

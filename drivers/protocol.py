@@ -1,4 +1,4 @@
-"""Joint-module CAN protocol v1: identifiers, enums and scaling (see docs/protocol.md).
+"""Joint-module CAN protocol v2: identifiers, enums and scaling (see docs/protocol.md).
 
 The numbers here are the wire contract. `tests/test_dbc.py` proves they equal
 `drivers/joint_module.dbc`, so CAN tools and this code can never disagree.
@@ -9,7 +9,7 @@ from __future__ import annotations
 import enum
 import math
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MAX_NODE_ID = 127
 
 # Function bases (CANopen-style layout: COB-ID = base + node ID).
@@ -29,7 +29,9 @@ CURRENT_SCALE_A = 1e-4  # i16 current in 0.1 mA
 GEAR_RATIO_SCALE = 100  # u16 gear ratio x 100
 TORQUE_CONSTANT_SCALE_NM_PER_A = 1e-4  # u16 in 1e-4 Nm/A
 SEQ_MODULO = 1 << 16
-COUNT_MODULO = 1 << 32
+COUNT_BITS = 24  # FEEDBACK carries each encoder count as a wrapping i24
+COUNT_MODULO = 1 << COUNT_BITS
+FAULT_WORD_MASK = 0xFFFF  # the u16 fault word; bits the FaultFlag enum does not name are reserved
 
 
 class NmtCommand(enum.IntEnum):

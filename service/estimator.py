@@ -15,7 +15,7 @@ The kinematic error (eq 9) is unknown here: it is part of the uncertainty the co
 Only its value at the homing pose is known, as a commissioning constant (`torsion_zero_rad`: the
 torsion read with the gear unloaded), because eq 17's inverse amplifies a constant torsion offset
 into a torque error that grows with the torque (see `EstimatorParams.torsion_zero_rad`).
-Counts arrive already unwrapped (the host unwraps the 32-bit wire counts).
+Counts arrive already unwrapped (the host unwraps the 24-bit wire counts).
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ from typing import Protocol
 import can
 import numpy as np
 
-from drivers.codec import Announce, DeviceFrame, Emcy, Status
+from drivers.codec import Announce, DeviceFrame, Emcy, Status, fault_names, state_name
 from drivers.identity import IdentityMismatch, check_identity
 from drivers.joint_bus import CycleReadout, JointBus, identity_of
 from drivers.protocol import FaultFlag, ModuleState, NmtCommand
@@ -97,7 +97,7 @@ class ControlLoop:
         self.enabled_cycles = 0
         self.state = RobotState.DISABLED
         self.fault_cause = ""
-        self.module_state: dict[int, ModuleState] = {}
+        self.module_state: dict[int, ModuleState | None] = {}  # None: an undefined state
         self.module_faults: dict[int, FaultFlag] = {}
         self.announces: dict[int, Announce] = {}
         self.identity_errors: dict[int, str] = {}  # node → mismatch message; blocks enabling
@@ -196,14 +196,18 @@ class ControlLoop:
                 prev = self.module_state.get(ev.node)
                 self.module_state[ev.node] = ev.state
                 self.module_faults[ev.node] = ev.faults
-                if ev.state is ModuleState.FAULT and self.state is RobotState.ENABLED:
-                    out.append(Violation(ev.node, "module_fault", f"module reports {ev.faults!r}"))
+                # a state this protocol version does not define is a fault too: the module may not be safe
+                if (ev.state is ModuleState.FAULT or ev.state is None) and self.state is RobotState.ENABLED:
+                    what = f"{state_name(ev.state, ev.state_raw)}, faults {fault_names(ev.faults)}"
+                    out.append(Violation(ev.node, "module_fault", f"module reports {what}"))
                 if ev.state is ModuleState.BOOT or (
                     prev is ModuleState.ENABLED
                     and ev.state is ModuleState.DISABLED
                     and self.state is RobotState.ENABLED
                 ):
-                    out.append(Violation(ev.node, "module_reset", f"module left ENABLED ({ev.state.name})"))
+                    out.append(
+                        Violation(ev.node, "module_reset", f"module left ENABLED ({state_name(ev.state, 0)})")
+                    )
             elif isinstance(ev, Announce):
                 self.announces[ev.node] = ev
                 self._check_identity(ev)

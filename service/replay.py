@@ -6,9 +6,10 @@ with no robot. Replaying the recorded law and config reproduces the recorded CUR
 to the wire's 1e-4 A; another law answers "what would it have commanded here".
 
 How a log becomes cycles (the daemon's own rules, service/loop.py):
-- each SYNC starts a cycle; the first FEEDBACK of each configured node after it, and before
-  the cycle's first CURRENT_CMD, belongs to it (later ones arrived after the daemon's
-  deadline; duplicates are ignored) — counts are unwrapped per node as JointBus does;
+- each SYNC starts a cycle; the first FEEDBACK of each configured node carrying its seq, and
+  logged before the cycle's first CURRENT_CMD, belongs to it (later ones arrived after the
+  daemon's deadline, others answer an earlier SYNC; duplicates are ignored) — counts are
+  unwrapped per node as JointBus does;
 - the estimator runs on every complete cycle with τ_w = the previous motor-torque output
   (zero while disabled); an incomplete cycle holds the previous output;
 - the controller steps only while ENABLED: from the SYNC after an NMT ENABLE (controller
@@ -206,7 +207,7 @@ class _Replayer:
             return cycle
         if isinstance(frame, Feedback) and frame.node in self.index:
             i = self.index[frame.node]
-            if cycle is None or cycle.commands_seen or cycle.motor[i] is not None:
+            if cycle is None or cycle.commands_seen or cycle.motor[i] is not None or frame.seq != cycle.seq:
                 self.late_feedback += 1
                 return cycle
             cycle.motor[i] = self.unwrap_motor[i].update(frame.motor_count)

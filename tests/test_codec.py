@@ -31,13 +31,15 @@ from drivers.codec import (
     encode_nmt,
     encode_status,
     encode_sync,
+    fault_names,
     frame_name,
-    wrap_i32,
+    state_name,
+    wrap_count,
 )
 from drivers.dbc import DBC_MAX_NODE, FAULT_SIGNAL_PREFIX, load_database, message_name
 from drivers.protocol import DLC, MAX_NODE_ID, FaultFlag, ModuleState, NmtCommand
 
-I32 = (-(1 << 31), (1 << 31) - 1)
+I24 = (-(1 << 23), (1 << 23) - 1)
 
 # --------------------------------------------------------------------------- golden bytes
 # Hand-computed from docs/protocol.md, little-endian; e.g. -1.5 A = -15000 = 0xC568 -> 68 C5.
@@ -50,16 +52,16 @@ GOLDEN: list[tuple[Callable[[], tuple[int, bytes]], int, str, object]] = [
     (lambda: encode_current_cmd(2, -1.5, 513), 0x202, "68 C5 01 02", CurrentCmd(2, -1.5, 513)),
     (lambda: encode_current_cmd(127, 3.2767, 0), 0x27F, "FF 7F 00 00", CurrentCmd(127, 3.2767, 0)),
     (
-        lambda: encode_feedback(1, 1, -2),
+        lambda: encode_feedback(1, 1, -2, 513),
         0x181,
-        "01 00 00 00 FE FF FF FF",
-        Feedback(1, 1, -2),
+        "01 00 00 FE FF FF 01 02",
+        Feedback(1, 1, -2, 513),
     ),
     (
-        lambda: encode_feedback(127, I32[0], I32[1]),
+        lambda: encode_feedback(127, I24[0], I24[1], 0xFFFF),
         0x1FF,
-        "00 00 00 80 FF FF FF 7F",
-        Feedback(127, I32[0], I32[1]),
+        "00 00 80 FF FF 7F FF FF",
+        Feedback(127, I24[0], I24[1], 0xFFFF),
     ),
     (
         lambda: encode_status(
@@ -84,8 +86,8 @@ GOLDEN: list[tuple[Callable[[], tuple[int, bytes]], int, str, object]] = [
     (
         lambda: encode_announce(1, ModuleState.DISABLED, 101.0, 2000, 17, 0.321),
         0x701,
-        "11 74 27 D0 07 11 8A 0C",
-        Announce(1, 1, ModuleState.DISABLED, 101.0, 2000, 17, 0.321),
+        "21 74 27 D0 07 11 8A 0C",
+        Announce(1, 2, ModuleState.DISABLED, 101.0, 2000, 17, 0.321),
     ),
 ]
 
@@ -121,7 +123,9 @@ def test_reserved_bytes_are_ignored_on_receipt() -> None:
 
 def test_numpy_integers_are_accepted() -> None:
     np = pytest.importorskip("numpy")
-    assert encode_feedback(np.int64(3), np.int64(-5), np.int32(7)) == encode_feedback(3, -5, 7)
+    assert encode_feedback(np.int64(3), np.int64(-5), np.int32(7), np.uint16(9)) == encode_feedback(
+        3, -5, 7, 9
+    )
     assert encode_current_cmd(2, np.float64(-1.5), np.uint16(513)) == (0x202, bytes.fromhex("68 C5 01 02"))
 
 
@@ -169,7 +173,7 @@ def test_frame_name() -> None:
 
 nodes = st.integers(1, MAX_NODE_ID)
 seqs = st.integers(0, 0xFFFF)
-i32s = st.integers(*I32)
+i24s = st.integers(*I24)
 states = st.sampled_from(ModuleState)
 faults = st.integers(0, 0xFF).map(FaultFlag)
 grid_currents = st.integers(-(1 << 15), (1 << 15) - 1).map(lambda raw: raw / 10_000)
@@ -185,7 +189,7 @@ def host_frames() -> st.SearchStrategy[Any]:
 
 def device_frames(node: st.SearchStrategy[int] = nodes) -> st.SearchStrategy[Any]:
     return st.one_of(
-        st.builds(Feedback, node, i32s, i32s),
+        st.builds(Feedback, node, i24s, i24s, seqs),
         st.builds(Status, node, states, faults, grid_currents, seqs),
         st.builds(Emcy, node, faults, states),
         st.builds(
@@ -226,20 +230,20 @@ def test_current_rounds_to_nearest_step(node: int, current_a: float, seq: int) -
 
 
 @given(st.integers(-(1 << 70), 1 << 70))
-def test_wrap_i32(count: int) -> None:
-    wrapped = wrap_i32(count)
-    assert I32[0] <= wrapped <= I32[1]
-    assert (wrapped - count) % (1 << 32) == 0
-    encode_feedback(1, wrapped, wrapped)  # always encodable
+def test_wrap_count(count: int) -> None:
+    wrapped = wrap_count(count)
+    assert I24[0] <= wrapped <= I24[1]
+    assert (wrapped - count) % (1 << 24) == 0
+    encode_feedback(1, wrapped, wrapped, 0)  # always encodable
 
 
-def test_wrap_i32_examples() -> None:
-    assert [wrap_i32(x) for x in (0, -1, 1 << 31, (1 << 32) + 5, -(1 << 31) - 1)] == [
+def test_wrap_count_examples() -> None:
+    assert [wrap_count(x) for x in (0, -1, 1 << 23, (1 << 24) + 5, -(1 << 23) - 1)] == [
         0,
         -1,
-        -(1 << 31),
+        -(1 << 23),
         5,
-        I32[1],
+        I24[1],
     ]
 
 
@@ -261,17 +265,18 @@ BAD_ENCODES: list[tuple[str, Callable[[], object], str]] = [
     ("CURRENT_CMD", lambda: encode_current_cmd(0, 0.0, 0), "node 0"),
     ("CURRENT_CMD", lambda: encode_current_cmd(128, 0.0, 0), "node 128"),
     ("CURRENT_CMD", lambda: encode_current_cmd(2.0, 0.0, 0), "node"),  # type: ignore[arg-type]
-    ("FEEDBACK", lambda: encode_feedback(1, 1 << 31, 0), "motor_count"),
-    ("FEEDBACK", lambda: encode_feedback(1, 0, -(1 << 31) - 1), "link_count"),
-    ("FEEDBACK", lambda: encode_feedback(1, 0, 0.5), "link_count"),  # type: ignore[arg-type]
-    ("FEEDBACK", lambda: encode_feedback(200, 0, 0), "node"),
+    ("FEEDBACK", lambda: encode_feedback(1, 1 << 23, 0, 0), "motor_count"),
+    ("FEEDBACK", lambda: encode_feedback(1, 0, -(1 << 23) - 1, 0), "link_count"),
+    ("FEEDBACK", lambda: encode_feedback(1, 0, 0.5, 0), "link_count"),  # type: ignore[arg-type]
+    ("FEEDBACK", lambda: encode_feedback(1, 0, 0, 65536), "seq"),
+    ("FEEDBACK", lambda: encode_feedback(200, 0, 0, 0), "node"),
     ("STATUS", lambda: encode_status(1, 7, FaultFlag.NONE, 0.0, 0), "state"),  # type: ignore[arg-type]
-    ("STATUS", lambda: encode_status(1, ModuleState.FAULT, FaultFlag(0x100), 0.0, 0), "faults"),
+    ("STATUS", lambda: encode_status(1, ModuleState.FAULT, FaultFlag(0x10000), 0.0, 0), "faults"),
     ("STATUS", lambda: encode_status(1, ModuleState.FAULT, -1, 0.0, 0), "faults"),  # type: ignore[arg-type]
     ("STATUS", lambda: encode_status(1, ModuleState.FAULT, FaultFlag.NONE, 4.0, 0), "current"),
     ("STATUS", lambda: encode_status(1, ModuleState.FAULT, FaultFlag.NONE, 0.0, -1), "seq"),
     ("EMCY", lambda: encode_emcy(1, FaultFlag.NONE, 4), "state"),  # type: ignore[arg-type]
-    ("EMCY", lambda: encode_emcy(1, FaultFlag(0x8000), ModuleState.FAULT), "faults"),
+    ("EMCY", lambda: encode_emcy(1, FaultFlag(0x10000), ModuleState.FAULT), "faults"),
     ("EMCY", lambda: encode_emcy(0, FaultFlag.NONE, ModuleState.FAULT), "node"),
     ("ANNOUNCE", lambda: encode_announce(1, ModuleState.BOOT, 655.36, 2000, 17, 0.321), "gear_ratio"),
     ("ANNOUNCE", lambda: encode_announce(1, ModuleState.BOOT, -1.0, 2000, 17, 0.321), "gear_ratio"),
@@ -301,7 +306,7 @@ ENCODERS: list[tuple[str, Callable[..., tuple[int, bytes]], tuple[object, ...]]]
     ("NMT", encode_nmt, (NmtCommand.ENABLE, 0)),
     ("SYNC", encode_sync, (1,)),
     ("CURRENT_CMD", encode_current_cmd, (1, 0.5, 1)),
-    ("FEEDBACK", encode_feedback, (1, 5, 6)),
+    ("FEEDBACK", encode_feedback, (1, 5, 6, 7)),
     ("STATUS", encode_status, (1, ModuleState.ENABLED, FaultFlag.NONE, 0.5, 1)),
     ("EMCY", encode_emcy, (1, FaultFlag.ESTOP, ModuleState.FAULT)),
     ("ANNOUNCE", encode_announce, (1, ModuleState.BOOT, 101.0, 2000, 17, 0.321, 1)),
@@ -360,17 +365,48 @@ def test_wrong_dlc_names_the_frame(
     [
         (0x000, "00 00", "NMT: undefined command 0x00"),
         (0x000, "06 00", "NMT: undefined command 0x06"),
-        (0x282, "07 00 00 00 00 00 00 00", "STATUS node 2: undefined state 7"),
-        (0x282, "04 00 00 00 00 00 00 00", "STATUS node 2: undefined state 4"),
-        (0x282, "01 00 00 01 00 00 00 00", "STATUS node 2: undefined fault bits 0x0100"),
-        (0x085, "00 80 01 00", "EMCY node 5: undefined fault bits 0x8000"),
-        (0x085, "00 00 FF 00", "EMCY node 5: undefined state 255"),
-        (0x77F, "1F 74 27 D0 07 11 8A 0C", "ANNOUNCE node 127: undefined state 15"),
     ],
 )
-def test_undefined_enum_values_are_rejected(arbitration_id: int, hex_data: str, message: str) -> None:
+def test_undefined_host_commands_are_rejected(arbitration_id: int, hex_data: str, message: str) -> None:
+    """A module must not guess what an undefined NMT command means."""
     with pytest.raises(ProtocolError, match=f"^{message}$"):
         decode_frame(arbitration_id, bytes.fromhex(hex_data))
+
+
+@pytest.mark.parametrize(
+    ("arbitration_id", "hex_data", "expected"),
+    [
+        # FAULT with OVERTEMPERATURE and the reserved bit 8 (the independent firmware's frame)
+        (0x281, "03 00 08 01 00 00 00 00", Status(1, ModuleState.FAULT, FaultFlag(0x108), 0.0, 0)),
+        (0x282, "07 00 00 00 00 00 00 00", Status(2, None, FaultFlag.NONE, 0.0, 0, state_raw=7)),
+        (0x282, "04 00 00 00 00 00 00 00", Status(2, None, FaultFlag.NONE, 0.0, 0, state_raw=4)),
+        (0x085, "00 80 01 00", Emcy(5, FaultFlag(0x8000), ModuleState.DISABLED)),
+        (0x085, "00 00 FF 00", Emcy(5, FaultFlag.NONE, None, state_raw=255)),
+        (0x77F, "1F 74 27 D0 07 11 8A 0C", Announce(127, 1, None, 101.0, 2000, 17, 0.321, state_raw=15)),
+    ],
+)
+def test_state_reports_with_undefined_values_still_decode(
+    arbitration_id: int, hex_data: str, expected: object
+) -> None:
+    """Decode what you can: a report with a reserved fault bit or a state this version does not know
+    is still the module telling the host something, never a frame to drop."""
+    assert decode_frame(arbitration_id, bytes.fromhex(hex_data)) == expected
+
+
+@given(st.integers(0, 0xFFFF), st.integers(0, 0xFF))
+def test_any_status_word_decodes(fault_word: int, state: int) -> None:
+    data = bytes([state, 0]) + fault_word.to_bytes(2, "little") + bytes(4)
+    status = decode_device_frame(0x281, data)
+    assert isinstance(status, Status)
+    assert int(status.faults) == fault_word and status.state_raw == state
+    assert (status.state is None) == (state not in {s.value for s in ModuleState})
+
+
+def test_fault_and_state_names_are_readable() -> None:
+    assert fault_names(FaultFlag(0x108)) == "OVERTEMPERATURE+bit8"
+    assert fault_names(FaultFlag.WATCHDOG | FaultFlag.ESTOP) == "WATCHDOG+ESTOP"
+    assert fault_names(FaultFlag.NONE) == "none"
+    assert state_name(None, 7) == "undefined(7)" and state_name(ModuleState.FAULT, 3) == "FAULT"
 
 
 def test_nmt_target_is_decoded_whatever_it_is() -> None:
@@ -394,16 +430,16 @@ def signals_of(frame: Any) -> tuple[str, dict[str, int | float]]:
             return "SYNC", {"Seq": seq}
         case CurrentCmd(node, current_a, seq):
             return message_name("CURRENT_CMD", node), {"Current": current_a, "Seq": seq}
-        case Feedback(node, motor, link):
-            return message_name("FEEDBACK", node), {"MotorCount": motor, "LinkCount": link}
+        case Feedback(node, motor, link, seq):
+            return message_name("FEEDBACK", node), {"MotorCount": motor, "LinkCount": link, "Seq": seq}
         case Status(node, state, flags, current_a, seq):
-            signals = {"State": int(state), "Current": current_a, "Seq": seq, **fault_bits(flags)}
+            signals = {"State": int(state or 0), "Current": current_a, "Seq": seq, **fault_bits(flags)}
             return message_name("STATUS", node), signals
         case Emcy(node, flags, state):
-            return message_name("EMCY", node), {"State": int(state), **fault_bits(flags)}
+            return message_name("EMCY", node), {"State": int(state or 0), **fault_bits(flags)}
         case Announce(node, version, state, gear, counts, link_bits, kt):
             signals = {
-                "State": int(state),
+                "State": int(state or 0),
                 "ProtocolVersion": version,
                 "GearRatio": gear,
                 "MotorCountsPerRev": counts,

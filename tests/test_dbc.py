@@ -59,8 +59,9 @@ EXPECTED: dict[str, list[_Sig]] = {
     "SYNC": [("Seq", 0, 16, False, 1, 0, 65535, None)],
     "EMCY": [*_fault_sigs(0), ("State", 16, 8, False, 1, 0, 3, None)],
     "FEEDBACK": [
-        ("MotorCount", 0, 32, True, 1, -(2**31), 2**31 - 1, "counts"),
-        ("LinkCount", 32, 32, True, 1, -(2**31), 2**31 - 1, "counts"),
+        ("MotorCount", 0, 24, True, 1, -(2**23), 2**23 - 1, "counts"),
+        ("LinkCount", 24, 24, True, 1, -(2**23), 2**23 - 1, "counts"),
+        ("Seq", 48, 16, False, 1, 0, 65535, None),
     ],
     "CURRENT_CMD": [
         ("Current", 0, 16, True, 1e-4, -3.2768, 3.2767, "A"),
@@ -187,7 +188,7 @@ def test_render_for_all_127_nodes_loads(tmp_path: Path) -> None:
 FRAMES = [
     encode_nmt(NmtCommand.ESTOP),
     encode_sync(513),
-    encode_feedback(1, 1, -2),
+    encode_feedback(1, 1, -2, 513),
     encode_current_cmd(2, -1.5, 513),
     encode_status(2, ModuleState.ENABLED, FaultFlag.OVERCURRENT | FaultFlag.STALE_COMMAND, 0.25, 48879),
     encode_emcy(3, FaultFlag.ESTOP, ModuleState.FAULT),
@@ -196,7 +197,7 @@ FRAMES = [
 EXPECTED_DECODE = [
     "NMT(Command: ESTOP, TargetNode: 0)",
     "SYNC(Seq: 513)",
-    "FEEDBACK_N1(MotorCount: 1 counts, LinkCount: -2 counts)",
+    "FEEDBACK_N1(MotorCount: 1 counts, LinkCount: -2 counts, Seq: 513)",
     "CURRENT_CMD_N2(Current: -1.5 A, Seq: 513)",
     "STATUS_N2(State: ENABLED, Fault_WATCHDOG: clear, Fault_OVERCURRENT: SET, Fault_ENCODER: clear, "
     "Fault_OVERTEMPERATURE: clear, Fault_ESTOP: clear, Fault_STALE_COMMAND: SET, Fault_BUS_ERROR: clear, "
@@ -204,7 +205,7 @@ EXPECTED_DECODE = [
     "EMCY_N3(Fault_WATCHDOG: clear, Fault_OVERCURRENT: clear, Fault_ENCODER: clear, "
     "Fault_OVERTEMPERATURE: clear, Fault_ESTOP: SET, Fault_STALE_COMMAND: clear, Fault_BUS_ERROR: clear, "
     "Fault_LIMIT: clear, State: FAULT)",
-    "ANNOUNCE_N1(State: DISABLED, ProtocolVersion: 1, GearRatio: 101.0, MotorCountsPerRev: 2000 counts/rev, "
+    "ANNOUNCE_N1(State: DISABLED, ProtocolVersion: 2, GearRatio: 101.0, MotorCountsPerRev: 2000 counts/rev, "
     "LinkBits: 17 bits, TorqueConstant: 0.321 Nm/A)",
 ]
 

@@ -24,7 +24,7 @@ from drivers.codec import (
     encode_nmt,
     encode_sync,
 )
-from drivers.protocol import SEQ_MODULO, FaultFlag, ModuleState, NmtCommand
+from drivers.protocol import PROTOCOL_VERSION, SEQ_MODULO, FaultFlag, ModuleState, NmtCommand
 from virtual_bus.device import FirmwareTwin, Frame, ModuleIdentity
 
 NODE = 3
@@ -55,6 +55,9 @@ class RecordingPort:
 
     def set_brake(self, engaged: bool) -> None:
         self.brakes.append(engaged)
+
+    def measured_current_a(self) -> float:
+        return self.current_a
 
     @property
     def current_a(self) -> float:
@@ -172,7 +175,7 @@ def test_boot_announces_then_disables() -> None:
     twin, port = make()
     out = twin.boot(0.0)
     announce, status = decode(out)
-    assert announce == Announce(NODE, 1, ModuleState.BOOT, 101.0, 2000, 17, 0.321)
+    assert announce == Announce(NODE, PROTOCOL_VERSION, ModuleState.BOOT, 101.0, 2000, 17, 0.321)
     assert status == Status(NODE, D, FaultFlag.NONE, 0.0, 0)
     assert twin.state is D
     assert port.brake is True and port.current_a == 0.0
@@ -199,6 +202,7 @@ def test_every_exit_from_enabled_applies_zero_current_and_brakes() -> None:
         twin, port = booted(E)
         sync(twin, 7, 0.001)
         cmd(twin, 0.8, 7, 0.001)
+        sync(twin, 8, 0.0015)  # applied at the next SYNC
         assert port.current_a == 0.8 and port.brake is False
         out = leave(twin, 0.002)
         assert twin.state is not E
@@ -238,7 +242,7 @@ def run_ticks(twin: FirmwareTwin, first_step: int, last_step: int) -> tuple[floa
     return None, []
 
 
-def test_watchdog_fires_20ms_after_last_valid_command_and_latches() -> None:
+def test_watchdog_fires_20ms_after_last_applied_command_and_latches() -> None:
     twin, port = booted(E)
     # 100 ms of a healthy 1 kHz cycle with 4 physics ticks per period: no fault.
     for cycle in range(100):
@@ -246,8 +250,10 @@ def test_watchdog_fires_20ms_after_last_valid_command_and_latches() -> None:
         sync(twin, cycle, step * DT_S)
         cmd(twin, 0.1, cycle, step * DT_S + 0.0001)
         assert run_ticks(twin, step + 1, step + 3)[0] is None
-    last_cmd_s = 99 * 4 * DT_S + 0.0001
-    assert twin.counters.applied_commands == 100
+    # each command takes effect at the next SYNC: the last one (cycle 99) never does
+    last_cmd_s = 99 * 4 * DT_S
+    assert twin.counters.applied_commands == 99
+    assert twin.pending == (0.1, 99)
     fault_s, out = run_ticks(twin, 400, 400 + 200)
     assert fault_s is not None
     assert 0.019 <= fault_s - last_cmd_s <= 0.021
@@ -329,6 +335,8 @@ def test_sequence_check(sync_seq: int, cmd_seq: int, applied: bool) -> None:
     twin, port = booted(E)
     sync(twin, sync_seq, 0.0)
     cmd(twin, 0.25, cmd_seq, 0.0)
+    assert port.current_a == 0.0  # nothing acts before the next SYNC
+    sync(twin, (sync_seq + 1) % SEQ_MODULO, 0.001)
     assert (port.current_a == 0.25) is applied
     assert twin.counters.applied_commands == int(applied)
     assert twin.counters.stale_commands == int(not applied)
@@ -344,9 +352,28 @@ def test_seq_wraps_through_65535_in_a_running_cycle() -> None:
         seq = (65530 + i) % SEQ_MODULO
         sync(twin, seq, i * 0.001)
         cmd(twin, 0.01 * (i + 1), seq, i * 0.001 + 0.0002)
-    assert twin.counters.applied_commands == 10 and twin.counters.stale_commands == 0
+    assert twin.counters.applied_commands == 9 and twin.counters.stale_commands == 0
+    assert twin.last_applied_seq == 2 and port.current_a == pytest.approx(0.09)
+    sync(twin, 4, 0.010)
+    assert twin.counters.applied_commands == 10
     assert twin.last_applied_seq == 3
     assert port.current_a == pytest.approx(0.1)
+
+
+def test_a_command_takes_effect_at_the_next_sync_and_the_latest_one_wins() -> None:
+    """Synchronous actuation: where in the period a command lands does not change when it acts."""
+    twin, port = booted(E)
+    sync(twin, 10, 0.0)
+    cmd(twin, 0.2, 10, 0.0001)
+    cmd(twin, 0.3, 10, 0.0009)  # a second command for the same SYNC replaces the pending one
+    assert port.current_a == 0.0 and twin.pending == (0.3, 10)
+    sync(twin, 11, 0.001)
+    assert port.current_a == 0.3 and twin.last_applied_seq == 10
+    sync(twin, 12, 0.002)  # no command for SYNC 11: the current is held
+    assert port.current_a == 0.3 and twin.counters.applied_commands == 1
+    cmd(twin, -0.1, 11, 0.0021)  # late (answers SYNC 11 after SYNC 12): one cycle of slack
+    sync(twin, 13, 0.003)
+    assert port.current_a == -0.1 and twin.last_applied_seq == 11
 
 
 def test_command_before_any_sync_is_stale() -> None:
@@ -370,6 +397,8 @@ def test_estop_is_latched() -> None:
     twin, port = booted(E)
     sync(twin, 1, 0.0)
     cmd(twin, 1.0, 1, 0.0)
+    sync(twin, 2, 0.0005)
+    assert port.current_a == 1.0
     emcy, status = decode(nmt(twin, NmtCommand.ESTOP, 0.001, target=0))
     assert emcy == Emcy(NODE, FaultFlag.ESTOP, F)
     assert status == Status(NODE, F, FaultFlag.ESTOP, 0.0, 1)
@@ -380,8 +409,9 @@ def test_estop_is_latched() -> None:
         assert refused == Status(NODE, F, FaultFlag.ESTOP, 0.0, 1)
         assert nmt(twin, NmtCommand.DISABLE, now) == []
         assert twin.state is F
-    sync(twin, 2, 3.0)
-    cmd(twin, 1.0, 2, 3.0)
+    sync(twin, 3, 3.0)
+    cmd(twin, 1.0, 3, 3.0)
+    sync(twin, 4, 3.0)
     assert port.current_a == 0.0
     (cleared,) = decode(nmt(twin, NmtCommand.CLEAR_FAULT, 3.0))
     assert cleared == Status(NODE, D, FaultFlag.NONE, 0.0, 1)
@@ -459,11 +489,12 @@ def test_current_clamp_and_overcurrent(command_a: float, applied_a: float, flagg
     twin, port = booted(E)
     sync(twin, 1, 0.0)
     cmd(twin, command_a, 1, 0.0)
+    sync(twin, 2, 0.0002)
     assert port.current_a == applied_a
     assert twin.state is E  # OVERCURRENT is not a latched fault
     assert twin.faults == FaultFlag.NONE
     out: list[Frame] = []
-    for seq in range(2, 11):  # the 10th SYNC carries STATUS
+    for seq in range(3, 11):  # the 10th SYNC carries STATUS
         out = sync(twin, seq, 0.0001 * seq)
     (status,) = statuses(out)
     assert status == Status(NODE, E, FaultFlag.OVERCURRENT if flagged else FaultFlag.NONE, applied_a, 1)
@@ -488,7 +519,7 @@ def test_status_every_10th_sync_after_feedback() -> None:
         cmd(twin, 0.0, i, i * 0.001)
         names = kinds(out)
         assert names[0] == "FEEDBACK"
-        assert decode(out)[0] == Feedback(NODE, i, -i)
+        assert decode(out)[0] == Feedback(NODE, i, -i, i)
         if "STATUS" in names:
             assert names == ["FEEDBACK", "STATUS"]
             with_status.append(i)
@@ -525,18 +556,18 @@ def test_feedback_in_every_state_and_status_reports_applied_current_and_seq() ->
     ("raw", "wire"),
     [
         (0, 0),
-        (2**31 - 1, 2**31 - 1),
-        (2**31, -(2**31)),
-        (2**32 + 5, 5),
-        (-(2**31) - 1, 2**31 - 1),
+        (2**23 - 1, 2**23 - 1),
+        (2**23, -(2**23)),
+        (2**24 + 5, 5),
+        (-(2**23) - 1, 2**23 - 1),
         (-(2**40) - 7, -7),
     ],
 )
-def test_feedback_counts_wrap_to_i32(raw: int, wire: int) -> None:
+def test_feedback_counts_wrap_to_i24(raw: int, wire: int) -> None:
     twin, port = booted(D)
     port.motor, port.link = raw, -raw
-    (feedback,) = decode(sync(twin, 0, 0.0))
-    assert feedback == Feedback(NODE, wire, ((-raw + 2**31) % 2**32) - 2**31)
+    (feedback,) = decode(sync(twin, 77, 0.0))
+    assert feedback == Feedback(NODE, wire, ((-raw + 2**23) % 2**24) - 2**23, 77)
 
 
 # ----------------------------------------------------------------------------- ANNOUNCE
@@ -544,21 +575,21 @@ def test_feedback_counts_wrap_to_i32(raw: int, wire: int) -> None:
 
 def test_announce_at_boot_identify_and_every_second() -> None:
     twin, _ = make()
-    identity = Announce(NODE, 1, ModuleState.BOOT, 101.0, 2000, 17, 0.321)
+    identity = Announce(NODE, PROTOCOL_VERSION, ModuleState.BOOT, 101.0, 2000, 17, 0.321)
     assert decode(twin.boot(0.0))[0] == identity
     announce_times = []
     for k in range(1, int(3.5 / DT_S) + 1):
         now = k * DT_S
         for msg in decode(twin.tick(now)):
             assert isinstance(msg, Announce)
-            assert msg == Announce(NODE, 1, D, 101.0, 2000, 17, 0.321)
+            assert msg == Announce(NODE, PROTOCOL_VERSION, D, 101.0, 2000, 17, 0.321)
             announce_times.append(now)
     assert announce_times == pytest.approx([1.0, 2.0, 3.0], abs=DT_S)
 
     nmt(twin, NmtCommand.ENABLE, 3.5)
     for target in (0, NODE):
         (announce,) = decode(nmt(twin, NmtCommand.IDENTIFY, 3.5, target))
-        assert announce == Announce(NODE, 1, E, 101.0, 2000, 17, 0.321)
+        assert announce == Announce(NODE, PROTOCOL_VERSION, E, 101.0, 2000, 17, 0.321)
     assert nmt(twin, NmtCommand.IDENTIFY, 3.5, OTHER) == []
 
 

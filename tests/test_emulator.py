@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from drivers.bus import BusConfig, open_bus
-from drivers.codec import encode_current_cmd, encode_nmt, encode_sync
+from drivers.codec import Feedback, decode_device_frame, encode_current_cmd, encode_nmt, encode_sync
 from drivers.joint_bus import JointBus
 from drivers.protocol import FaultFlag, ModuleState, NmtCommand
 from service.cli.sim import Sim, make_emulator
@@ -244,6 +244,7 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
     put(encode_sync(1), now)
     for m in emu.modules:
         put(encode_current_cmd(m.node, 0.1, 1), now)
+    put(encode_sync(2), now)  # commands act at the next SYNC
     th = threading.Thread(target=emu.run, args=(stop,), daemon=True)
     th.start()
     commands = 60
@@ -252,19 +253,17 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
         t0 = stall_epoch_s[0]
         for seq in range(2, commands + 1):  # what the host sent while the emulator was stalled
             at_s = t0 + seq * 1e-3
-            put(encode_sync(seq), at_s)
             for m in emu.modules:
-                put(encode_current_cmd(m.node, 0.1, seq), at_s + 1e-5)
+                put(encode_current_cmd(m.node, 0.1, seq), at_s)
+            put(encode_sync(seq + 1), at_s + 1e-3 - 1e-5)
         while time.time() < t0 + 0.070:  # the stall outlasts the frames' bus times (the stimulus)
             time.sleep(0.005)
         resume.set()
         deadline = time.monotonic() + 10
-        expected = commands * (1 + len(emu.modules)) + 1
+        expected = 1 + (1 + len(emu.modules)) + 1 + (commands - 1) * (1 + len(emu.modules))
         while emu.stats.frames_in < expected and time.monotonic() < deadline:
             time.sleep(0.005)  # polling the emulator's counter with a deadline
         assert emu.stats.frames_in >= expected
-        # the SYNCs the stalled emulator read late got no FEEDBACK: the host would misread it
-        assert emu.stats.late_feedback_withheld >= (commands - 1) * len(emu.modules)
     finally:
         resume.set()
         stop.set()
@@ -280,45 +279,30 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
             assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
 
 
-def test_a_reply_the_host_would_take_for_a_later_cycle_is_withheld() -> None:
-    """Wall time: a SYNC read after its reply deadline gets no FEEDBACK (it would reach the host after
-    its feedback window, or after its next SYNC and pass as that cycle's sample: FEEDBACK has no
-    seq). Ages come from the frames' own timestamps, whatever clock the interface stamps with."""
+def test_a_late_sync_is_answered_with_its_own_sequence() -> None:
+    """Firmware answers every SYNC, however late it read it; the reply carries that SYNC's seq
+    (protocol v2), so a host that has moved on counts it stale instead of taking it for a later
+    cycle's sample."""
     cfg = _cfg('emulator.time_source="wall"')
     emu_bus = open_bus(BusConfig("virtual", "emu-late-test"))
     host = open_bus(BusConfig("virtual", "emu-late-test"))
     emu = make_emulator(cfg, emu_bus)
-    assert emu.reply_deadline_s == pytest.approx(cfg.loop.feedback_deadline_fraction * cfg.loop.period_s)
-    emu.reply_deadline_s = 0.1  # wide, so that a preempted test cannot turn "answered" into "late"
-    feedback = {0x180 + m.node for m in emu.modules}
     try:
         emu.boot()
         while host.recv(0.0) is not None:  # boot frames
             pass
-
-        def answered(timestamp: float, bus_s: float | None = None) -> bool:
-            arbitration_id, data = encode_sync(1)
-            msg = can.Message(
-                timestamp=timestamp, arbitration_id=arbitration_id, data=data, is_extended_id=False
+        arbitration_id, data = encode_sync(41)
+        emu.handle(
+            can.Message(
+                timestamp=time.time() - 0.5, arbitration_id=arbitration_id, data=data, is_extended_id=False
             )
-            emu.handle(msg, bus_s)
-            ids = set()
-            while (reply := host.recv(0.0)) is not None:
-                ids.add(reply.arbitration_id)
-            return feedback <= ids
-
-        now = time.monotonic()
-        assert not answered(1.0, bus_s=now - 0.5)  # read 0.5 s after the bus carried it
-        assert emu.stats.late_feedback_withheld == len(feedback)
-        assert answered(1.0, bus_s=now - 0.01)
-        assert answered(0.0)  # an interface without timestamps: never withheld
-        # From the timestamps alone, on an adapter's clock (seconds since it opened): the first
-        # frame is the reference, one stamped 0.5 s before another read at once is late.
-        t0 = time.monotonic()
-        assert answered(12.0)
-        assert answered(12.0 + (time.monotonic() - t0))
-        assert not answered(12.0 + (time.monotonic() - t0) - 0.5)
-        assert emu.stats.late_feedback_withheld == 2 * len(feedback)
+        )
+        replies = []
+        while (reply := host.recv(0.0)) is not None:
+            replies.append(decode_device_frame(reply.arbitration_id, bytes(reply.data)))
+        feedback = [r for r in replies if isinstance(r, Feedback)]
+        assert sorted(f.node for f in feedback) == sorted(m.node for m in emu.modules)
+        assert {f.seq for f in feedback} == {41}
     finally:
         emu.arm.close()
         emu_bus.shutdown()

@@ -67,7 +67,9 @@ def test_unplug_then_replug_stays_disabled_until_explicit_enable() -> None:
         # replugged: the module reboots and announces itself; the daemon checks it and waits
         assert (
             _until(
-                sim, lambda: 2 in sim.loop.announces and sim.loop.announces[2].state.name != "ENABLED", 100
+                sim,
+                lambda: 2 in sim.loop.announces and sim.loop.announces[2].state is not ModuleState.ENABLED,
+                100,
             )
             > 0
         )
@@ -101,31 +103,30 @@ def test_replugged_module_with_wrong_identity_is_refused() -> None:
         assert any(f.get("cause") == "identity" for k, _, f in sink.events if k == "fault")
 
 
-def _twenty_cycles_with_delayed_feedback(**fault: float) -> tuple[int, int]:
-    """(missing replies, stale FEEDBACK) over 20 cycles with node 2's FEEDBACK delayed; the
-    robot must stay enabled throughout."""
+def _cycles_with_delayed_feedback(cycles: int, **fault: float) -> tuple[int, int, RobotState]:
+    """(missing replies, stale FEEDBACK, final state) over `cycles` with node 2's FEEDBACK delayed."""
     with _sim() as sim:
         _enabled(sim)
         sim.emulator.faults.add(Fault("delay_feedback", 2, sim.emulator.now_s, **fault))  # type: ignore[arg-type]
-        for _ in range(20):
+        for _ in range(cycles):
             sim.loop.run_once()
-        assert sim.loop.state is RobotState.ENABLED
-        return sim.loop.stats.missing_replies, sim.loop.bus.counters.stale_feedback
+        return sim.loop.stats.missing_replies, sim.loop.bus.counters.stale_feedback, sim.loop.state
 
 
-def test_feedback_later_than_a_period_passes_for_the_next_cycles_reply() -> None:
-    """A known limit of the wire, pinned down: FEEDBACK carries no sequence number (protocol.md),
-    so replies that are consistently 1.5 periods late are taken as the next cycle's answer — the
-    estimate is one cycle old and only the first cycle counts as missing. A late reply that lands
-    after the fresh one is counted stale and dropped: next test."""
-    missing, stale = _twenty_cycles_with_delayed_feedback(delay_s=1.5e-3)
-    assert missing == 1
-    assert stale == 0
+def test_feedback_later_than_a_period_is_never_taken_for_the_next_cycles_reply() -> None:
+    """FEEDBACK carries the seq of its SYNC (protocol v2): replies consistently 1.5 periods late
+    are all stale, every cycle misses node 2, and the 3-cycle rule faults the robot. (In protocol
+    v1 they passed as the next cycle's sample: an estimate one cycle old, unnoticed.)"""
+    missing, stale, state = _cycles_with_delayed_feedback(5, delay_s=1.5e-3)
+    assert state is RobotState.FAULT
+    assert missing == 5  # not one of them was taken for a fresh sample
+    assert stale >= 2
 
 
 def test_a_short_delay_burst_is_tolerated() -> None:
     """Two replies 2 ms late: two cycles missing (held, not faulted), the late frames refused."""
-    missing, stale = _twenty_cycles_with_delayed_feedback(duration_s=1.5e-3, delay_s=2e-3)
+    missing, stale, state = _cycles_with_delayed_feedback(20, duration_s=1.5e-3, delay_s=2e-3)
+    assert state is RobotState.ENABLED
     assert missing == 2
     assert stale == 2
 

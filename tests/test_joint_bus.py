@@ -12,30 +12,16 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.bus import BusConfig, BusOpenError, bus_kwargs, open_bus
-from drivers.codec import wrap_i32
+from drivers.codec import wrap_count
 from drivers.identity import IdentityMismatch, ModuleIdentity
 from drivers.joint_bus import JointBus, ModuleSpec
 from drivers.protocol import ModuleState, NmtCommand
 from drivers.unwrap import Unwrapper
 from virtual_bus.device import FirmwareTwin
+from virtual_bus.ports import SyntheticPort
 
 IDENT = ModuleIdentity(101.0, 2000, 17, 0.321)
 _chan = itertools.count()
-
-
-class CountingPort:
-    def __init__(self, start: int = 0, step: int = 7) -> None:
-        self.motor, self.step, self.current_a, self.brake = start, step, 0.0, True
-
-    def read_encoders(self) -> tuple[int, int]:
-        self.motor += self.step
-        return self.motor, -self.motor
-
-    def apply_current(self, current_a: float) -> None:
-        self.current_a = current_a
-
-    def set_brake(self, engaged: bool) -> None:
-        self.brake = engaged
 
 
 class TwinBench:
@@ -69,7 +55,9 @@ class TwinBench:
 
 @pytest.fixture
 def bench() -> Iterator[TwinBench]:
-    b = TwinBench([FirmwareTwin(n, IDENT, CountingPort(), current_limit_a=1.5) for n in (1, 2)])
+    b = TwinBench(
+        [FirmwareTwin(n, IDENT, SyntheticPort(step=7, link_num=-1), current_limit_a=1.5) for n in (1, 2)]
+    )
     yield b
     b.close()
 
@@ -93,7 +81,7 @@ def test_discovery_and_identity_ok(bench: TwinBench) -> None:
         ("motor_counts_per_rev", ModuleIdentity(101.0, 4096, 17, 0.321)),
         ("link_bits", ModuleIdentity(101.0, 2000, 19, 0.321)),
         ("torque_constant_nm_per_a", ModuleIdentity(101.0, 2000, 17, 0.3)),
-        ("protocol_version", ModuleIdentity(101.0, 2000, 17, 0.321, protocol_version=2)),
+        ("protocol_version", ModuleIdentity(101.0, 2000, 17, 0.321, protocol_version=1)),
     ],
 )
 def test_identity_mismatch_names_node_and_field(bench: TwinBench, field: str, ident: ModuleIdentity) -> None:
@@ -169,22 +157,22 @@ def test_foreign_and_malformed_frames_are_counted(bench: TwinBench) -> None:
     assert jb.counters.foreign_frames >= 2 and jb.counters.malformed_frames == 1
 
 
-def test_unwrap_across_the_32_bit_wrap() -> None:
+def test_unwrap_across_the_24_bit_wire_wrap() -> None:
     u = Unwrapper()
-    start = (1 << 31) - 10
-    values = [u.update(wrap_i32(start + 5 * k)) for k in range(10)]
-    assert values == [wrap_i32(start)] + [wrap_i32(start) + 5 * k for k in range(1, 10)]
-    assert values[-1] > (1 << 31) - 10  # continued past i32 max instead of jumping to -2^31
+    start = (1 << 23) - 10
+    values = [u.update(wrap_count(start + 5 * k)) for k in range(10)]
+    assert values == [wrap_count(start)] + [wrap_count(start) + 5 * k for k in range(1, 10)]
+    assert values[-1] > (1 << 23) - 10  # continued past i24 max instead of jumping to -2^23
 
 
-@given(st.integers(-(1 << 40), 1 << 40), st.lists(st.integers(-(1 << 30), 1 << 30), max_size=50))
+@given(st.integers(-(1 << 40), 1 << 40), st.lists(st.integers(-(1 << 22), 1 << 22), max_size=50))
 def test_unwrap_property(start: int, steps: list[int]) -> None:
     u = Unwrapper()
-    first = u.update(wrap_i32(start))
+    first = u.update(wrap_count(start))
     true = start
     for s in steps:
         true += s
-        assert u.update(wrap_i32(true)) - first == true - start
+        assert u.update(wrap_count(true)) - first == true - start
 
 
 def test_socketcan_on_a_kernel_without_can_names_the_userspace_bus() -> None:

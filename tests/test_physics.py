@@ -3,7 +3,6 @@ independent computation, never against the model's own output alone."""
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Callable, Iterator
 
@@ -12,7 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.codec import wrap_count
 from drivers.tomlconf import ConfigError
+from drivers.unwrap import Unwrapper
 from virtual_bus.actuator import (
     CurrentLoop,
     Friction,
@@ -20,7 +21,6 @@ from virtual_bus.actuator import (
     JointActuator,
     LinkEncoder,
     MotorEncoder,
-    wrap_i32,
 )
 from virtual_bus.arm import Arm
 from virtual_bus.truth import DEFAULT_TRUTH_PATH, ArmTruth, load_truth, merge_truth, truth_from_dict
@@ -351,16 +351,10 @@ def test_encoder_quantisation() -> None:
         assert abs(link.counts(float(q)) * LINK_COUNT_RAD - reading) <= 0.5 * LINK_COUNT_RAD + 1e-15
 
 
-@given(st.integers(-(2**40), 2**40))
-def test_wrap_i32_is_twos_complement(x: int) -> None:
-    w = wrap_i32(x)
-    assert -(2**31) <= w < 2**31
-    assert (w - x) % 2**32 == 0
-    assert w == int(np.array([x % 2**32], dtype=np.uint32).view(np.int32)[0])
-
-
-def test_motor_counts_wrap_at_32_bits_and_unwrap_to_the_motion(make_arm: Callable[..., Arm]) -> None:
-    arm = make_arm({"modules": {0: {"encoder": {"motor_count_offset": -(2**31) + 50}}}})
+def test_motor_counts_cross_the_wire_wrap_and_unwrap_to_the_motion(make_arm: Callable[..., Arm]) -> None:
+    """The encoder counts without bound (a firmware counter); the wire carries i24 (the twin wraps)
+    and the host's Unwrapper recovers the motion across the wrap."""
+    arm = make_arm({"modules": {0: {"encoder": {"motor_count_offset": -(2**23) + 50}}}})
     arm.set_brakes([False, True])  # joint 1 falls: its rotor turns backwards fast
     theta0 = arm.truth().theta_m_rad[0]
     raw = [arm.encoder_counts()[0][0]]
@@ -369,11 +363,13 @@ def test_motor_counts_wrap_at_32_bits_and_unwrap_to_the_motion(make_arm: Callabl
         arm.advance([0.0, 0.0], 1e-3)
         raw.append(arm.encoder_counts()[0][0])
         fastest = max(fastest, abs(arm.truth().dtheta_m_rad_s[0]))
-    assert raw[0] == -(2**31) + 50
-    assert raw[-1] > 0  # wrapped past -2^31 to the top of the range
-    unwrapped = sum(wrap_i32(b - a) for a, b in itertools.pairwise(raw))
+    assert raw[0] == -(2**23) + 50
+    wire = [wrap_count(c) for c in raw]
+    assert wire[-1] > 0  # wrapped past -2^23 to the top of the i24 range
+    u = Unwrapper()
+    unwrapped = [u.update(c) for c in wire]
     moved = arm.truth().theta_m_rad[0] - theta0
-    assert abs(unwrapped * MOTOR_COUNT_RAD - moved) <= MOTOR_COUNT_RAD
+    assert abs((unwrapped[-1] - unwrapped[0]) * MOTOR_COUNT_RAD - moved) <= MOTOR_COUNT_RAD
     assert fastest > 150.0  # pybullet's default 100 rad/s clamp is off
 
 

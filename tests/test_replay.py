@@ -72,6 +72,9 @@ class FollowingPort:
     def set_brake(self, engaged: bool) -> None:
         self.braked = engaged
 
+    def measured_current_a(self) -> float:
+        return 0.0
+
 
 @dataclass
 class Recorded:
@@ -248,19 +251,20 @@ def test_grouping_rules_on_a_hand_written_log(tmp_path: Path) -> None:
     frames = [
         encode_nmt(NmtCommand.ENABLE),
         encode_sync(1),
-        encode_feedback(1, 10, 0),
-        encode_feedback(2, 20, 0),
+        encode_feedback(1, 10, 0, 1),
+        encode_feedback(2, 20, 0, 1),
         encode_current_cmd(1, 0.1, 1),
         encode_current_cmd(2, 0.2, 1),
         encode_sync(2),
-        encode_feedback(1, 11, 0),
+        encode_feedback(1, 11, 0, 2),
         encode_current_cmd(1, 0.1, 2),
         encode_current_cmd(2, 0.2, 2),
-        encode_feedback(2, 21, 0),  # after the cycle's commands: late, node 2 missing in cycle 2
+        encode_feedback(2, 21, 0, 2),  # after the cycle's commands: late, node 2 missing in cycle 2
         encode_sync(3),
-        encode_feedback(2, 22, 0),
-        encode_feedback(2, 23, 0),  # duplicate
-        encode_feedback(1, 12, 0),
+        encode_feedback(1, 99, 0, 2),  # answers SYNC 2: stale, whenever it arrives
+        encode_feedback(2, 22, 0, 3),
+        encode_feedback(2, 23, 0, 3),  # duplicate
+        encode_feedback(1, 12, 0, 3),
         (0x7FF, b"\x00"),  # not ours
         (0x181, b"\x00"),  # our identifier, wrong DLC
         encode_current_cmd(1, 0.3, 2),  # the previous cycle's seq: not this cycle's command
@@ -277,11 +281,11 @@ def test_grouping_rules_on_a_hand_written_log(tmp_path: Path) -> None:
     s = r.summary
     assert (s.cycles, s.enables, s.enabled_cycles) == (3, 1, 3)
     assert s.missing_feedback_cycles == 1 and r.complete.tolist() == [True, False, True]
-    assert s.late_feedback == 2
+    assert s.late_feedback == 3
     assert s.malformed_frames == 1 and s.other_frames == 2
     assert r.seq.tolist() == [1, 2, 3]
     np.testing.assert_allclose(r.current_recorded_a[:2], [[0.1, 0.2], [0.1, 0.2]])
     assert np.isnan(r.current_recorded_a[2, 0]) and r.current_recorded_a[2, 1] == pytest.approx(0.4)
     assert s.compared_cycles == 2
-    np.testing.assert_allclose(r.log_time_s, [1e-4, 6e-4, 11e-4], atol=2e-6)
+    np.testing.assert_allclose(r.log_time_s, [1e-4, 6e-4, 11e-4], atol=2e-6)  # SYNC times
     np.testing.assert_array_equal(r.current_replayed_a[1], r.current_replayed_a[0])  # held while missing

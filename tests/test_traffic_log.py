@@ -28,28 +28,12 @@ from drivers.traffic_log import (
     read_frames,
 )
 from virtual_bus.device import FirmwareTwin
+from virtual_bus.ports import SyntheticPort
 
 IDENT = ModuleIdentity(101.0, 2000, 17, 0.321)
 NODES = (1, 2, 3)
 _chan = itertools.count()
 HOST_IDS = {NMT_ID, SYNC_ID} | {CURRENT_CMD_BASE + n for n in NODES}
-
-
-class CountingPort:
-    """Encoders that move a fixed step per SYNC; current is accepted and ignored."""
-
-    def __init__(self, step: int) -> None:
-        self.count, self.step = 0, step
-
-    def read_encoders(self) -> tuple[int, int]:
-        self.count += self.step
-        return self.count, -3 * self.count
-
-    def apply_current(self, current_a: float) -> None:
-        pass
-
-    def set_brake(self, engaged: bool) -> None:
-        pass
 
 
 @dataclass
@@ -98,7 +82,9 @@ def make_rig(log_path: Path, max_bytes: int = 0, flush_period_s: float | None = 
         host = open_logged_bus(cfg, log_path, max_bytes=max_bytes)
     else:
         host = LoggingBus(open_bus(cfg), log_path, channel=channel, flush_period_s=flush_period_s)
-    twins = [FirmwareTwin(n, IDENT, CountingPort(step=5 * n), current_limit_a=1.5) for n in NODES]
+    twins = [
+        FirmwareTwin(n, IDENT, SyntheticPort(step=5 * n, link_num=-3), current_limit_a=1.5) for n in NODES
+    ]
     specs = [ModuleSpec(n, f"j{n}", IDENT) for n in NODES]
     rig = Rig(host, JointBus(host, specs), device, sniffer, twins)
     rig.joint_bus = JointBus(host, specs, pump=rig.pump)  # the pump is the rig's own method

@@ -30,11 +30,6 @@ _NEWTON_LINEAR_RAD = 1e-7  # last Newton step size at which the torque is finish
 _NEWTON_MAX_IT = 30
 
 
-def wrap_i32(count: int) -> int:
-    """Two's-complement 32-bit wrap of an integer count (what the wire carries)."""
-    return ((count + 0x80000000) & 0xFFFFFFFF) - 0x80000000
-
-
 class CurrentLoop:
     """Amplifier: first-order current loop to a reference clamped at the peak current.
 
@@ -402,7 +397,7 @@ class MotorEncoder:
         self._offset = truth.motor_count_offset
 
     def counts(self, theta_m_rad: float) -> int:
-        return wrap_i32(_round(theta_m_rad * self._scale) + self._offset)
+        return _round(theta_m_rad * self._scale) + self._offset
 
 
 class LinkEncoder:
@@ -422,7 +417,7 @@ class LinkEncoder:
         return q_rad + self._ecc * math.sin(q_rad + self._phase)
 
     def counts(self, q_rad: float) -> int:
-        return wrap_i32(_round(self.reading_rad(q_rad) * self._scale) + self._offset)
+        return _round(self.reading_rad(q_rad) * self._scale) + self._offset
 
 
 class JointActuator:

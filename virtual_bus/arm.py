@@ -149,6 +149,10 @@ class Arm:
         link = [a.link_encoder.counts(s[2 * i + 1][0]) for i, a in enumerate(self._acts)]
         return motor, link
 
+    def measured_current_a(self, joint: int) -> float:
+        """What joint `joint`'s current sensor reads now (noise included)."""
+        return self._acts[joint].current.measured_a()
+
     def measured_currents_a(self) -> list[float]:
         """What the modules' current sensors report now (true current + sensor noise)."""
         return [a.current.measured_a() for a in self._acts]

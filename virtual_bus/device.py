@@ -19,21 +19,27 @@ Semantics where protocol.md leaves room (the host may rely on these):
   changed (EMCY also wins arbitration on a real bus).
 - STATUS goes out after the FEEDBACK of every `status_every`-th SYNC received since boot, at
   once on every state change, and as the answer to a refused ENABLE or CLEAR_FAULT. Its
-  current is the current applied right now (0 outside ENABLED); its seq is the seq of the
-  last applied CURRENT_CMD (0 before the first).
+  current is what the module's current sensor measures now (`ModulePort.measured_current_a`,
+  noise included); its seq is the seq of the last applied CURRENT_CMD (0 before the first).
 - ENABLE in ENABLED, DISABLE in DISABLED, CLEAR_FAULT outside FAULT: nothing happens, nothing
   is sent. DISABLE in FAULT does not leave FAULT (faults are latched until CLEAR_FAULT).
   ESTOP is accepted in every state. CLEAR_FAULT while a fault condition is still active
   (`set_fault_condition`) is refused as a whole: nothing is cleared, STATUS is sent.
+- Synchronous actuation (protocol v2): an accepted CURRENT_CMD is held as the *pending*
+  command and applied when the next SYNC arrives, at the instant the encoders are latched; a
+  later accepted command replaces a pending one. So a command takes effect at a SYNC, never
+  at whatever moment in the period it happened to arrive, and the host's deadline for it is
+  the whole period. Without a pending command at a SYNC the applied current is held.
 - CURRENT_CMD is checked in this order: state (outside ENABLED: ignored, counted in
   `commands_not_enabled`, no warning), sequence (not the latest SYNC seq or the one before,
   mod 65536, or no SYNC since boot: ignored, `stale_commands`, STALE_COMMAND warning), then
   limit (clamped to ±current_limit_a, OVERCURRENT warning if strictly beyond it; the codec
-  decodes 15000 to exactly 1.5, so a command of exactly the limit is not flagged). Only an
-  applied command feeds the watchdog.
+  decodes 15000 to exactly 1.5, so a command of exactly the limit is not flagged). Leaving
+  ENABLED drops the pending command.
 - Watchdog: in ENABLED, `watchdog_s` after the last applied command (or after ENABLE if none
   came) the module goes to FAULT|WATCHDOG. Checked in `tick()` and before every `handle()`,
-  so a late command cannot sneak in after the deadline.
+  so a late command cannot sneak in after the deadline. Only an applied command feeds it, so a
+  host that keeps commanding but stops sending SYNC trips it too.
 - ANNOUNCE at boot (state BOOT in it), on IDENTIFY (target 0 or this node), and every
   `announce_period_s` on a fixed grid from boot; a tick that comes late sends one ANNOUNCE,
   never a burst.
@@ -58,7 +64,7 @@ from drivers.codec import (
     encode_emcy,
     encode_feedback,
     encode_status,
-    wrap_i32,
+    wrap_count,
 )
 from drivers.identity import ModuleIdentity
 from drivers.protocol import MAX_NODE_ID, SEQ_MODULO, FaultFlag, ModuleState, NmtCommand
@@ -88,6 +94,10 @@ class ModulePort(Protocol):
 
     def set_brake(self, engaged: bool) -> None:
         """Holding brake: engaged whenever the module is not ENABLED."""
+        ...
+
+    def measured_current_a(self) -> float:
+        """What the module's current sensor reads now (STATUS reports it)."""
         ...
 
 
@@ -147,6 +157,7 @@ class FirmwareTwin:
         self.applied_current_a = 0.0
         self.last_applied_seq = 0
         self.latest_sync_seq: int | None = None
+        self.pending: tuple[float, int] | None = None  # (clamped current, seq): applied at the next SYNC
         self.counters = TwinCounters()
         self._conditions = FaultFlag.NONE
         self._syncs_since_boot = 0
@@ -205,9 +216,9 @@ class FirmwareTwin:
             self.counters.ignored_frames += 1
             return out
         if isinstance(msg, Sync):
-            self._on_sync(msg.seq, out)
+            self._on_sync(msg.seq, now_s, out)
         elif isinstance(msg, CurrentCmd) and msg.node == self.node:
-            self._on_current_cmd(msg, now_s)
+            self._on_current_cmd(msg)
         elif isinstance(msg, Nmt) and msg.target in (0, self.node):
             self._on_nmt(msg.command, now_s, out)
         else:
@@ -249,16 +260,24 @@ class FirmwareTwin:
 
     # ------------------------------------------------------------------ frame handlers
 
-    def _on_sync(self, seq: int, out: list[Frame]) -> None:
+    def _on_sync(self, seq: int, now_s: float, out: list[Frame]) -> None:
         self.latest_sync_seq = seq
         motor, link = self.port.read_encoders()
-        out.append(encode_feedback(self.node, wrap_i32(int(motor)), wrap_i32(int(link))))
+        out.append(encode_feedback(self.node, wrap_count(int(motor)), wrap_count(int(link)), seq))
+        if self.pending is not None:
+            current_a, cmd_seq = self.pending
+            self.pending = None
+            self.applied_current_a = current_a
+            self.port.apply_current(current_a)
+            self.last_applied_seq = cmd_seq
+            self._watchdog_ref_s = now_s
+            self.counters.applied_commands += 1
         self.counters.syncs += 1
         self._syncs_since_boot += 1
         if self._syncs_since_boot % self.status_every == 0:
             out.append(self._status())
 
-    def _on_current_cmd(self, cmd: CurrentCmd, now_s: float) -> None:
+    def _on_current_cmd(self, cmd: CurrentCmd) -> None:
         if self.state is not ModuleState.ENABLED:
             self.counters.commands_not_enabled += 1
             return
@@ -271,12 +290,7 @@ class FirmwareTwin:
         if abs(cmd.current_a) > limit:
             self.counters.clamped_commands += 1
             self.pending_warnings |= FaultFlag.OVERCURRENT
-        current_a = max(-limit, min(limit, cmd.current_a))
-        self.applied_current_a = current_a
-        self.port.apply_current(current_a)
-        self.last_applied_seq = cmd.seq
-        self._watchdog_ref_s = now_s
-        self.counters.applied_commands += 1
+        self.pending = (max(-limit, min(limit, cmd.current_a)), cmd.seq)
 
     def _on_nmt(self, command: NmtCommand, now_s: float, out: list[Frame]) -> None:
         state = self.state
@@ -338,6 +352,7 @@ class FirmwareTwin:
             self._make_safe()
 
     def _make_safe(self) -> None:
+        self.pending = None
         self.applied_current_a = 0.0
         self.port.apply_current(0.0)
         self.port.set_brake(True)
@@ -348,7 +363,8 @@ class FirmwareTwin:
         flags = self.faults | self.pending_warnings
         self.pending_warnings = FaultFlag.NONE
         self.counters.status_sent += 1
-        return encode_status(self.node, self.state, flags, self.applied_current_a, self.last_applied_seq)
+        measured_a = self.port.measured_current_a()
+        return encode_status(self.node, self.state, flags, measured_a, self.last_applied_seq)
 
     def _announce(self) -> Frame:
         self.counters.announce_sent += 1

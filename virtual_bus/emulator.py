@@ -6,8 +6,8 @@ Two time sources:
   Deterministic and as fast as the CPU allows.
 - `wall`: physics follows the monotonic clock; a frame acts when the bus carried it (its age
   from its timestamp, `FrameAge`), so a stall of this process delays the replies but not the
-  commands' effect, and no FEEDBACK answers a SYNC read after the host's feedback window
-  (`_reply_too_late`).
+  commands' effect. A reply that leaves late carries its SYNC's sequence (protocol v2), so the
+  host counts it as stale instead of taking it for a later cycle's sample.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import can
 
 from drivers.identity import ModuleIdentity
-from drivers.protocol import DLC, FEEDBACK_BASE, SYNC_ID, FaultFlag, ModuleState
+from drivers.protocol import DLC, SYNC_ID, FaultFlag, ModuleState
 from virtual_bus.arm import Arm, ArmState
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.faults import FaultInjector
@@ -55,7 +55,6 @@ class EmulatorStats:
     frames_out: int = 0
     syncs: int = 0
     send_errors: int = 0
-    late_feedback_withheld: int = 0  # wall time: replies the host could only misread (_reply_too_late)
 
 
 class _JointPort:
@@ -82,6 +81,9 @@ class _JointPort:
             self._release_pending = False
             self._set(False)
 
+    def measured_current_a(self) -> float:
+        return self._emu.arm.measured_current_a(self._joint)
+
     def set_brake(self, engaged: bool) -> None:
         if engaged:
             self._release_pending = False
@@ -102,7 +104,6 @@ class Emulator:
     period_s: float
     time_source: str = "sync"
     watchdog_s: float = 0.020
-    reply_deadline_s: float | None = None  # wall: no FEEDBACK to a SYNC older than this (None: 1 period)
     record_frames: bool = False
     stats: EmulatorStats = field(default_factory=EmulatorStats)
     frame_log: list[tuple[float, str, int, bytes]] = field(default_factory=list)
@@ -128,8 +129,6 @@ class Emulator:
         self._tick_hooks: list[Callable[[Emulator], None]] = []
         self._states = [t.state for t in self.twins]
         self._frame_age = FrameAge()
-        if self.reply_deadline_s is None:
-            self.reply_deadline_s = self.period_s
 
     def bus_time_s(self, msg: can.Message) -> float | None:
         """When the bus carried `msg`, on the monotonic clock (None: the interface gave no time)."""
@@ -225,8 +224,8 @@ class Emulator:
         for twin in self.twins:
             self._send_all(twin.boot(self.now_s), twin.node)
 
-    def handle(self, msg: can.Message, bus_s: float | None = None) -> None:
-        """Act on one frame; `bus_s`: when the bus carried it (monotonic), if the caller knows."""
+    def handle(self, msg: can.Message) -> None:
+        """Act on one frame now (in wall time `run` first brings the physics to its bus time)."""
         self.stats.frames_in += 1
         data = bytes(msg.data)
         if self.record_frames:
@@ -236,35 +235,15 @@ class Emulator:
         now = self.now_s
         if self.time_source == "sync":
             self._latched = None
-        withhold = self._reply_too_late(msg, bus_s)
         for twin in self.twins:
             if self.faults.faults and self.faults.unplugged(twin.node, now):
                 continue  # an unplugged module hears nothing
             frames = twin.handle(msg.arbitration_id, data, now)
-            if withhold:
-                kept = [f for f in frames if f[0] != FEEDBACK_BASE + twin.node]
-                self.stats.late_feedback_withheld += len(frames) - len(kept)
-                frames = kept
             self._send_all(frames, twin.node)
         self._note_transitions()
         if self.time_source == "sync" and msg.arbitration_id == SYNC_ID and len(data) == DLC["SYNC"]:
             self.stats.syncs += 1
             self._advance(self.period_s)
-
-    def _reply_too_late(self, msg: can.Message, bus_s: float | None) -> bool:
-        """Wall time: is this a SYNC older than `reply_deadline_s` (this process stalled)?
-
-        Real modules answer within microseconds. A reply sent after the host's feedback window
-        closed is of no use to it for that cycle, and one that reaches it after its next SYNC is
-        taken for the new cycle's sample (FEEDBACK carries no sequence number): a velocity spike
-        the safety rules then fault on. Withheld, it counts as what it is: a missing reply.
-        """
-        if self.time_source != "wall" or msg.arbitration_id != SYNC_ID:
-            return False
-        if bus_s is None:
-            bus_s = self.bus_time_s(msg)
-        assert self.reply_deadline_s is not None
-        return bus_s is not None and time.monotonic() - bus_s > self.reply_deadline_s
 
     def poll(self) -> int:
         """Handle every frame already queued (non-blocking). Lockstep co-simulation calls this."""
@@ -300,9 +279,9 @@ class Emulator:
                 for _ in range(int(lag / step_s)):
                     self._advance(step_s)
             else:
-                msg, bus_s = self.bus.recv(timeout=0.1), None
+                msg = self.bus.recv(timeout=0.1)
             if msg is not None:
-                self.handle(msg, bus_s)
+                self.handle(msg)
             if on_second is not None and time.monotonic() >= next_report:
                 next_report += 1.0
                 on_second(self)

@@ -6,7 +6,7 @@ kvaser: the adapter's clock from open), or another machine's clock (a remote soc
 smallest `now - timestamp` seen over the last window is the transport's fixed delay plus that
 clock offset, so subtracting it cancels any constant offset and follows slow drift or a clock
 step within two windows. Ages read short by the transport's minimum delay: the safe side for
-the emulator, which uses them to act on frames late and to withhold replies.
+the emulator, which uses them to act on frames at the time the bus carried them.
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ def _status(emu: Emulator) -> None:
     states = " ".join(f"{tw.node}:{tw.state.name}" for tw in emu.twins)
     print(
         f"t={emu.now_s:8.3f} s  q=[{q}] rad  {states}  syncs={emu.stats.syncs} "
-        f"rx={emu.stats.frames_in} tx={emu.stats.frames_out} late={emu.stats.late_feedback_withheld}",
+        f"rx={emu.stats.frames_in} tx={emu.stats.frames_out}",
         flush=True,
     )
 

@@ -26,26 +26,9 @@ from drivers.joint_bus import JointBus, ModuleSpec
 from drivers.protocol import NmtCommand
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.hub import HubConfig, HubThread
+from virtual_bus.ports import SyntheticPort
 
 IDENTITY = ModuleIdentity(101.0, 2000, 17, 0.321)
-
-
-class RampPort:
-    """Synthetic encoders: the motor turns by the applied current each SYNC."""
-
-    def __init__(self) -> None:
-        self.motor = 0
-        self.current_a = 0.0
-
-    def read_encoders(self) -> tuple[int, int]:
-        self.motor += 1 + round(self.current_a * 100)
-        return self.motor, self.motor * 65 // 101
-
-    def apply_current(self, current_a: float) -> None:
-        self.current_a = current_a
-
-    def set_brake(self, engaged: bool) -> None:
-        pass
 
 
 def _host(port: int, nodes: list[int], cycles: int, queue: Any) -> None:
@@ -74,7 +57,16 @@ def main(args: argparse.Namespace) -> int:
     with HubThread(HubConfig(port=0)) as hub:
         twin_bus = open_bus(BusConfig("socketcand", "vcan0", port=hub.port))
         mon_bus = open_bus(BusConfig("socketcand", "vcan0", port=hub.port))
-        twins = [FirmwareTwin(n, IDENTITY, RampPort(), current_limit_a=1.5, watchdog_s=1.0) for n in nodes]
+        twins = [
+            FirmwareTwin(
+                n,
+                IDENTITY,
+                SyntheticPort(counts_per_a=100, link_num=65, link_den=101),
+                current_limit_a=1.5,
+                watchdog_s=1.0,
+            )
+            for n in nodes
+        ]
         stop = threading.Event()
         t_start = time.monotonic()
 

@@ -51,9 +51,6 @@ def make_emulator(
         period_s=cfg.loop.period_s,
         time_source=time_source or cfg.emulator.time_source,
         watchdog_s=cfg.emulator.watchdog_ms / 1e3,
-        # a reply after the host's feedback window is useless to it, and one after its next SYNC
-        # would be misread as that cycle's sample
-        reply_deadline_s=cfg.loop.feedback_deadline_fraction * cfg.loop.period_s,
         record_frames=record_frames,
     )
     for fault in faults:
