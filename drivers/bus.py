@@ -23,6 +23,10 @@ USERSPACE_HINT = (
 )
 
 
+SOCKETCAND_LEAN = "mrm_socketcand"  # drivers.socketcand: the project's batching socketcand client
+SOCKETCAND_INTERFACES = ("socketcand", SOCKETCAND_LEAN)
+
+
 class BusOpenError(RuntimeError):
     """A bus could not be opened; the message says why and what to do."""
 
@@ -45,6 +49,8 @@ def bus_kwargs(config: BusConfig) -> dict[str, Any]:
     kwargs: dict[str, Any] = {"interface": config.interface, "channel": config.channel, "ignore_config": True}
     if config.interface == "socketcand":
         kwargs.update(host=config.host, port=config.port, tcp_tune=True)
+    elif config.interface == SOCKETCAND_LEAN:
+        kwargs.update(host=config.host, port=config.port, connect_timeout_s=config.connect_timeout_s)
     elif config.interface not in ("socketcan", "virtual"):
         kwargs["bitrate"] = config.bitrate_bps
     kwargs.update(config.options)
@@ -68,7 +74,7 @@ def _probe_tcp(host: str, port: int, timeout_s: float) -> OSError | None:
 def open_bus(config: BusConfig) -> can.BusABC:
     """Open the configured bus or raise BusOpenError with an actionable message."""
     kwargs = bus_kwargs(config)
-    if config.interface == "socketcand":
+    if config.interface in SOCKETCAND_INTERFACES:
         # python-can logs every TCP read that splits a frame ("Got incomplete message"): harmless noise
         logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
         err = _probe_tcp(config.host, config.port, config.connect_timeout_s)
@@ -87,7 +93,7 @@ def open_bus(config: BusConfig) -> can.BusABC:
                 f"socketcan channel {config.channel!r} does not exist (create it with "
                 f"`ip link add dev {config.channel} type vcan && ip link set up {config.channel}`)"
             ) from exc
-        if config.interface == "socketcand":
+        if config.interface in SOCKETCAND_INTERFACES:
             raise BusOpenError(
                 f"cannot reach the userspace bus at {config.host}:{config.port} ({exc.strerror or exc}); "
                 "is `mrm-hil bus` running?"

@@ -96,6 +96,7 @@ class JointBus:
         self._pump = pump
         self._clock = clock
         self._seq = 0
+        self._sync_sent_s = 0.0
         self._motor = [Unwrapper() for _ in self.modules]
         self._link = [Unwrapper() for _ in self.modules]
         self.counters = BusCounters()
@@ -126,13 +127,37 @@ class JointBus:
         return ok
 
     def write_currents(self, currents_a: Sequence[float] | NDArray[np.float64]) -> bool:
-        """CURRENT_CMD(seq of the last SYNC) to every module; False if any send failed."""
-        ok = True
-        for module, current_a in zip(self.modules, currents_a, strict=True):
-            ok &= self._send(encode_current_cmd(module.node, float(current_a), self._seq))
+        """CURRENT_CMD(seq of the last SYNC) to every module; False if the send failed.
+
+        On a bus with `send_frames` (drivers.socketcand) the cycle's commands leave in one write:
+        one wake-up of the hub and of each module's process instead of one per frame.
+        """
+        frames = [
+            encode_current_cmd(module.node, float(current_a), self._seq)
+            for module, current_a in zip(self.modules, currents_a, strict=True)
+        ]
+        send_frames = getattr(self.bus, "send_frames", None)
+        if send_frames is None:
+            ok = True
+            for frame in frames:
+                ok &= self._send(frame)
+        else:
+            ok = self._send_batch(send_frames, frames)
         if self._pump is not None:
             self._pump()
         return ok
+
+    def _send_batch(
+        self, send_frames: Callable[[list[tuple[int, bytes]]], None], frames: list[tuple[int, bytes]]
+    ) -> bool:
+        try:
+            send_frames(frames)
+        except can.CanError:
+            self.counters.send_errors += len(frames)
+            self.counters.consecutive_send_errors += len(frames)
+            return False
+        self.counters.consecutive_send_errors = 0
+        return True
 
     def replace_bus(self, bus: can.BusABC) -> None:
         """Swap in a reopened bus (after bus-off); unwrapping restarts from the next sample."""
@@ -180,14 +205,24 @@ class JointBus:
 
         `seq` is the host's period index (mod 65536); None: the last one + 1. A real-time host
         that skipped periods passes the index of the period it is in, so the sequence says how
-        much time passed between two SYNCs.
+        much time passed between two SYNCs. (`start_cycle` + `collect` in one call.)
         """
+        self.start_cycle(seq)
+        return self.collect(deadline_s)
+
+    def start_cycle(self, seq: int | None = None) -> None:
+        """Drain what is queued, then send SYNC(seq): the modules latch their encoders now.
+
+        A caller may do work that does not depend on this cycle's FEEDBACK before `collect`."""
         self.drain()
         self._seq = (self._seq + 1) % SEQ_MODULO if seq is None else seq % SEQ_MODULO
-        sent_s = self._clock()
+        self._sync_sent_s = self._clock()
         self._send(encode_sync(self._seq))
         if self._pump is not None:
             self._pump()
+
+    def collect(self, deadline_s: float) -> CycleReadout:
+        """FEEDBACK of the last SYNC until every node answered or `deadline_s` (clock time)."""
         n = len(self.modules)
         motor: list[int | None] = [None] * n
         link: list[int | None] = [None] * n
@@ -218,7 +253,7 @@ class JointBus:
             else:
                 events.append(frame)
         missing = tuple(m.node for m, c in zip(self.modules, motor, strict=True) if c is None)
-        return CycleReadout(self._seq, sent_s, motor, link, missing, events)
+        return CycleReadout(self._seq, self._sync_sent_s, motor, link, missing, events)
 
     # -- discovery -------------------------------------------------------------------------
     def discover(self, timeout_s: float = 0.5) -> dict[int, Announce]:

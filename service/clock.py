@@ -1,8 +1,10 @@
 """When the next cycle starts: absolute real-time deadlines, or lockstep (at once).
 
-Real time sleeps until shortly before the deadline and spins the rest, on absolute
-deadlines from the monotonic clock so periods never drift. A late cycle does not
-try to catch up with a burst: the schedule skips to the next future deadline.
+Real time sleeps until the deadline on absolute times from the monotonic clock, so periods never
+drift; under the normal scheduler it may spin the last `spin_s` (a woken process can wait for a
+time slice), under SCHED_FIFO never (the kernel's RT throttling would stall a spinning process
+for tens of ms). A late cycle does not try to catch up with a burst: the schedule skips to the
+next future deadline, and `index` (the period number, which the SYNC sequence carries) says so.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from typing import Protocol
 
 class Clock(Protocol):
     period_s: float
-    wall: bool  # True: modules sample when SYNC arrives in wall time; False: one period per SYNC
+    index: int  # period number of the current cycle since start(); skipped periods count
 
     def start(self) -> None: ...
 
@@ -22,21 +24,22 @@ class Clock(Protocol):
         ...
 
     def deadline_s(self) -> float:
-        """perf_counter time by which the current cycle must be done."""
+        """perf_counter time by which the current cycle's commands must be out (the next SYNC)."""
         ...
 
 
 class RealtimeClock:
-    wall = True
-
-    def __init__(self, period_s: float, spin_s: float = 2e-4) -> None:
+    def __init__(self, period_s: float, spin_s: float = 0.0) -> None:
         self.period_s = period_s
         self.spin_s = spin_s
+        self._start = 0.0
         self._next = 0.0
+        self.index = -1
         self.skipped_periods = 0
 
     def start(self) -> None:
-        self._next = time.perf_counter()
+        self._start = self._next = time.perf_counter()
+        self.index = -1
 
     def wait(self) -> float:
         target = self._next
@@ -46,10 +49,12 @@ class RealtimeClock:
         while (now := time.perf_counter()) < target:
             pass
         late = now - target
+        self.index += 1
         self._next = target + self.period_s
         if now >= self._next:  # overran a whole period: skip ahead, don't burst
             missed = int((now - target) / self.period_s)
             self.skipped_periods += missed
+            self.index += missed
             self._next = target + (missed + 1) * self.period_s
         return late
 
@@ -60,15 +65,15 @@ class RealtimeClock:
 class LockstepClock:
     """Next cycle as soon as the commands are out; the emulator in `sync` time follows."""
 
-    wall = False
-
     def __init__(self, period_s: float) -> None:
         self.period_s = period_s
+        self.index = -1
 
     def start(self) -> None:
         pass
 
     def wait(self) -> float:
+        self.index += 1
         return 0.0
 
     def deadline_s(self) -> float:

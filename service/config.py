@@ -36,7 +36,8 @@ class Strict(BaseModel):
 
 class BusSection(Strict):
     interface: str = Field(
-        "socketcand", description="python-can interface: socketcand | virtual | socketcan | …"
+        "mrm_socketcand",
+        description="python-can interface: mrm_socketcand | socketcand | virtual | socketcan | …",
     )
     channel: str = "vcan0"
     host: str = "127.0.0.1"
@@ -82,8 +83,15 @@ class ModuleSection(Strict):
 class LoopSection(Strict):
     rate_hz: float = Field(1000.0, gt=0.0, le=10_000.0)
     clock: Literal["realtime", "lockstep"] = "realtime"
-    spin_s: float = Field(2e-4, ge=0.0, le=0.01, description="busy-wait the last part of each period")
-    feedback_deadline_fraction: float = Field(0.8, gt=0.0, lt=1.0, description="of the period, after SYNC")
+    spin_s: float = Field(
+        2e-4, ge=0.0, le=0.01, description="busy-wait the end of each period (normal scheduler only)"
+    )
+    feedback_deadline_fraction: float = Field(
+        0.75,
+        gt=0.0,
+        lt=1.0,
+        description="FEEDBACK is awaited until this fraction of the period; the rest is for compute",
+    )
     missing_cycles_limit: int = Field(
         3, ge=1, le=100, description="consecutive cycles without FEEDBACK → fault"
     )
@@ -100,6 +108,15 @@ class LoopSection(Strict):
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
+
+
+class RealtimeSection(Strict):
+    """SCHED_FIFO priorities of the 1 kHz chain, taken by default where the OS allows it."""
+
+    daemon_priority: int = Field(80, ge=0, le=99, description="`mrm-hil run`'s loop thread; 0 = normal")
+    bus_priority: int = Field(75, ge=0, le=99, description="`mrm-hil bus`")
+    emulator_priority: int = Field(70, ge=0, le=99, description="`mrm-hil emulate`")
+    lock_memory: bool = Field(True, description="mlockall: no page faults in the loop")
 
 
 class ControllerSection(Strict):
@@ -139,6 +156,7 @@ class MrmConfig(Strict):
     bus: BusSection = Field(default_factory=BusSection)  # type: ignore[arg-type]
     modules: list[ModuleSection] = Field(min_length=1)
     loop: LoopSection = Field(default_factory=LoopSection)  # type: ignore[arg-type]
+    realtime: RealtimeSection = Field(default_factory=RealtimeSection)  # type: ignore[arg-type]
     trajectory: TrajectoryParams = Field(default_factory=TrajectoryParams)
     estimator: EstimatorParams = Field(default_factory=EstimatorParams)
     controller: ControllerSection = Field(default_factory=ControllerSection)

@@ -138,17 +138,15 @@ class Estimator:
         return np.array(out)
 
 
-def sample_interval_s(period_s: float, *, first: bool, wall: bool, cycles: int, elapsed_s: float) -> float:
+def sample_interval_s(period_s: float, *, first: bool, periods: int) -> float:
     """Time the encoders moved since the FEEDBACK of the previous estimate [s].
 
     WHY not the nominal period: after missing FEEDBACK, or a cycle that started late, the counts
     carry several periods of motion; divided by one period they read as a velocity spike that
     trips the velocity limit (seen in real-time HIL after a 7-cycle gap: 2.3 rad/s at 0.1).
-    `wall`: modules sample when SYNC arrives, so the SYNC interval `elapsed_s` counts; otherwise
-    (lockstep) each SYNC is one period, `cycles` of them.
+    `periods` comes from the SYNC sequences (the host's period index), not from a clock, so a
+    replay of the bus log computes exactly what the loop computed.
     """
     if first:
         return period_s
-    if wall:
-        return max(elapsed_s, 0.1 * period_s)
-    return cycles * period_s
+    return max(periods, 1) * period_s

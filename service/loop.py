@@ -24,7 +24,7 @@ import numpy as np
 from drivers.codec import Announce, DeviceFrame, Emcy, Status, fault_names, state_name
 from drivers.identity import IdentityMismatch, check_identity
 from drivers.joint_bus import CycleReadout, JointBus, identity_of
-from drivers.protocol import FaultFlag, ModuleState, NmtCommand
+from drivers.protocol import SEQ_MODULO, FaultFlag, ModuleState, NmtCommand
 from service.clock import Clock
 from service.controllers.base import Controller, JointStates, Reference
 from service.estimator import Estimator, sample_interval_s
@@ -68,8 +68,8 @@ class ControlLoop:
         *,
         torque_constant_nm_per_a: Sequence[float],
         sink: TelemetrySink | None = None,
-        send_error_limit: int = 10,
-        feedback_deadline_fraction: float = 0.6,
+        send_error_limit: int,
+        feedback_deadline_fraction: float,
         on_event: Callable[[LoopEvent], None] | None = None,
         gc_control: bool = False,
         reopen_bus: Callable[[], can.BusABC] | None = None,
@@ -113,8 +113,8 @@ class ControlLoop:
         self._stop = threading.Event()
         self._zero = np.zeros(self.n)
         self._last_est: JointStates | None = None
-        self._est_cycle = -1  # cycle and SYNC time of the FEEDBACK the estimate was last updated from
-        self._est_sync_s = 0.0
+        self._est_seq = -1  # SYNC seq of the FEEDBACK the estimate was last updated from
+        self._prev_seq = -1  # SYNC seq of the previous cycle: periods between cycles come from it
         self._commands_sent_s = 0.0  # perf_counter time the last command of this cycle left
         self.commands: Callable[[ControlLoop], None] | None = None  # drains remote commands each cycle
         self.reopen_bus = reopen_bus
@@ -169,6 +169,11 @@ class ControlLoop:
         if state is not self.state:
             old, self.state = self.state, state
             self._emit("state", f"{old.value} → {state.value}: {why}", old=old.value, new=state.value)
+            self.publish_status()
+
+    def publish_status(self) -> None:
+        """Tell the sink what a status query should say (on every change; queries cost the loop nothing)."""
+        self.sink.status(state=self.state.value, controller=self.controller.name, fault=self.fault_cause)
 
     def _write_zero(self) -> None:
         self.bus.write_currents(self._zero)
@@ -276,7 +281,11 @@ class ControlLoop:
             how = f", blending in over {self.approach.duration_s:.2f} s" if self.approach else ""
             self._set_state(RobotState.ENABLED, "enable requested" + how)
         start_s = time.perf_counter()
-        readout = self.bus.cycle_read(start_s + self.feedback_window_s)
+        # FEEDBACK may come until the window closes; what is left of the period is for compute and commands
+        window_end_s = self.clock.deadline_s() - self.period_s + self.feedback_window_s
+        self.bus.start_cycle(seq=self.clock.index)
+        plan = self._plan(self.bus.seq)  # while the modules answer: nothing here needs their FEEDBACK
+        readout = self.bus.collect(window_end_s)
         fed_s = time.perf_counter()
         if (
             not self.bus_trouble
@@ -290,7 +299,7 @@ class ControlLoop:
             )
         violations = self.safety.feedback(readout.missing_nodes)
         violations += self._module_events(readout.events)
-        sample = self._compute(readout, violations)
+        sample = self._compute(readout, violations, plan)
         done_s = self._commands_sent_s  # the deadline is for the commands, not the telemetry sample
         latency_s = done_s - readout.sync_sent_s
         missed = done_s > self.clock.deadline_s()
@@ -298,6 +307,7 @@ class ControlLoop:
             start_s, late_s, latency_s, missed, len(readout.missing_nodes), compute_s=done_s - fed_s
         )
         sample.period_s, sample.compute_latency_s, sample.deadline_missed = period_s, latency_s, missed
+        sample.wake_late_s, sample.compute_s = late_s, done_s - fed_s
         if sample.enabled and not readout.missing_nodes:
             self._e_sq += sample.e_rad * sample.e_rad
             np.maximum(self._e_max, np.abs(sample.e_rad), out=self._e_max)
@@ -306,13 +316,22 @@ class ControlLoop:
         self.sink.offer(sample)
         return sample
 
-    def _compute(self, readout: CycleReadout, violations: list[Violation]) -> CycleSample:
-        dt = self.period_s
-        enabled = self.state is RobotState.ENABLED
+    def _plan(self, seq: int) -> tuple[float, float, Reference]:
+        """(dt, controller time, reference) of the cycle that SYNC `seq` started."""
+        # a skipped period (a late cycle) advances the SYNC seq, and controller time with it
+        periods = 1 if self._prev_seq < 0 else max((seq - self._prev_seq) % SEQ_MODULO, 1)
+        self._prev_seq = seq
         t = self.t_enabled_s
         ref = self.trajectory.sample(t)
-        if enabled:
+        if self.state is RobotState.ENABLED:
             ref, self.approach = through_approach(self.approach, ref, t)
+        return periods * self.period_s, t, ref
+
+    def _compute(
+        self, readout: CycleReadout, violations: list[Violation], plan: tuple[float, float, Reference]
+    ) -> CycleSample:
+        dt, t, ref = plan
+        enabled = self.state is RobotState.ENABLED
         est = self._last_est
         if readout.complete:
             motor = [c for c in readout.motor_counts if c is not None]
@@ -321,7 +340,7 @@ class ControlLoop:
             violations += self.safety.encoders(motor, link, interval_s)
             est = self.estimator.update(motor, link, self._tau_prev, interval_s)
             self._last_est = est
-            self._est_cycle, self._est_sync_s = self.cycle, readout.sync_sent_s
+            self._est_seq = readout.seq
         tau = self._tau_prev
         current = self._current_prev
         if enabled and readout.complete and est is not None and not violations:
@@ -416,13 +435,8 @@ class ControlLoop:
                 gc.enable()
 
     def _sample_interval_s(self, readout: CycleReadout) -> float:
-        return sample_interval_s(
-            self.period_s,
-            first=self._est_cycle < 0,
-            wall=self.clock.wall,
-            cycles=self.cycle - self._est_cycle,
-            elapsed_s=readout.sync_sent_s - self._est_sync_s,
-        )
+        periods = (readout.seq - self._est_seq) % SEQ_MODULO
+        return sample_interval_s(self.period_s, first=self._est_seq < 0, periods=periods)
 
     def tracking_summary(self) -> dict[str, object]:
         """Tracking RMS and max per joint [deg] over the enabled cycles so far."""

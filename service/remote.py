@@ -9,17 +9,31 @@ modules within one cycle of arriving.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import Protocol
 
 from service.controllers.base import Controller
 from service.controllers.params import TrajectoryParams
 from service.loop import ControlLoop, RobotState
-from service.telemetry.commands import CommandInbox, ControllerArgs, PendingCommand, Verb
+from service.telemetry.commands import Command, ControllerArgs, Verb
 from service.trajectory import SineTrajectory
 
 
+class Answerable(Protocol):
+    """A command waiting for the loop's verdict (a PendingCommand, or one forwarded by the worker)."""
+
+    @property
+    def command(self) -> Command: ...
+
+    def reply(self, ok: bool, error: str | None = None) -> None: ...
+
+
+class CommandSource(Protocol):
+    def drain(self) -> Sequence[Answerable]: ...
+
+
 class RemoteCommands:
-    def __init__(self, inbox: CommandInbox, make_controller: Callable[[str], Controller]) -> None:
+    def __init__(self, inbox: CommandSource, make_controller: Callable[[str], Controller]) -> None:
         self.inbox = inbox
         self.make_controller = make_controller
         self.applied = 0
@@ -32,7 +46,7 @@ class RemoteCommands:
             self.refused += not ok
             pending.reply(ok, error)
 
-    def _apply(self, loop: ControlLoop, pending: PendingCommand) -> tuple[bool, str | None]:
+    def _apply(self, loop: ControlLoop, pending: Answerable) -> tuple[bool, str | None]:
         cmd = pending.command
         if cmd.verb is Verb.ESTOP:
             loop.estop("estop (remote command)")
@@ -51,6 +65,7 @@ class RemoteCommands:
         if cmd.verb is Verb.CONTROLLER and isinstance(cmd.args, ControllerArgs):
             loop.controller = self.make_controller(cmd.args.name)
             loop.sink.event("state", f"controller → {cmd.args.name}", controller=cmd.args.name)
+            loop.publish_status()
             return True, None
         if cmd.verb is Verb.TRAJECTORY and isinstance(cmd.args, TrajectoryParams):
             loop.trajectory = SineTrajectory.from_params(cmd.args)

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.codec import CurrentCmd, Feedback, Nmt, ProtocolError, Sync, decode_frame
-from drivers.protocol import CURRENT_SCALE_A, NmtCommand
+from drivers.protocol import CURRENT_SCALE_A, SEQ_MODULO, NmtCommand
 from drivers.traffic_log import read_frames
 from drivers.unwrap import Unwrapper
 from service.config import MrmConfig
@@ -131,9 +131,8 @@ class _Cycle:
 
 
 class _Replayer:
-    def __init__(self, cfg: MrmConfig, controller: Controller, clock: str) -> None:
+    def __init__(self, cfg: MrmConfig, controller: Controller) -> None:
         self.cfg = cfg
-        self.wall = clock == "realtime"  # how the recorded loop timed its estimator (ControlLoop)
         self.controller = controller
         self.nodes = [m.node for m in cfg.modules]
         self.index = {node: i for i, node in enumerate(self.nodes)}
@@ -154,9 +153,8 @@ class _Replayer:
         self.tau_prev = self.zero
         self.current_prev = self.zero
         self.t = 0.0
-        self.cycle_index = 0
-        self.est_cycle = -1
-        self.est_time_s = 0.0
+        self.est_seq = -1
+        self.prev_seq = -1
         self.last_est: JointStates | None = None
         self.approach: Approach | None = None
         self.approach_threshold_rad = math.radians(cfg.loop.approach_threshold_deg)
@@ -265,6 +263,9 @@ class _Replayer:
         )
         enabled = self.enabled
         t = self.t
+        periods = 1 if self.prev_seq < 0 else max((cycle.seq - self.prev_seq) % SEQ_MODULO, 1)
+        self.prev_seq = cycle.seq
+        dt = periods * self.dt
         est: JointStates | None = None
         if complete:
             motor = [c for c in cycle.motor if c is not None]
@@ -273,14 +274,13 @@ class _Replayer:
             violations += self.safety.encoders(motor, link, interval_s)
             est = self.estimator.update(motor, link, self.tau_prev, interval_s)
             self.last_est = est
-            self.est_cycle, self.est_time_s = self.cycle_index, cycle.time_s
-        self.cycle_index += 1
+            self.est_seq = cycle.seq
         tau, current = self.tau_prev, self.current_prev
         ref = self.trajectory.sample(t)
         if enabled:
             ref, self.approach = through_approach(self.approach, ref, t)
         if enabled and est is not None and not violations and not daemon_fault:
-            tau = self.controller.step(t, self.dt, est, ref)
+            tau = self.controller.step(t, dt, est, ref)
             verdict = self.safety.check(est.q_rad, est.dq_rad_s, tau / self.kt)
             violations += verdict.violations
             current = verdict.current_a
@@ -290,7 +290,7 @@ class _Replayer:
             self.daemon_faults += int(daemon_fault)
         if self.enabled:
             self.tau_prev, self.current_prev = tau, current
-            self.t += self.dt
+            self.t += dt
         else:
             self.tau_prev, self.current_prev = self.zero, self.zero
             current = self.zero
@@ -309,14 +309,9 @@ class _Replayer:
         self.rows_rep.append(np.array(current, dtype=float))
 
     def _sample_interval_s(self, cycle: _Cycle) -> float:
-        """As ControlLoop, with the log's SYNC timestamps standing in for its clock."""
-        return sample_interval_s(
-            self.dt,
-            first=self.est_cycle < 0,
-            wall=self.wall,
-            cycles=self.cycle_index - self.est_cycle,
-            elapsed_s=cycle.time_s - self.est_time_s,
-        )
+        """As ControlLoop: from the SYNC sequences, which are in the log."""
+        periods = (cycle.seq - self.est_seq) % SEQ_MODULO
+        return sample_interval_s(self.dt, first=self.est_seq < 0, periods=periods)
 
     def result(self, files: list[str]) -> ReplayResult:
         n = self.n
@@ -361,15 +356,13 @@ def replay(
     log_path: LogPaths,
     cfg: MrmConfig,
     controller: str | Controller | None = None,
-    *,
-    clock: str | None = None,
 ) -> ReplayResult:
     """Replay a traffic log (one file, or a rotated set oldest first) offline.
 
     `cfg` must describe the recorded robot (modules, rate, estimator, trajectory, limits);
     `controller` is a law name (parameters from `cfg`), a ready Controller, or None for
-    `cfg.controller.name`. `clock` is how the recorded loop ran (`lockstep`: one period per
-    SYNC; `realtime`: the log's SYNC times); default `cfg.loop.clock`. Nothing touches a bus.
+    `cfg.controller.name`. Time comes from the SYNC sequences (the host's period index), so a
+    real-time log and a lockstep log replay alike. Nothing touches a bus.
     """
     law = (
         make_configured_controller(cfg, controller)
@@ -377,7 +370,7 @@ def replay(
         else controller
     )
     paths = [log_path] if isinstance(log_path, str | Path) else list(log_path)
-    r = _Replayer(cfg, law, clock or cfg.loop.clock)
+    r = _Replayer(cfg, law)
     cycle: _Cycle | None = None
     for msg in read_frames(paths):
         r.frames += 1

@@ -1,23 +1,57 @@
-"""Real-time scheduling for the processes on the 1 kHz path (daemon, emulator, userspace bus).
+"""Real-time scheduling for the processes of the 1 kHz chain (daemon, userspace bus, emulator).
 
-WHY: under normal (CFS) scheduling a 1 ms loop shares the CPU with everything else on the machine
-(the dashboard, a compiler, the other HIL processes), and a wake-up that comes late by a few
-hundred µs is a missed deadline. SCHED_FIFO makes the loop's thread preempt every normal task.
-Only the calling thread changes (and threads it starts later): threads started earlier (Zenoh,
-telemetry) stay at normal priority. That does not make the loop immune to them: a Python thread
-holding the GIL still delays the loop by up to the interpreter's switch interval (5 ms), which
-priority cannot preempt. The kernel's RT throttling (95 % by default) keeps the machine usable
-if a bug made the loop spin. Measured on a 2-vCPU VM it did not lower deadline misses (README).
-Memory is not locked (mlockall would pin every thread stack of the Zenoh runtime, tens of MB).
+WHY: under the normal scheduler a woken process waits for a time slice whenever more processes
+want a CPU than there are: on a 2-vCPU machine that is ≥ 3 ms, three periods, and the 3-cycle
+FEEDBACK rule faults the robot. SCHED_FIFO on every process of the chain removed those stalls
+(an empty 1 kHz loop beside busy neighbours: p99 33 µs, max 0.4 ms, no stall in 30 s).
+- Only the calling thread changes (threads started before stay normal: the console writer);
+  SCHED_RESET_ON_FORK keeps children (the telemetry publisher, a test's subprocess) normal.
+- Never busy-wait under SCHED_FIFO: the kernel's RT throttling (95 % of each second by default)
+  stalls a process that spins a whole period for tens of ms. The clock sleeps instead.
+- mlockall keeps the process's pages in RAM, so a cycle never waits for a page to come back.
+  The loop's process holds no Zenoh runtime (telemetry runs in its own process), so there are no
+  large thread stacks to pin.
+Where the OS refuses (not root, no CAP_SYS_NICE, no rtprio limit), the process runs as before and
+says once, plainly, what that costs and how to grant it.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
+import resource
+from dataclasses import dataclass
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_PR_SET_THP_DISABLE = 41
+
+GRANT_HINT = (
+    "grant it with `sudo setcap cap_sys_nice,cap_ipc_lock+ep $(readlink -f .venv/bin/python)`, "
+    "or an rtprio limit (/etc/security/limits.conf: `@realtime - rtprio 95` and `@realtime - memlock "
+    "unlimited`, then log in again as a member of `realtime`), or run the systemd units "
+    "(docs/realtime.md); --rt-priority 0 keeps the normal scheduler without this message"
+)
 
 
 class RealtimeUnavailable(RuntimeError):
     """The process may not use SCHED_FIFO (not root, no CAP_SYS_NICE, no rtprio limit)."""
+
+
+@dataclass(frozen=True)
+class RealtimeState:
+    """What a process got: the log line says it, `fifo` decides whether the clock may spin."""
+
+    fifo: bool
+    priority: int
+    memory_locked: bool
+    message: str
+
+
+def rtprio_limit() -> int:
+    """The soft RLIMIT_RTPRIO (0: none; root and CAP_SYS_NICE need none)."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    return int(soft) if soft != resource.RLIM_INFINITY else 99
 
 
 def apply_realtime(priority: int) -> str:
@@ -28,11 +62,64 @@ def apply_realtime(priority: int) -> str:
     if not 1 <= priority <= 99:
         raise ValueError(f"real-time priority must be 1..99, got {priority}")
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
     except PermissionError as exc:
         raise RealtimeUnavailable(
-            f"SCHED_FIFO priority {priority} refused ({exc.strerror}): run as root, give the "
-            "interpreter CAP_SYS_NICE (setcap cap_sys_nice+ep), or set an rtprio limit in "
-            "/etc/security/limits.conf; or leave the priority at 0 (normal scheduling)"
+            f"SCHED_FIFO priority {priority} refused ({exc.strerror}); {GRANT_HINT}"
         ) from exc
     return f"SCHED_FIFO priority {priority}"
+
+
+def lock_memory() -> str | None:
+    """mlockall(current and future pages); None if done, else why not."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+        return None
+    return os.strerror(ctypes.get_errno())
+
+
+def disable_transparent_huge_pages() -> bool:
+    """PR_SET_THP_DISABLE for this process and its children; True if the kernel took it.
+
+    WHY: with THP `always`, khugepaged wakes every 10 s and collapses a process's pages into huge
+    pages, in kernel mode. On a kernel without full preemption (PREEMPT_NONE, this VM) that held a
+    CPU for 3 ms at a time: every SCHED_FIFO process on it waited (traced with `perf sched`: three
+    missing FEEDBACK in a row, exactly every 10 s). With the flag set khugepaged skips our memory.
+    """
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    return bool(libc.prctl(_PR_SET_THP_DISABLE, 1, 0, 0, 0) == 0)
+
+
+def unlock_memory() -> None:
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    libc.munlockall()
+
+
+def enter_realtime(priority: int, *, lock: bool) -> RealtimeState:
+    """Real-time scheduling (and memory locking) if allowed; otherwise the normal scheduler, explained.
+
+    `priority` 0 asks for the normal scheduler and returns quietly.
+    """
+    if priority == 0:
+        return RealtimeState(False, 0, False, "normal scheduler (--rt-priority 0)")
+    try:
+        what = apply_realtime(priority)
+    except RealtimeUnavailable as exc:
+        return RealtimeState(
+            False,
+            0,
+            False,
+            f"real-time scheduling refused, running under the normal scheduler: on a busy machine a "
+            f"cycle can then wait a whole time slice (≥ 3 ms: missed deadlines and FEEDBACK faults). {exc}",
+        )
+    locked = False
+    if lock:
+        err = lock_memory()
+        locked = err is None
+        what += ", memory locked" if locked else f", memory NOT locked ({err}: raise the memlock limit)"
+    return RealtimeState(True, priority, locked, what)
+
+
+def leave_realtime() -> None:
+    """Back to the normal scheduler (benches measure both in one process)."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

@@ -40,8 +40,7 @@ class Violation:
 
 @dataclass
 class SafetyVerdict:
-    current_a: F64
-    clamped: int = 0
+    current_a: F64  # what may be sent: clamped to each module's limit, non-finite → 0
     violations: list[Violation] = field(default_factory=list)
 
 
@@ -54,9 +53,8 @@ class Safety:
         # a jump is never judged over more than the FEEDBACK gap the loop tolerates: a long stall
         # must not excuse any jump
         self.max_jump_window_s = missing_cycles_limit * period_s
-        self._limit_a = np.array([lim.current_limit_a for lim in self.limits])
+        self._limit_list = [lim.current_limit_a for lim in self.limits]
         self._missing = [0] * len(self.limits)
-        self.clamp_count = 0
         self._prev_counts: tuple[list[int], list[int]] | None = None
 
     def reset(self) -> None:
@@ -76,9 +74,6 @@ class Safety:
             else:
                 self._missing[i] = 0
         return out
-
-    def missing_streak(self, index: int) -> int:
-        return self._missing[index]
 
     def encoders(
         self, motor_counts: Sequence[int], link_counts: Sequence[int], interval_s: float
@@ -131,8 +126,10 @@ class Safety:
                         lim.node, "velocity", f"{lim.name} at {dq:.2f} rad/s beyond {lim.dq_max_rad_s} rad/s"
                     )
                 )
-        finite = np.where(np.isfinite(current_a), current_a, 0.0)
-        clamped = np.clip(finite, -self._limit_a, self._limit_a)
-        n_clamped = int(np.count_nonzero(clamped != current_a))
-        self.clamp_count += n_clamped
-        return SafetyVerdict(clamped, n_clamped, out)
+        # Python floats, not numpy: two or three joints, on the cycle's critical path
+        limits = self._limit_list
+        clamped = [
+            0.0 if not math.isfinite(c) else (-lim if c < -lim else lim if c > lim else c)
+            for c, lim in zip(current_a.tolist(), limits, strict=True)
+        ]
+        return SafetyVerdict(np.array(clamped), out)

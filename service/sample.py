@@ -6,7 +6,7 @@ never block. Every array has one entry per joint (weights: joints x nodes).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,7 +34,8 @@ class CycleSample:
     deadline_missed: bool
     missing_nodes: tuple[int, ...] = ()
     enabled: bool = False
-    extras: dict[str, float] = field(default_factory=dict)
+    wake_late_s: float = 0.0  # how late the cycle started after its deadline
+    compute_s: float = 0.0  # the daemon's own work: FEEDBACK complete → last command sent
 
 
 class TelemetrySink:
@@ -48,3 +49,6 @@ class TelemetrySink:
 
     def close(self) -> None:
         """Flush what is queued; called once at shutdown."""
+
+    def status(self, **snapshot: object) -> None:
+        """The robot's state, controller and fault cause, whenever one of them changes."""

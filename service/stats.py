@@ -38,6 +38,9 @@ class CycleStats:
         self.deadline_misses = 0
         self.missing_replies = 0
         self.cycles = 0
+        self._streak = 0  # consecutive cycles with a reply missing (any node)
+        self.missing_streak_max = 0
+        self.missing_streaks_3 = 0  # times a streak reached 3: the FEEDBACK rule's fault threshold
         self._last_start: float | None = None
 
     def record(
@@ -55,6 +58,12 @@ class CycleStats:
         self.cycles += 1
         self.deadline_misses += missed
         self.missing_replies += missing
+        if missing:
+            self._streak += 1
+            self.missing_streak_max = max(self.missing_streak_max, self._streak)
+            self.missing_streaks_3 += self._streak == 3
+        else:
+            self._streak = 0
         if period > 0.0:
             i = self.n % self._cap
             self._period[i] = period
@@ -91,4 +100,6 @@ class CycleStats:
             "deadline_misses": self.deadline_misses,
             "deadline_miss_fraction": self.deadline_misses / max(self.cycles, 1),
             "missing_replies": self.missing_replies,
+            "missing_streak_max": self.missing_streak_max,
+            "missing_streaks_3": self.missing_streaks_3,
         }

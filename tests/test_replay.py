@@ -147,7 +147,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Recorded:
 
 @pytest.fixture(scope="module")
 def replayed(recorded: Recorded) -> ReplayResult:
-    return replay(recorded.log, recorded.cfg, clock="lockstep")  # as _record ran it
+    return replay(recorded.log, recorded.cfg)
 
 
 def _fault_cycles(recorded: Recorded) -> list[int]:
@@ -203,14 +203,14 @@ def test_missing_feedback_holds_the_previous_current(replayed: ReplayResult) -> 
 
 
 def test_blf_log_replays_the_same(recorded: Recorded, replayed: ReplayResult) -> None:
-    other = replay(recorded.blf, recorded.cfg, clock="lockstep")
+    other = replay(recorded.blf, recorded.cfg)
     np.testing.assert_array_equal(other.current_replayed_a, replayed.current_replayed_a)
     np.testing.assert_array_equal(other.current_recorded_a, replayed.current_recorded_a)
     assert other.summary.frames == replayed.summary.frames
 
 
 def test_another_controller_gives_other_currents(recorded: Recorded, replayed: ReplayResult) -> None:
-    pd = replay(recorded.log, recorded.cfg, "pd", clock="lockstep")
+    pd = replay(recorded.log, recorded.cfg, "pd")
     assert pd.summary.controller == "pd"
     assert pd.summary.enabled_cycles == replayed.summary.enabled_cycles
     np.testing.assert_array_equal(pd.q_rad, replayed.q_rad)  # same measurements...
@@ -229,8 +229,6 @@ def test_cli_prints_the_summary_and_writes_arrays(
             "--config",
             str(CONFIG),
             *sets,
-            "--clock",
-            "lockstep",
             "--out",
             str(out),
         ]

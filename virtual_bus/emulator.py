@@ -115,6 +115,7 @@ class Emulator:
         self.currents_a = [0.0] * n
         self.brakes = [True] * n
         self._latched: tuple[list[int], list[int]] | None = None
+        self._outbox: list[tuple[int, bytes]] = []
         self._delayed: list[tuple[float, int, bytes]] = []  # (release time, id, data): delay_feedback
         self.twins = [
             FirmwareTwin(
@@ -171,6 +172,7 @@ class Emulator:
         for twin in self.twins:
             self._module_faults(twin, now)
             self._send_all(twin.tick(now), twin.node)
+        self._flush()
         self._note_transitions()
         for hook in self._tick_hooks:
             hook(self)
@@ -214,15 +216,29 @@ class Emulator:
     def _send_frame(self, arbitration_id: int, data: bytes) -> None:
         if self.record_frames:
             self.frame_log.append((self.arm.t_s, "tx", arbitration_id, data))
+        self._outbox.append((arbitration_id, data))
+
+    def _flush(self) -> None:
+        """Send what the modules said in reply to one frame or one tick: in one write where the bus
+        can (every module answers the same SYNC, as on a real bus within microseconds)."""
+        if not self._outbox:
+            return
+        frames, self._outbox = self._outbox, []
+        send_frames = getattr(self.bus, "send_frames", None)
         try:
-            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
-            self.stats.frames_out += 1
+            if send_frames is not None:
+                send_frames(frames)
+            else:
+                for arbitration_id, data in frames:
+                    self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+            self.stats.frames_out += len(frames)
         except (can.CanError, OSError):  # a dead bus must not kill the emulated modules
-            self.stats.send_errors += 1
+            self.stats.send_errors += len(frames)
 
     def boot(self) -> None:
         for twin in self.twins:
             self._send_all(twin.boot(self.now_s), twin.node)
+        self._flush()
 
     def handle(self, msg: can.Message) -> None:
         """Act on one frame now (in wall time `run` first brings the physics to its bus time)."""
@@ -240,6 +256,7 @@ class Emulator:
                 continue  # an unplugged module hears nothing
             frames = twin.handle(msg.arbitration_id, data, now)
             self._send_all(frames, twin.node)
+        self._flush()
         self._note_transitions()
         if self.time_source == "sync" and msg.arbitration_id == SYNC_ID and len(data) == DLC["SYNC"]:
             self.stats.syncs += 1
@@ -256,16 +273,16 @@ class Emulator:
     # -- foreground runs -----------------------------------------------------------------------
     def run(self, stop: threading.Event, on_second: Callable[[Emulator], None] | None = None) -> None:
         """Serve until `stop` is set; `sync` blocks on frames, `wall` follows the monotonic clock."""
+        next_report = time.monotonic() + 1.0
+        wall0, sim0 = time.monotonic(), self.now_s
         step_s = self.arm.step_s
-        wall0 = time.monotonic()
-        sim0 = self.now_s
-        next_report = wall0 + 1.0
         while not stop.is_set():
             if self.time_source == "wall":
-                msg = self.bus.recv(timeout=step_s)
+                # Wait for a frame until the next physics step is due, so the physics is never a
+                # whole step behind when a SYNC arrives: the reply then needs no catch-up first.
+                due = wall0 + (self.now_s - sim0) + step_s
+                msg = self.bus.recv(timeout=max(due - time.monotonic(), 0.0))
                 until = time.monotonic()
-                if msg is None:  # a frame that came while this process was away from recv
-                    msg = self.bus.recv(timeout=0.0)
                 bus_s = None if msg is None else self.bus_time_s(msg)
                 if bus_s is not None:
                     # A frame acts at the time the bus carried it, not when this process got

@@ -3,51 +3,75 @@
 Why: this machine's kernel has no CAN (no vcan), yet the daemon and the emulated modules must
 meet on a bus in separate processes, through python-can's own code. The hub is that bus: every
 frame one client sends is delivered to every OTHER raw-mode client, in one global order (a
-single asyncio fan-out). It never sends UDP beacons; it only listens on TCP.
+single event loop, uvloop where installed). It never sends UDP beacons.
 
-Wire format (socketcand raw mode, as python-can 4.6.1 speaks it):
+Where it listens: TCP on `host:port` (127.0.0.1 by default; anything else needs `allow_remote`,
+and then the bus has no authentication) and a Unix socket at `unix_socket_path(port)`, which local
+clients of `drivers.socketcand` prefer (a third less latency per hop than loopback TCP).
+
+Who may join (`JoinPolicy`): by default only processes of the hub's own user (and root); a
+client that may not join gets `< error access denied ... >` and is disconnected.
+
+Wire format (socketcand raw mode, as upstream socketcand and python-can 4.6 speak it):
   server → client  `< hi >` on connect; `< ok >` after `< open CHANNEL >` and `< rawmode >`;
                    `< frame ID SEC.USEC HEXDATA >` per frame (ID as 3 hex digits for 11-bit,
-                   8 for 29-bit, which is how python-can tells them apart; data contiguous hex,
-                   two spaces before `>` when DLC = 0 so python-can still finds the data field).
-  client → server  `< send ID DLC B0 B1 .. >` (hex, padding optional; an ID of more than 3
-                   digits is 29-bit, as python-can writes it), `< echo >`.
-Errors: a bad line gets `< error 0 SEC.USEC REASON >` and the client is kept (python-can reads
-that as an error frame instead of raising); a client with more than `max_bad_lines` bad lines
-is dropped. `< open >` of another channel gets an error and the connection is closed, as
-socketcand does. A half line left by a client that vanishes is discarded, never forwarded.
+                   8 for 29-bit; data contiguous hex, two spaces before `>` when DLC = 0).
+  client → server  `< send ID DLC B0 B1 .. >` (hex, padding optional; an ID of exactly 8 digits
+                   is 29-bit, as upstream socketcand decides), `< echo >`.
+Errors: a bad line gets `< error 0 SEC.USEC REASON >` (reasons never contain `<` or `>`) and the
+client is kept (python-can reads that as an error frame); a client with more than
+`max_bad_lines` bad lines is dropped.
 
-Flow: a client that does not read fast enough (its write buffer exceeds `client_buffer_bytes`)
-is dropped so it can never stall the others (a sender is only slowed by how fast the hub
-reads, through TCP). A new raw-mode client gets its first frames `join_grace_s` after its `< ok >`
-(held, not lost): python-can reads the `< ok >` with a single recv() and fails if a frame is
-glued to it.
+Fairness, as on a wire, where one node cannot take the others off the bus:
+- each client may put at most `rate_frames_per_s` frames on the bus (a 1 Mbit/s CAN bus carries
+  8–16 k frames/s); beyond a burst of `burst_frames` the hub stops reading that client until its
+  budget refills, so its frames wait (TCP holds them) and nobody else's do;
+- a receiver is dropped only when its own backlog passes `client_buffer_bytes`, i.e. when it
+  does not read; never because another client flooded.
 
-Bus load: every frame is counted once with its worst-case stuffed length (drivers.busload)
-at `bitrate_bps`; the hub models no arbitration or bit time.
+Bus load: every frame is counted once with its worst-case stuffed length (drivers.busload).
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
-import binascii
 import contextlib
+import itertools
+import os
 import re
 import signal
 import socket
 import threading
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import ClassVar
+from collections.abc import Callable, Coroutine
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
 
 from drivers.busload import BusLoadMeter
+from drivers.socketcand import unix_socket_path
+from virtual_bus.peers import JoinPolicy, tcp_peer_uid, unix_peer_uid
+
+T = TypeVar("T")
 
 MAX_LINE_BYTES = 256  # an unterminated line longer than this is garbage (longest real one ≈ 50)
 _SEND_RE = re.compile(rb"\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0-9A-Fa-f]{1,2})*)\s*")
 _MAX_STD_ID = 0x7FF
 _MAX_EXT_ID = 0x1FFFFFFF
+_LOOPBACK = ("127.0.0.1", "::1", "localhost")
+
+
+def _hex_table() -> dict[bytes, bytes]:
+    """Every spelling of a data byte a client may send (`a`, `0A`, `0a` …) → upper-case 2 digits."""
+    table: dict[bytes, bytes] = {}
+    for v in range(256):
+        for text in {f"{v:x}", f"{v:02x}"}:
+            for chars in itertools.product(*[(c.lower(), c.upper()) for c in text]):
+                table["".join(chars).encode()] = b"%02X" % v
+    return table
+
+
+_HEX = _hex_table()
 
 
 @dataclass
@@ -56,10 +80,27 @@ class HubConfig:
     port: int = 29536  # 0 = pick a free port (see Hub.port)
     channel: str = "vcan0"
     bitrate_bps: int = 1_000_000
-    client_buffer_bytes: int = 1 << 20  # per client; beyond → client dropped as too slow
+    unix_socket: bool = True  # also listen on unix_socket_path(port), for local clients
+    join: JoinPolicy = field(default_factory=JoinPolicy)
+    allow_remote: bool = False  # a non-loopback host is refused unless this says so
+    rate_frames_per_s: float = 20_000.0  # per client: more than a 1 Mbit/s bus can carry
+    burst_frames: int = 4_000
+    client_buffer_bytes: int = 4 << 20  # per receiver; beyond → it does not read: dropped
     max_bad_lines: int = 100  # per client; beyond → client dropped
     join_grace_s: float = 0.1  # hold frames for a new raw client this long after its `< ok >`
     load_window_s: float = 1.0  # HubStats.load_fraction is measured over this window
+
+    def check(self) -> None:
+        """ValueError naming the setting for a configuration the hub must refuse."""
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port {self.port} outside 0..65535")
+        if self.host not in _LOOPBACK and not self.allow_remote:
+            raise ValueError(
+                f"host {self.host!r} is not loopback: the bus has no authentication beyond this machine; "
+                "pass --allow-remote to bind it anyway"
+            )
+        if not self.rate_frames_per_s > 0 or self.burst_frames < 1:
+            raise ValueError("rate_frames_per_s and burst_frames must be positive")
 
 
 @dataclass(frozen=True)
@@ -69,7 +110,9 @@ class HubStats:
     bad_lines: int = 0  # lines answered with `< error ... >`
     clients_now: int = 0
     clients_total: int = 0
-    dropped_clients: int = 0  # dropped by the hub: too slow or too many bad lines
+    dropped_clients: int = 0  # dropped by the hub: not reading, or too many bad lines
+    refused_clients: int = 0  # not allowed to join (JoinPolicy)
+    throttled: int = 0  # times a client was paused for sending faster than its budget
     load_fraction: float = 0.0  # bus load over the last completed load window (may exceed 1)
     bus_time_s: float = 0.0  # total worst-case bus time of all frames_in
     uptime_s: float = 0.0
@@ -79,39 +122,59 @@ def _format_ts(t: float) -> bytes:
     return b"%.6f" % t
 
 
+def _reason(text: str) -> bytes:
+    """Error reasons are plain words: a `<` or `>` would end the line early for the client."""
+    return text.replace("<", "").replace(">", "").encode("ascii", "replace")
+
+
 class _Client(asyncio.Protocol):
-    """One TCP connection: parses its lines, and receives the others' frames."""
+    """One connection: parses its lines, receives the others' frames, within its budget."""
 
     NO_BUS: ClassVar[int] = 0
     OPEN: ClassVar[int] = 1
     RAW: ClassVar[int] = 2
 
-    def __init__(self, hub: Hub) -> None:
+    def __init__(self, hub: Hub, kind: str) -> None:
         self.hub = hub
+        self.kind = kind  # tcp | unix
         self.state = self.NO_BUS
         self.closed = False
         self.bad = 0
         self.live = False  # receives frames now (False during the join grace)
+        self.uid: int | None = None
         self._pending: list[bytes] = []
         self._pending_bytes = 0
         self._buf = b""
-        self.transport: asyncio.Transport | None = None
+        self._tokens = float(hub.config.burst_frames)
+        self._refill_t = time.monotonic()
+        self._paused = False
+        self.transport: Any = None  # asyncio or uvloop transport
 
     # -- connection ---------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
         self.transport = transport
-        sock = transport.get_extra_info("socket")
-        if sock is not None:
+        sock: socket.socket | None = transport.get_extra_info("socket")
+        if sock is not None and self.kind == "tcp":
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.uid = (
+            None if sock is None else (unix_peer_uid(sock) if self.kind == "unix" else tcp_peer_uid(sock))
+        )
+        if not self.hub.config.join.allows(self.uid, self.hub.own_uid):
+            who = "an unknown user" if self.uid is None else f"uid {self.uid}"
+            self.transport.write(b"< error access denied for " + _reason(who) + b" >")
+            self.hub._refused += 1
+            self.closed = True
+            self.transport.close()
+            return
         self.hub._client_connected(self)
-        transport.write(b"< hi >")
+        self.transport.write(b"< hi >")
 
     def connection_lost(self, exc: Exception | None) -> None:
-        self.closed = True
+        was_closed, self.closed = self.closed, True
         self._buf = b""  # a half line of a vanished client is never forwarded
-        self.hub._client_gone(self)
+        if not was_closed or self in self.hub._clients:
+            self.hub._client_gone(self)
 
     def drop(self) -> None:
         """Hub-initiated disconnect: stop delivering at once, discard what is queued."""
@@ -124,7 +187,7 @@ class _Client(asyncio.Protocol):
 
     # -- delivery -----------------------------------------------------------------
     def deliver(self, payload: bytes) -> bool:
-        """Queue frames for this client; False if it overflowed and was dropped."""
+        """Queue frames for this client; False if it does not read (and was dropped)."""
         if self.closed or self.transport is None:
             return False
         limit = self.hub.config.client_buffer_bytes
@@ -153,81 +216,103 @@ class _Client(asyncio.Protocol):
             self._pending_bytes = 0
             self.transport.write(data)
 
+    # -- budget -------------------------------------------------------------------
+    def _spend(self, frames: int) -> None:
+        """Token bucket: past the burst, stop reading this client until its budget refills."""
+        cfg = self.hub.config
+        now = time.monotonic()
+        self._tokens = min(
+            float(cfg.burst_frames), self._tokens + (now - self._refill_t) * cfg.rate_frames_per_s
+        )
+        self._refill_t = now
+        self._tokens -= frames
+        if self._tokens < 0 and not self._paused and self.transport is not None:
+            self._paused = True
+            self.hub._throttled += 1
+            self.transport.pause_reading()
+            asyncio.get_running_loop().call_later(-self._tokens / cfg.rate_frames_per_s, self._resume)
+
+    def _resume(self) -> None:
+        self._paused = False
+        if not self.closed and self.transport is not None:
+            self.transport.resume_reading()
+
     # -- parsing ------------------------------------------------------------------
     def data_received(self, data: bytes) -> None:
         buf = self._buf + data if self._buf else data
         frames: list[bytes] = []
         ts: bytes | None = None
         pos = 0
-        while not self.closed:
-            end = buf.find(b">", pos)
-            if end < 0:
-                break
-            start = buf.rfind(b"<", pos, end)
+        n = len(buf)
+        while pos < n and not self.closed:
+            start = buf.find(b"<", pos)
             if start < 0:
-                self._bad("text outside '< >'")
-            else:
+                if buf[pos:].strip():
+                    self._bad("text outside angle brackets")
+                pos = n
+                break
+            end = buf.find(b">", start)
+            if end < 0:
                 if buf[pos:start].strip():
-                    self._bad("text outside '< >'")
-                body = buf[start + 1 : end]
-                m = _SEND_RE.fullmatch(body)
-                if m is not None and self.state != self.NO_BUS:
-                    if ts is None:
-                        ts = _format_ts(time.time())
-                    line = self._frame_line(m, ts)
-                    if line is not None:
-                        frames.append(line)
-                else:
-                    self._command(body)
+                    self._bad("text outside angle brackets")
+                pos = start
+                break
+            inner = buf.find(b"<", start + 1, end)
+            if inner >= 0:  # `< ... < ... >`: the first part never ended
+                self._bad("line without closing bracket")
+                pos = inner
+                continue
+            if buf[pos:start].strip():
+                self._bad("text outside angle brackets")
+            body = buf[start + 1 : end]
+            m = _SEND_RE.fullmatch(body)
+            if m is not None and self.state != self.NO_BUS:
+                if ts is None:
+                    ts = _format_ts(time.time())
+                line = self._frame_line(m, ts)
+                if line is not None:
+                    frames.append(line)
+            else:
+                self._command(body)
             pos = end + 1
         if self.closed:
             return
         rest = buf[pos:]
-        if rest:
-            lt = rest.find(b"<")
-            if lt < 0:
-                if rest.strip():
-                    self._bad("text outside '< >'")
-                rest = b""
-            elif lt > 0:
-                if rest[:lt].strip():
-                    self._bad("text outside '< >'")
-                rest = rest[lt:]
-            if len(rest) > MAX_LINE_BYTES:
-                self._bad(f"line longer than {MAX_LINE_BYTES} bytes without '>'")
-                rest = b""
+        if len(rest) > MAX_LINE_BYTES:
+            self._bad(f"line longer than {MAX_LINE_BYTES} bytes without closing bracket")
+            rest = b""
         self._buf = rest
-        if frames and not self.closed:
+        if frames:
             self.hub._fanout(self, frames)
+            self._spend(len(frames))
 
     def _frame_line(self, m: re.Match[bytes], ts: bytes) -> bytes | None:
         id_tok, dlc_tok, data_toks = m[1], m[2], m[3].split()
         can_id = int(id_tok, 16)
-        extended = len(id_tok) > 3
+        extended = len(id_tok) == 8  # upstream socketcand: 29-bit exactly for 8 hex digits
         if can_id > (_MAX_EXT_ID if extended else _MAX_STD_ID):
             self._bad(f"CAN ID {id_tok.decode()} out of range")
             return None
         dlc = int(dlc_tok, 16)
         if dlc > 8:
-            self._bad(f"DLC {dlc} > 8 (classical CAN only)")
+            self._bad(f"DLC {dlc} more than 8, classical CAN only")
             return None
         if len(data_toks) != dlc:
             self._bad(f"DLC {dlc} but {len(data_toks)} data bytes")
             return None
-        data = bytes([int(t, 16) for t in data_toks])
         self.hub._meter.add(dlc, extended=extended)
         id_out = b"%08X" % can_id if extended else b"%03X" % can_id
-        return b"< frame " + id_out + b" " + ts + b" " + binascii.hexlify(data).upper() + b" >"
+        data_hex = b"".join([_HEX[t] for t in data_toks])
+        return b"< frame " + id_out + b" " + ts + b" " + data_hex + b" >"
 
     def _command(self, body: bytes) -> None:
-        assert self.transport is not None
         parts = body.split()
         cmd = parts[0] if parts else b""
         if cmd == b"open":
             if self.state != self.NO_BUS:
                 self._bad("bus already open")
             elif len(parts) != 2 or parts[1].decode("ascii", "replace") != self.hub.config.channel:
-                self._reply_error(f"no such bus; this hub serves '{self.hub.config.channel}'")
+                self._reply_error(f"no such bus, this hub serves {self.hub.config.channel}")
                 self.hub._bad_lines += 1
                 self.closed = True
                 self.hub._client_gone(self)
@@ -252,8 +337,7 @@ class _Client(asyncio.Protocol):
 
     def _reply_error(self, reason: str) -> None:
         if self.transport is not None and not self.closed:
-            clean = reason.replace("<", "(").replace(">", ")")
-            self.transport.write(b"< error 0 " + _format_ts(time.time()) + b" " + clean.encode() + b" >")
+            self.transport.write(b"< error 0 " + _format_ts(time.time()) + b" " + _reason(reason) + b" >")
 
     def _bad(self, reason: str) -> None:
         self.hub._bad_lines += 1
@@ -269,18 +353,23 @@ class Hub:
 
     def __init__(self, config: HubConfig | None = None) -> None:
         self.config = config or HubConfig()
+        self.config.check()
+        self.own_uid = os.getuid()
         self._meter = BusLoadMeter(self.config.bitrate_bps)
-        self._server: asyncio.Server | None = None
+        self._servers: list[asyncio.AbstractServer] = []
         self._clients: set[_Client] = set()
         self._raw: dict[_Client, None] = {}  # insertion-ordered set of raw-mode receivers
         self._frames_out = 0
         self._bad_lines = 0
         self._clients_total = 0
         self._dropped = 0
+        self._refused = 0
+        self._throttled = 0
         self._t0 = time.monotonic()
         self._load_fraction = 0.0
         self._load_task: asyncio.Task[None] | None = None
         self._port = 0
+        self.unix_path: Path | None = None
 
     @property
     def port(self) -> int:
@@ -289,17 +378,29 @@ class Hub:
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
-        self._server = await loop.create_server(
-            lambda: _Client(self), self.config.host, self.config.port, reuse_address=True
+        tcp = await loop.create_server(
+            lambda: _Client(self, "tcp"), self.config.host, self.config.port, reuse_address=True
         )
-        self._port = self._server.sockets[0].getsockname()[1]
+        self._servers.append(tcp)
+        self._port = tcp.sockets[0].getsockname()[1]
+        if self.config.unix_socket:
+            path = unix_socket_path(self._port)
+            if path.exists() and not _answers(path):  # a hub that died left it behind
+                path.unlink()
+            unix = await loop.create_unix_server(lambda: _Client(self, "unix"), str(path))
+            path.chmod(0o666)  # who may join is decided per peer (JoinPolicy), not by file mode
+            self._servers.append(unix)
+            self.unix_path = path
         self._t0 = time.monotonic()
         self._load_task = asyncio.create_task(self._measure_load())
 
     async def stop(self, timeout_s: float = 1.0) -> None:
         """Stop listening, close every client (flushing what is queued, up to timeout_s)."""
-        if self._server is not None:
-            self._server.close()
+        for server in self._servers:
+            server.close()
+        if self.unix_path is not None:
+            with contextlib.suppress(OSError):
+                self.unix_path.unlink()
         if self._load_task is not None:
             self._load_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -307,7 +408,6 @@ class Hub:
             self._load_task = None
         conns = [c for c in self._clients if c.transport is not None]
         for c in conns:
-            assert c.transport is not None
             c.transport.close()
         deadline = time.monotonic() + timeout_s
         while any(c in self._clients for c in conns):
@@ -317,9 +417,9 @@ class Hub:
                         c.transport.abort()
                 break
             await asyncio.sleep(0.005)
-        if self._server is not None:
-            await self._server.wait_closed()
-            self._server = None
+        for server in self._servers:
+            await server.wait_closed()
+        self._servers.clear()
 
     @property
     def stats(self) -> HubStats:
@@ -330,6 +430,8 @@ class Hub:
             clients_now=len(self._clients),
             clients_total=self._clients_total,
             dropped_clients=self._dropped,
+            refused_clients=self._refused,
+            throttled=self._throttled,
             load_fraction=self._load_fraction,
             bus_time_s=self._meter.busy_s,
             uptime_s=time.monotonic() - self._t0,
@@ -365,16 +467,30 @@ class Hub:
                 self._frames_out += n
 
 
+def _answers(path: Path) -> bool:
+    with socket.socket(socket.AF_UNIX) as s:
+        s.settimeout(0.5)
+        try:
+            s.connect(str(path))
+        except OSError:
+            return False
+    return True
+
+
 def status_line(stats: HubStats, load_fraction: float) -> str:
     return (
-        f"clients {stats.clients_now} (total {stats.clients_total}, dropped {stats.dropped_clients})"
-        f" | frames in {stats.frames_in} out {stats.frames_out} | bad lines {stats.bad_lines}"
+        f"clients {stats.clients_now} (total {stats.clients_total}, dropped {stats.dropped_clients},"
+        f" refused {stats.refused_clients}) | frames in {stats.frames_in} out {stats.frames_out}"
+        f" | bad lines {stats.bad_lines} | throttled {stats.throttled}"
         f" | bus load {100.0 * load_fraction:.1f} %"
     )
 
 
 async def _serve(
-    config: HubConfig, status_interval_s: float, ready: Callable[[int], None] | None
+    config: HubConfig,
+    status_interval_s: float,
+    ready: Callable[[int], None] | None,
+    log: Callable[[str], None],
 ) -> HubStats:
     hub = Hub(config)
     await hub.start()
@@ -387,11 +503,13 @@ async def _serve(
             installed.append(sig)
         except (ValueError, RuntimeError, NotImplementedError):  # not the main thread
             pass
-    print(
-        f"hub: socketcand raw mode on tcp {config.host}:{hub.port} channel {config.channel}"
-        f" (bus load at {config.bitrate_bps} bit/s); Ctrl-C to stop",
-        flush=True,
+    where = f"tcp {config.host}:{hub.port}" + (f" and {hub.unix_path}" if hub.unix_path else "")
+    log(
+        f"hub: socketcand raw mode on {where}, channel {config.channel} (bus load at {config.bitrate_bps}"
+        f" bit/s); joins: {config.join.describe()}; Ctrl-C to stop"
     )
+    if config.host not in _LOOPBACK:
+        log(f"hub: WARNING: listening on {config.host}: anyone who can reach it can drive the robot")
     if ready is not None:
         ready(hub.port)
     t_prev, busy_prev = time.monotonic(), 0.0
@@ -403,7 +521,7 @@ async def _serve(
                 break
             s = hub.stats
             t = time.monotonic()
-            print("hub: " + status_line(s, (s.bus_time_s - busy_prev) / (t - t_prev)), flush=True)
+            log("hub: " + status_line(s, (s.bus_time_s - busy_prev) / (t - t_prev)))
             t_prev, busy_prev = t, s.bus_time_s
     finally:
         for sig in installed:
@@ -411,18 +529,33 @@ async def _serve(
         await hub.stop()
     final = hub.stats
     avg = final.bus_time_s / final.uptime_s if final.uptime_s > 0 else 0.0
-    print("hub: stopped; " + status_line(final, avg) + " (average)", flush=True)
+    log("hub: stopped; " + status_line(final, avg) + " (average)")
     return final
 
 
 def serve(
-    config: HubConfig, *, status_interval_s: float = 1.0, ready: Callable[[int], None] | None = None
+    config: HubConfig,
+    *,
+    status_interval_s: float = 1.0,
+    ready: Callable[[int], None] | None = None,
+    log: Callable[[str], None] = print,
 ) -> HubStats:
-    """Run the hub in the foreground until SIGINT/SIGTERM; print a status line per interval.
+    """Run the hub in the foreground until SIGINT/SIGTERM; `log` a status line per interval.
 
-    `ready(port)` is called once the port is bound. Returns the final stats.
+    `ready(port)` is called once the port is bound. Returns the final stats. `log` must not block
+    (the CLI passes `drivers.console`): the hub's event loop runs it.
     """
-    return asyncio.run(_serve(config, status_interval_s, ready))
+    return run_event_loop(_serve(config, status_interval_s, ready, log))
+
+
+def run_event_loop(main: Coroutine[Any, Any, T]) -> T:
+    """`asyncio.run` on uvloop where it is installed: a third of the CPU per forwarded frame and
+    ~40 µs less latency per hop on this project's 2-vCPU reference machine (bench/bench_hub.py)."""
+    try:
+        import uvloop
+    except ImportError:  # pragma: no cover - uvloop is a dependency; asyncio is the fallback
+        return asyncio.run(main)
+    return uvloop.run(main)
 
 
 class HubThread:
@@ -483,8 +616,8 @@ class HubThread:
         async def main() -> None:
             self._loop = asyncio.get_running_loop()
             self._stop = asyncio.Event()
-            self._hub = Hub(self.config)
             try:
+                self._hub = Hub(self.config)
                 await self._hub.start()
             except BaseException as e:
                 self._error = e
@@ -495,25 +628,4 @@ class HubThread:
             await self._hub.stop()
             self._final = self._hub.stats
 
-        asyncio.run(main())
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m virtual_bus.hub` (the `mrm-hil bus` subcommand can call this)."""
-    d = HubConfig()
-    p = argparse.ArgumentParser(description="Userspace CAN bus (socketcand raw mode over TCP).")
-    p.add_argument("--host", default=d.host)
-    p.add_argument("--port", type=int, default=d.port)
-    p.add_argument("--channel", default=d.channel)
-    p.add_argument("--bitrate", type=int, default=d.bitrate_bps, help="for the bus-load figure, bit/s")
-    p.add_argument("--interval", type=float, default=1.0, help="status line period, s")
-    a = p.parse_args(argv)
-    serve(
-        HubConfig(host=a.host, port=a.port, channel=a.channel, bitrate_bps=a.bitrate),
-        status_interval_s=a.interval,
-    )
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+        run_event_loop(main())

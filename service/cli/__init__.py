@@ -29,6 +29,18 @@ def _add_config(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _positive_seconds(text: str) -> float:
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} is not a positive, finite number of seconds")
+    return value
+
+
 def _rt_priority(text: str) -> int:
     value = int(text)
     if not 0 <= value <= 99:
@@ -36,27 +48,30 @@ def _rt_priority(text: str) -> int:
     return value
 
 
-def apply_rt_priority(prog: str, priority: int) -> bool:
-    """`--rt-priority` for the calling thread: True if applied or not asked; False (explained) if refused."""
-    if not priority:
-        return True
-    from service.rtsched import RealtimeUnavailable, apply_realtime
+def enter_realtime(prog: str, requested: int | None, configured: int, lock_memory: bool) -> bool:
+    """Real-time scheduling for this process's 1 kHz thread, as `--rt-priority` or the config asks.
 
-    try:
-        print(f"{prog}: {apply_realtime(priority)}", flush=True)
-    except RealtimeUnavailable as exc:
-        print(f"{prog}: {exc}", file=sys.stderr)
-        return False
-    return True
+    Prints once what it got (or what the normal scheduler costs and how to grant real time);
+    returns whether SCHED_FIFO is on, so the caller's clock never busy-waits under it.
+    """
+    from drivers.console import console
+    from service.rtsched import enter_realtime as enter
+
+    priority = configured if requested is None else requested
+    state = enter(priority, lock=lock_memory)
+    if priority:
+        console(sys.stdout if state.fifo else sys.stderr).print(f"{prog}: {state.message}")
+    return state.fifo
 
 
 def _add_rt(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--rt-priority",
         type=_rt_priority,
-        default=0,
+        default=None,
         metavar="N",
-        help="SCHED_FIFO priority 1..99 for the 1 kHz thread (root or CAP_SYS_NICE); 0 = normal (default)",
+        help="SCHED_FIFO priority 1..99 for the 1 kHz thread (default: the config's [realtime]; "
+        "needs root, CAP_SYS_NICE or an rtprio limit, else the normal scheduler, said once); 0 = normal",
     )
 
 
@@ -89,10 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bus", help="run the userspace CAN bus (socketcand protocol on 127.0.0.1)")
     _add_rt(p)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=29536)
-    p.add_argument("--channel", default="vcan0")
-    p.add_argument("--bitrate", type=int, default=1_000_000, help="for the bus-load figure [bit/s]")
+    _add_config(p)
+    p.add_argument("--host", help="override bus.host (default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="override bus.port")
+    p.add_argument("--channel", help="override bus.channel")
+    p.add_argument("--bitrate", type=int, help="override bus.bitrate_bps (for the bus-load figure)")
     p.set_defaults(handler=_lazy("service.cli.bus", "main"))
 
     p = sub.add_parser("emulate", help="run the module emulator (firmware twins + pybullet arm) on a bus")
@@ -160,13 +176,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
     p.add_argument("--out", type=Path, default=None, metavar="FILE.npz", help="write the per-cycle arrays")
-    p.add_argument(
-        "--clock",
-        choices=["realtime", "lockstep"],
-        default=None,
-        help="how the recorded loop ran (default: loop.clock of the config; `mrm-hil sim` is lockstep)",
-    )
     p.set_defaults(handler=_lazy("service.cli.replay", "main"))
+
+    p = sub.add_parser("doctor", help="measure this machine for real-time HIL (exit 0: it can hold the rate)")
+    _add_rt(p)
+    _add_config(p)
+    p.add_argument(
+        "--seconds", type=_positive_seconds, default=10.0, help="floor measurement, both schedulers"
+    )
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the facts and verdict")
+    p.add_argument("--floor-only", type=_positive_seconds, default=None, help=argparse.SUPPRESS)
+    p.set_defaults(handler=_lazy("service.cli.doctor", "main"))
 
     p = sub.add_parser("ctl", help="send a command to a running daemon over Zenoh")
     p.add_argument(
@@ -197,6 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from service.rtsched import disable_transparent_huge_pages
+
+    disable_transparent_huge_pages()  # inherited: the telemetry publisher, the demo's processes
     from drivers.bus import BusOpenError
     from drivers.tomlconf import EXIT_CONFIG_ERROR, ConfigError
 

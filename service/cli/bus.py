@@ -1,16 +1,33 @@
-"""`mrm-hil bus`: the userspace CAN bus in the foreground until Ctrl-C / SIGTERM."""
+"""`mrm-hil bus`: the userspace CAN bus in the foreground until Ctrl-C / SIGTERM.
+
+Where it listens comes from the config's [bus] (the same place the daemon and the emulator read
+it from); --host/--port/--channel/--bitrate override it.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from service.cli import apply_rt_priority
+from drivers.console import console
+from service.cli import enter_realtime
+from service.config import load_config
 from virtual_bus.hub import HubConfig, serve
 
 
 def main(args: argparse.Namespace) -> int:
-    if not apply_rt_priority("mrm-hil bus", args.rt_priority):
-        return 2
-    config = HubConfig(host=args.host, port=args.port, channel=args.channel, bitrate_bps=args.bitrate)
-    serve(config, ready=lambda port: print(f"mrm-hil bus: listening on {args.host}:{port}", flush=True))
+    overrides = list(args.overrides)
+    for key, value in (("host", args.host), ("channel", args.channel)):
+        if value is not None:
+            overrides.append(f'bus.{key}="{value}"')
+    if args.port is not None:
+        overrides.append(f"bus.port={args.port}")
+    if args.bitrate is not None:
+        overrides.append(f"bus.bitrate_bps={args.bitrate}")
+    cfg = load_config(args.config, overrides)
+    b = cfg.bus
+    config = HubConfig(host=b.host, port=b.port, channel=b.channel, bitrate_bps=b.bitrate_bps)
+    enter_realtime("mrm-hil bus", args.rt_priority, cfg.realtime.bus_priority, cfg.realtime.lock_memory)
+    out = console()
+    serve(config, log=out.print, ready=lambda port: out.print(f"mrm-hil bus: listening on {b.host}:{port}"))
+    out.close()
     return 0

@@ -8,7 +8,8 @@ import threading
 from types import FrameType
 
 from drivers.bus import open_bus
-from service.cli import apply_rt_priority
+from drivers.console import console
+from service.cli import enter_realtime
 from service.cli.sim import configured_faults, make_emulator
 from service.config import load_config
 from virtual_bus.emulator import Emulator
@@ -18,10 +19,9 @@ def _status(emu: Emulator) -> None:
     t = emu.truth()
     q = ", ".join(f"{q:+.3f}" for q in t.q_rad)
     states = " ".join(f"{tw.node}:{tw.state.name}" for tw in emu.twins)
-    print(
+    console().print(
         f"t={emu.now_s:8.3f} s  q=[{q}] rad  {states}  syncs={emu.stats.syncs} "
-        f"rx={emu.stats.frames_in} tx={emu.stats.frames_out}",
-        flush=True,
+        f"rx={emu.stats.frames_in} tx={emu.stats.frames_out}"
     )
 
 
@@ -34,8 +34,8 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides)
     cfg.emulator.faults.extend(args.faults)
     configured_faults(cfg)  # a bad --fault stops here, before the bus is opened
-    if not apply_rt_priority("mrm-hil emulate", args.rt_priority):
-        return 2
+    rt = cfg.realtime
+    enter_realtime("mrm-hil emulate", args.rt_priority, rt.emulator_priority, rt.lock_memory)
     bus = open_bus(cfg.bus.to_bus_config())
     emu = make_emulator(cfg, bus)
     stop = threading.Event()
@@ -47,10 +47,9 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _handle)
     if args.duration is not None:
         threading.Timer(args.duration, stop.set).start()
-    print(
+    console().print(
         f"mrm-hil emulate: nodes {[m.node for m in emu.modules]} on {cfg.bus.interface}:{cfg.bus.channel}, "
-        f"time {emu.time_source}, seed {cfg.emulator.seed}",
-        flush=True,
+        f"time {emu.time_source}, seed {cfg.emulator.seed}"
     )
     emu.boot()
     try:
@@ -58,4 +57,5 @@ def main(args: argparse.Namespace) -> int:
     finally:
         emu.arm.close()
         bus.shutdown()
+        console().close()
     return 0

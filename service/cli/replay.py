@@ -22,7 +22,7 @@ def main(args: argparse.Namespace) -> int:
     if not files:
         print(f"mrm-hil replay: no log at {log} (nor rotated parts of it)", file=sys.stderr)
         return 1
-    result = replay(files, cfg, args.controller, clock=args.clock)
+    result = replay(files, cfg, args.controller)
     if len(files) > 1:
         print(f"replayed {len(files)} files: {', '.join(p.name for p in files)}")
     for line in result.summary.lines():

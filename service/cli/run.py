@@ -1,4 +1,10 @@
-"""`mrm-hil run`: the daemon on the configured bus (vcan/can0, the userspace hub, any python-can bus)."""
+"""`mrm-hil run`: the daemon on the configured bus (vcan/can0, the userspace hub, any python-can bus).
+
+Start-up order, each step a clear error and exit code if it fails: config → telemetry publisher
+process (before real-time scheduling, so it stays a normal process) → real-time scheduling →
+bus → module discovery and identity → loop. Output goes through `drivers.console`: a stdout or
+stderr that nobody reads never blocks the loop.
+"""
 
 from __future__ import annotations
 
@@ -10,69 +16,83 @@ from dataclasses import asdict
 import can
 
 from drivers.bus import open_bus
+from drivers.console import console
 from drivers.identity import IdentityMismatch
 from drivers.traffic_log import open_logged_bus
-from service.cli import apply_rt_priority
+from service.cli import enter_realtime
 from service.config import load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
 from service.loop import LoopEvent
 from service.sample import TelemetrySink
 
 
-def _print_event(event: LoopEvent) -> None:
-    print(f"[{event.kind}] {event.message}", file=sys.stderr, flush=True)
-
-
 def main(args: argparse.Namespace) -> int:
+    out, err = console(sys.stdout), console(sys.stderr)
+    try:
+        return _run(args)
+    finally:
+        out.close()
+        err.close()
+
+
+def _run(args: argparse.Namespace) -> int:
+    out, err = console(sys.stdout), console(sys.stderr)
     overrides = list(args.overrides)
     if args.telemetry:
         overrides.append("telemetry.enabled=true")
     cfg = load_config(args.config, overrides)
     load = cfg.bus_utilisation()
     if load > 0.7:
-        print(f"warning: one cycle needs {load:.0%} of the bus at {cfg.loop.rate_hz:g} Hz", file=sys.stderr)
+        err.print(f"warning: one cycle needs {load:.0%} of the bus at {cfg.loop.rate_hz:g} Hz")
     sink: TelemetrySink = TelemetrySink()
     telemetry = None
     if cfg.telemetry.enabled:
-        import zenoh
-
         from service.cli.telemetry_wiring import Telemetry
+        from service.telemetry.link import TelemetryStartError
 
         try:
             telemetry = Telemetry(cfg)
-        except (FileNotFoundError, ValueError, zenoh.ZError) as exc:  # missing/unsafe config, port taken
-            print(f"mrm-hil run: telemetry ({cfg.telemetry.zenoh_config}): {exc}", file=sys.stderr)
+        except TelemetryStartError as exc:  # missing/unsafe config, port taken
+            err.print(f"mrm-hil run: telemetry ({cfg.telemetry.zenoh_config}): {exc}")
             return 2
         sink = telemetry.sink
+    fifo = enter_realtime(
+        "mrm-hil run", args.rt_priority, cfg.realtime.daemon_priority, cfg.realtime.lock_memory
+    )
 
     def make_bus() -> can.BusABC:
         if args.bus_log is not None:
             return open_logged_bus(cfg.bus.to_bus_config(), args.bus_log, args.bus_log_max_bytes)
         return open_bus(cfg.bus.to_bus_config())
 
-    bus = make_bus()
+    def on_event(event: LoopEvent) -> None:
+        err.print(f"[{event.kind}] {event.message}")
+
+    try:
+        bus = make_bus()
+    except BaseException:
+        if telemetry is not None:
+            telemetry.close()
+        raise
     loop = build_loop(
-        cfg, bus, sink=sink, controller=args.controller, on_event=_print_event, reopen_bus=make_bus
+        cfg, bus, sink=sink, controller=args.controller, on_event=on_event, reopen_bus=make_bus, realtime=fifo
     )
     try:
         try:
             check_modules(loop, timeout_s=1.5)
         except (LookupError, IdentityMismatch) as exc:
-            print(f"mrm-hil run: {exc}", file=sys.stderr)
+            err.print(f"mrm-hil run: {exc}")
             return 1
-        print(
+        out.print(
             f"mrm-hil run: {len(cfg.modules)} modules OK on {cfg.bus.interface}:{cfg.bus.channel}, "
-            f"{cfg.loop.rate_hz:g} Hz {cfg.loop.clock}, controller {args.controller or cfg.controller.name}",
-            flush=True,
+            f"{cfg.loop.rate_hz:g} Hz {cfg.loop.clock}, controller {args.controller or cfg.controller.name}"
         )
         if telemetry is not None:
             telemetry.attach(loop)
-        if not apply_rt_priority("mrm-hil run", args.rt_priority):  # after Zenoh's threads started
-            return 2
         if args.enable:
-            err = loop.request_enable()
-            if err:
-                print(f"mrm-hil run: {err}", file=sys.stderr)
+            refused = loop.request_enable()
+            if refused:
+                err.print(f"mrm-hil run: {refused}")
                 return 1
         with StopOnSignal(loop):
             loop.run(args.duration)
@@ -84,6 +104,6 @@ def main(args: argparse.Namespace) -> int:
     stats: dict[str, object] = dict(loop.stats.summary(cfg.loop.period_s))
     stats.update(state=loop.state.value, **loop.tracking_summary(), **asdict(loop.bus.counters))
     if telemetry is not None:
-        stats["telemetry"] = asdict(telemetry.sink.stats_counters)
-    print("cycle statistics: " + json.dumps(stats, indent=None, default=float), flush=True)
+        stats["telemetry"] = asdict(telemetry.sink.stats)
+    out.print("cycle statistics: " + json.dumps(stats, indent=None, default=float))
     return 0

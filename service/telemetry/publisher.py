@@ -197,6 +197,17 @@ class ZenohTelemetry(TelemetrySink):
         return len(self._samples)
 
     @property
+    def free_slots(self) -> int:
+        """How many samples `offer` takes now without dropping."""
+        return self._capacity - len(self._samples)
+
+    def count_dropped(self, n: int) -> None:
+        """Samples lost before they reached this publisher (the loop's ring overran): counted, so
+        `dropped_total` in every batch stays the whole story."""
+        self.stats_counters.dropped += n
+        self.stats_counters.offered += n
+
+    @property
     def has_subscribers(self) -> bool:
         """Whether a telemetry subscriber is currently matched (tools wait on this before starting)."""
         status: Any = self._pub.matching_status  # a MatchingStatus at runtime, `bool` in the stubs

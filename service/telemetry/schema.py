@@ -135,7 +135,7 @@ def _nan_to_null(arr: NDArray[Any]) -> Any:
     return arr.tolist()
 
 
-def _json_default(obj: object) -> Any:
+def json_default(obj: object) -> Any:
     # Event fields come from the loop: numpy scalars/arrays and tuples are common, anything else -> str.
     if isinstance(obj, np.generic):
         return obj.item()
@@ -146,23 +146,24 @@ def _json_default(obj: object) -> Any:
     return str(obj)
 
 
-def _sanitize(obj: Any) -> Any:
+def sanitize(obj: Any) -> Any:
     """Replace non-finite floats by None recursively (strict JSON), for small dicts like events/status."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, Mapping):
-        return {str(k): _sanitize(v) for k, v in obj.items()}
+        return {str(k): sanitize(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_sanitize(v) for v in obj]
+        return [sanitize(v) for v in obj]
     if isinstance(obj, np.generic):
-        return _sanitize(obj.item())
+        return sanitize(obj.item())
     if isinstance(obj, np.ndarray):
         return _nan_to_null(obj)
     return obj
 
 
-def _dumps(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default).encode("utf-8")
+def dumps(obj: Any) -> bytes:
+    """Strict compact JSON (non-finite floats must already be None: see `sanitize`)."""
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=json_default).encode("utf-8")
 
 
 def _loads_object(payload: bytes | bytearray | memoryview | str) -> dict[str, Any]:
@@ -296,7 +297,7 @@ def encode_batch(
         "w_z": weights["w_z"],
         "w_d": weights["w_d"],
     }
-    return _dumps(msg)
+    return dumps(msg)
 
 
 def decode_batch(payload: bytes | bytearray | memoryview | str) -> TelemetryBatch:
@@ -372,9 +373,9 @@ def encode_event(
         "t_s": float(t_s),
         "kind": kind,
         "message": str(message),
-        "fields": _sanitize(dict(fields or {})),
+        "fields": sanitize(dict(fields or {})),
     }
-    return _dumps(_sanitize(msg))
+    return dumps(sanitize(msg))
 
 
 def decode_event(payload: bytes | bytearray | memoryview | str) -> Event:
@@ -419,9 +420,9 @@ def encode_status(*, robot: str, state: str, controller: str, cycles: int, stats
         "state": state,
         "controller": str(controller),
         "cycles": int(cycles),
-        "stats": _sanitize(dict(stats)),
+        "stats": sanitize(dict(stats)),
     }
-    return _dumps(msg)
+    return dumps(msg)
 
 
 def decode_status(payload: bytes | bytearray | memoryview | str) -> Status:
@@ -442,8 +443,8 @@ def decode_status(payload: bytes | bytearray | memoryview | str) -> Status:
 def encode_reply(ok: bool, error: str | None = None) -> bytes:
     """Command reply {"ok": bool, "error": str (only when not ok)}."""
     if ok:
-        return _dumps({"ok": True})
-    return _dumps({"ok": False, "error": error or "unspecified error"})
+        return dumps({"ok": True})
+    return dumps({"ok": False, "error": error or "unspecified error"})
 
 
 def decode_reply(payload: bytes | bytearray | memoryview | str) -> dict[str, Any]:

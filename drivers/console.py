@@ -1,0 +1,105 @@
+"""Console output that never blocks or kills a real-time process.
+
+WHY: a server's stdout is often a pipe. When nobody reads it, `print` blocks once the pipe is
+full (the hub froze after about 11 minutes); when the reader is gone (`mrm-hil bus | head -2`),
+`print` raises BrokenPipeError and the server dies. Here a line is handed to a bounded queue and
+written by a daemon thread: a full pipe stalls only that thread (the write releases the GIL) and
+lines beyond the queue are dropped and counted; a closed pipe stops the output, not the program.
+The thread holds the GIL only to take a line off the queue.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import sys
+import threading
+from typing import Final, TextIO
+
+_DEFAULT_QUEUE: Final = 1000
+
+
+class Console:
+    """`print` for servers. One per stream; `close()` flushes what is queued (bounded wait)."""
+
+    def __init__(
+        self, prefix: str = "", stream: TextIO | None = None, *, queue_lines: int = _DEFAULT_QUEUE
+    ) -> None:
+        self.prefix = f"{prefix}: " if prefix else ""
+        self._stream = stream if stream is not None else sys.stdout
+        try:
+            self._fd: int | None = self._stream.fileno()
+        except (AttributeError, OSError, ValueError):  # pytest's capture, io.StringIO: write directly
+            self._fd = None
+        self._queue: collections.deque[bytes] = collections.deque()
+        self._capacity = queue_lines
+        self._wake = threading.Condition()
+        self._closing = False
+        self.dropped = 0  # lines lost because the stream was not read fast enough (total)
+        self._unreported = 0
+        self.broken = False
+        self._thread: threading.Thread | None = None
+        if self._fd is not None:
+            self._thread = threading.Thread(target=self._run, name="console", daemon=True)
+            self._thread.start()
+
+    def print(self, text: str) -> None:
+        """Queue one line (the prefix is added); never blocks, never raises."""
+        line = f"{self.prefix}{text}\n"
+        if self._fd is None:
+            try:
+                self._stream.write(line)
+                self._stream.flush()
+            except (OSError, ValueError):
+                self.broken = True
+            return
+        if self.broken:
+            return
+        with self._wake:
+            if len(self._queue) >= self._capacity:
+                self.dropped += 1
+                self._unreported += 1
+                return
+            self._queue.append(line.encode("utf-8", "replace"))
+            self._wake.notify()
+
+    def _run(self) -> None:
+        assert self._fd is not None
+        while True:
+            with self._wake:
+                while not self._queue and not self._closing:
+                    self._wake.wait()
+                if not self._queue:
+                    return
+                lines = list(self._queue)
+                self._queue.clear()
+                dropped, self._unreported = self._unreported, 0
+            if dropped:
+                lines.append(f"{self.prefix}({dropped} lines dropped: output not read)\n".encode())
+            data = b"".join(lines)
+            try:
+                while data:
+                    n = os.write(self._fd, data)
+                    data = data[n:]
+            except OSError:  # EPIPE, EIO: nobody will read this any more
+                self.broken = True
+                return
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        with self._wake:
+            self._closing = True
+            self._wake.notify()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+
+_shared: dict[int, Console] = {}
+
+
+def console(stream: TextIO | None = None) -> Console:
+    """The process's console for stdout (default) or stderr; created on first use."""
+    s = stream if stream is not None else sys.stdout
+    key = id(s)
+    if key not in _shared:
+        _shared[key] = Console(stream=s)
+    return _shared[key]

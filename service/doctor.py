@@ -1,0 +1,323 @@
+"""`mrm-hil doctor`: can this machine hold the configured loop rate? Measured, as cyclictest would.
+
+It measures the floor (an empty loop at the configured rate on the daemon's own clock, under the
+normal scheduler and under SCHED_FIFO, a few seconds each), reads what the OS allows (real-time
+priority, memory locking, RT throttling, preemption model, transparent huge pages, CPUs) and
+whether the bus answers, then says what to change. Exit code 0 only when the machine can hold
+the rate: real-time scheduling granted and the real-time floor's worst wake-up well inside the
+FEEDBACK rule (a stall of `missing_cycles_limit` periods is a fault).
+
+The verdict logic (`verdict`) is separate from the measurements, so it is tested on given facts.
+"""
+
+from __future__ import annotations
+
+import gc
+import gzip
+import json
+import os
+import resource
+import socket
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.clock import RealtimeClock
+from service.rtsched import RealtimeUnavailable, apply_realtime, leave_realtime, lock_memory, unlock_memory
+
+# A wake-up this late is a stall: with the FEEDBACK window it can take a whole cycle's reply.
+STALL_FRACTION = 0.5
+# The floor's p99 may use at most this share of the period: the rest is the round trip and compute.
+P99_FRACTION = 0.1
+
+
+@dataclass(frozen=True)
+class Floor:
+    """Wake-up lateness of an empty loop on the daemon's clock [s]."""
+
+    scheduling: str
+    seconds: float
+    p50_s: float
+    p99_s: float
+    p999_s: float
+    max_s: float
+    stalls: int  # periods woken later than STALL_FRACTION of a period
+
+    @classmethod
+    def of(cls, scheduling: str, late_s: np.ndarray, period_s: float) -> Floor:
+        p50, p99, p999 = (float(x) for x in np.percentile(late_s, [50, 99, 99.9]))
+        return cls(
+            scheduling,
+            float(late_s.size * period_s),
+            p50,
+            p99,
+            p999,
+            float(late_s.max()),
+            int(np.count_nonzero(late_s > STALL_FRACTION * period_s)),
+        )
+
+
+def measure_floor(period_s: float, seconds: float, priority: int = 0) -> Floor:
+    """An empty loop on RealtimeClock for `seconds`; SCHED_FIFO at `priority` (0: normal, with the
+    clock's spin as the daemon uses it). Raises RealtimeUnavailable if FIFO is refused."""
+    fifo = priority > 0
+    if fifo:
+        apply_realtime(priority)
+    clock = RealtimeClock(period_s, 0.0 if fifo else 2e-4)
+    n = max(int(seconds / period_s), 10)
+    late = np.zeros(n)
+    gc.collect()
+    gc.disable()
+    try:
+        clock.start()
+        for k in range(n):
+            late[k] = clock.wait()
+    finally:
+        gc.enable()
+        if fifo:
+            leave_realtime()
+    return Floor.of(f"SCHED_FIFO {priority}" if fifo else "normal", late, period_s)
+
+
+@dataclass
+class Facts:
+    """What doctor found; every field is plain data, so `verdict` can be tested without a machine."""
+
+    rate_hz: float
+    missing_cycles_limit: int
+    cpus: int
+    fifo_allowed: bool
+    fifo_error: str
+    rtprio_limit: int
+    memlock_ok: bool
+    memlock_error: str
+    rt_runtime_us: int | None  # sched_rt_runtime_us; -1 = no throttling
+    rt_period_us: int | None
+    preemption: str  # none | voluntary | full | rt | unknown
+    thp: str  # transparent_hugepage/enabled: always | madvise | never | unknown
+    bus: str  # "ok ..." or why not
+    floors: list[Floor] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Finding:
+    level: str  # ok | warn | fail
+    what: str
+    fix: str = ""
+
+
+def verdict(f: Facts) -> tuple[bool, list[Finding]]:
+    """(can hold the rate, findings in order of importance)."""
+    period = 1.0 / f.rate_hz
+    out: list[Finding] = []
+    if f.fifo_allowed:
+        out.append(Finding("ok", "real-time scheduling (SCHED_FIFO) is allowed"))
+    else:
+        out.append(
+            Finding(
+                "fail",
+                f"real-time scheduling refused ({f.fifo_error}): under the normal scheduler a busy "
+                "machine delays a woken process by a time slice (≥ 3 ms, three periods)",
+                "run as root, `sudo setcap cap_sys_nice,cap_ipc_lock+ep $(readlink -f .venv/bin/python)`, "
+                "an rtprio limit in /etc/security/limits.conf, or the systemd units (docs/realtime.md)",
+            )
+        )
+    out.append(
+        Finding("ok", "memory can be locked (mlockall)")
+        if f.memlock_ok
+        else Finding(
+            "warn",
+            f"memory cannot be locked ({f.memlock_error}): a page fault can stall a cycle",
+            "raise the memlock limit (limits.conf `memlock unlimited`, systemd LimitMEMLOCK=infinity)",
+        )
+    )
+    if f.cpus < 2:
+        out.append(Finding("fail", f"{f.cpus} CPU: the daemon, the bus and the modules need 2 or more"))
+    else:
+        out.append(Finding("ok", f"{f.cpus} CPUs"))
+    if f.rt_runtime_us is not None and f.rt_period_us and f.rt_runtime_us >= 0:
+        share = f.rt_runtime_us / f.rt_period_us
+        level = "ok" if share >= 0.9 else "warn"
+        out.append(
+            Finding(
+                level,
+                f"RT throttling lets real-time tasks use {share:.0%} of each second",
+                "" if level == "ok" else "raise /proc/sys/kernel/sched_rt_runtime_us",
+            )
+        )
+    if f.preemption in ("none", "voluntary"):
+        out.append(
+            Finding(
+                "warn",
+                f"the kernel is not fully preemptible (preempt={f.preemption}): kernel work holds a CPU",
+                "boot with preempt=full (or a PREEMPT_RT kernel) for the tightest latency",
+            )
+        )
+    if f.thp == "always":
+        out.append(
+            Finding(
+                "warn",
+                "transparent huge pages are `always`: khugepaged held a CPU for 3 ms at a time here "
+                "(mrm-hil opts its own processes out)",
+                "echo madvise | sudo tee /sys/kernel/mm/transparent_hugepage/enabled",
+            )
+        )
+    out.append(Finding("ok", f"bus: {f.bus}") if f.bus.startswith("ok") else Finding("warn", f"bus: {f.bus}"))
+    rt_floor = next((fl for fl in f.floors if fl.scheduling.startswith("SCHED_FIFO")), None)
+    hold = f.fifo_allowed and f.cpus >= 2
+    if rt_floor is None:
+        hold = False
+        out.append(Finding("fail", "no real-time floor could be measured"))
+    else:
+        stall_limit = (f.missing_cycles_limit - 1) * period
+        p99_ok = rt_floor.p99_s <= P99_FRACTION * period
+        max_ok = rt_floor.max_s < stall_limit
+        level = "ok" if p99_ok and max_ok else "fail"
+        us = 1e6
+        out.append(
+            Finding(
+                level,
+                f"real-time floor: p99 {rt_floor.p99_s * us:.0f} µs (limit {P99_FRACTION * period * us:.0f}),"
+                f" max {rt_floor.max_s * 1e3:.2f} ms (a fault takes {stall_limit * 1e3:.1f} ms),"
+                f" {rt_floor.stalls} stalls > {STALL_FRACTION * period * us:.0f} µs"
+                f" in {rt_floor.seconds:.0f} s",
+                ""
+                if level == "ok"
+                else "free the machine (other busy processes, VMs on the host) or lower loop.rate_hz",
+            )
+        )
+        hold = hold and p99_ok and max_ok
+    return hold, out
+
+
+# --------------------------------------------------------------------------- reading the machine
+
+
+def _read_int(path: str) -> int | None:
+    try:
+        return int(Path(path).read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def preemption_model() -> str:
+    """From /sys/kernel/debug/sched/preempt, else the kernel config, else `uname -v`."""
+    try:
+        text = Path("/sys/kernel/debug/sched/preempt").read_text()
+        chosen = [w.strip("()") for w in text.split() if w.startswith("(")]
+        if chosen:
+            return chosen[0]
+    except OSError:
+        pass
+    try:
+        with gzip.open("/proc/config.gz", "rt") as cfg:
+            conf = cfg.read()
+        for key, name in (("CONFIG_PREEMPT_RT=y", "rt"), ("CONFIG_PREEMPT=y", "full")):
+            if key in conf:
+                return name
+        for key, name in (("CONFIG_PREEMPT_VOLUNTARY=y", "voluntary"), ("CONFIG_PREEMPT_NONE=y", "none")):
+            if key in conf:
+                return name
+    except OSError:
+        pass
+    version = os.uname().version
+    return "rt" if "PREEMPT_RT" in version else "full" if "PREEMPT " in version else "unknown"
+
+
+def thp_mode() -> str:
+    try:
+        text = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
+    except OSError:
+        return "unknown"
+    return next((w.strip("[]") for w in text.split() if w.startswith("[")), "unknown")
+
+
+def probe_fifo(priority: int) -> tuple[bool, str]:
+    try:
+        apply_realtime(priority)
+    except RealtimeUnavailable as exc:
+        return False, str(exc).split(";")[0]
+    leave_realtime()
+    return True, ""
+
+
+def probe_memlock() -> tuple[bool, str]:
+    err = lock_memory()
+    if err is None:
+        unlock_memory()
+        return True, ""
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    return False, f"{err}, memlock limit {soft} bytes"
+
+
+def probe_bus(host: str, port: int, interface: str) -> str:
+    if interface not in ("socketcand", "mrm_socketcand"):
+        return f"ok ({interface}: not probed)"
+    try:
+        with socket.create_connection((host, port), timeout=0.5):
+            return f"ok (the userspace bus answers on {host}:{port})"
+    except OSError as exc:
+        return f"nothing answers on {host}:{port} ({exc.strerror or exc}); start `mrm-hil bus`"
+
+
+def gather(
+    *, rate_hz: float, missing_cycles_limit: int, priority: int, seconds: float, bus: tuple[str, int, str]
+) -> Facts:
+    fifo, fifo_err = probe_fifo(priority)
+    mem_ok, mem_err = probe_memlock()
+    facts = Facts(
+        rate_hz=rate_hz,
+        missing_cycles_limit=missing_cycles_limit,
+        cpus=os.cpu_count() or 1,
+        fifo_allowed=fifo,
+        fifo_error=fifo_err,
+        rtprio_limit=resource.getrlimit(resource.RLIMIT_RTPRIO)[0],
+        memlock_ok=mem_ok,
+        memlock_error=mem_err,
+        rt_runtime_us=_read_int("/proc/sys/kernel/sched_rt_runtime_us"),
+        rt_period_us=_read_int("/proc/sys/kernel/sched_rt_period_us"),
+        preemption=preemption_model(),
+        thp=thp_mode(),
+        bus=probe_bus(*bus),
+    )
+    period = 1.0 / rate_hz
+    facts.floors.append(measure_floor(period, seconds / 2, 0))
+    if fifo:
+        facts.floors.append(measure_floor(period, seconds / 2, priority))
+    return facts
+
+
+def report(facts: Facts, hold: bool, findings: list[Finding]) -> list[str]:
+    lines = [f"mrm-hil doctor: {facts.rate_hz:g} Hz, FEEDBACK rule {facts.missing_cycles_limit} cycles"]
+    for fl in facts.floors:
+        us = 1e6
+        lines.append(
+            f"  floor, {fl.scheduling:14s}: wake-up late p50 {fl.p50_s * us:6.1f} µs, p99 {fl.p99_s * us:7.1f} µs,"
+            f" p99.9 {fl.p999_s * us:7.1f} µs, max {fl.max_s * 1e3:6.2f} ms, stalls {fl.stalls}"
+            f" ({fl.seconds:.0f} s)"
+        )
+    mark = {"ok": "ok  ", "warn": "WARN", "fail": "FAIL"}
+    for fd in findings:
+        lines.append(f"  [{mark[fd.level]}] {fd.what}")
+        if fd.fix:
+            lines.append(f"         fix: {fd.fix}")
+    lines.append(
+        "verdict: this machine can hold the configured rate"
+        if hold
+        else "verdict: this machine cannot hold the configured rate reliably (see FAIL above)"
+    )
+    return lines
+
+
+def facts_json(facts: Facts, hold: bool, findings: list[Finding]) -> dict[str, Any]:
+    return {"hold": hold, "facts": asdict(facts), "findings": [asdict(f) for f in findings]}
+
+
+def floor_json(period_s: float, seconds: float, priority: int) -> str:
+    """One floor measurement as JSON (the bench runs this in a process of its own)."""
+    t0 = time.monotonic()
+    fl = measure_floor(period_s, seconds, priority)
+    return json.dumps({**asdict(fl), "wall_s": time.monotonic() - t0})
