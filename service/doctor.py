@@ -295,7 +295,8 @@ def report(facts: Facts, hold: bool, findings: list[Finding]) -> list[str]:
     for fl in facts.floors:
         us = 1e6
         lines.append(
-            f"  floor, {fl.scheduling:14s}: wake-up late p50 {fl.p50_s * us:6.1f} µs, p99 {fl.p99_s * us:7.1f} µs,"
+            f"  floor, {fl.scheduling:14s}: wake-up late p50 {fl.p50_s * us:6.1f} µs,"
+            f" p99 {fl.p99_s * us:7.1f} µs,"
             f" p99.9 {fl.p999_s * us:7.1f} µs, max {fl.max_s * 1e3:6.2f} ms, stalls {fl.stalls}"
             f" ({fl.seconds:.0f} s)"
         )
