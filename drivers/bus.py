@@ -74,7 +74,7 @@ def _probe_tcp(host: str, port: int, timeout_s: float) -> OSError | None:
 def open_bus(config: BusConfig) -> can.BusABC:
     """Open the configured bus or raise BusOpenError with an actionable message."""
     kwargs = bus_kwargs(config)
-    if config.interface in SOCKETCAND_INTERFACES:
+    if config.interface == "socketcand":  # drivers.socketcand fails fast by itself
         # python-can logs every TCP read that splits a frame ("Got incomplete message"): harmless noise
         logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
         err = _probe_tcp(config.host, config.port, config.connect_timeout_s)

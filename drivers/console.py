@@ -10,7 +10,9 @@ The thread holds the GIL only to take a line off the queue.
 
 from __future__ import annotations
 
+import atexit
 import collections
+import io
 import os
 import sys
 import threading
@@ -93,12 +95,62 @@ class Console:
             self._thread.join(timeout_s)
 
 
+class LineStream(io.TextIOBase):
+    """A text stream (for sys.stdout / sys.stderr) whose lines go through a Console."""
+
+    def __init__(self, console: Console) -> None:
+        super().__init__()
+        self.console = console
+        self._partial = ""
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, text: str) -> int:
+        data = self._partial + text
+        *lines, self._partial = data.split("\n")
+        for line in lines:
+            self.console.print(line)
+        return len(text)
+
+    def flush(self) -> None:
+        if self._partial:
+            self.console.print(self._partial)
+            self._partial = ""
+
+    def isatty(self) -> bool:
+        return False
+
+
+def protect_std_streams() -> None:
+    """Route print, logging, warnings and tracebacks of this process through non-blocking consoles.
+
+    For the servers of the 1 kHz chain (bus, emulator, daemon): their stdout/stderr may be a pipe
+    that nobody reads, or one that was closed. Lines still queued at exit are written then
+    (bounded wait), unless the stream is gone.
+    """
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        if isinstance(stream, LineStream):
+            continue
+        out = console(stream)
+        setattr(sys, name, LineStream(out))
+    atexit.register(close_all)
+
+
+def close_all() -> None:
+    for c in list(_shared.values()):
+        c.close()
+
+
 _shared: dict[int, Console] = {}
 
 
 def console(stream: TextIO | None = None) -> Console:
     """The process's console for stdout (default) or stderr; created on first use."""
     s = stream if stream is not None else sys.stdout
+    if isinstance(s, LineStream):  # protect_std_streams already put a console behind it
+        return s.console
     key = id(s)
     if key not in _shared:
         _shared[key] = Console(stream=s)

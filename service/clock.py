@@ -9,6 +9,7 @@ next future deadline, and `index` (the period number, which the SYNC sequence ca
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Protocol
 
@@ -31,13 +32,15 @@ class Clock(Protocol):
 class RealtimeClock:
     def __init__(self, period_s: float, spin_s: float = 0.0) -> None:
         self.period_s = period_s
-        self.spin_s = spin_s
+        self.spin_s = spin_s  # under the normal scheduler only: start() drops it under SCHED_FIFO
         self._start = 0.0
         self._next = 0.0
         self.index = -1
         self.skipped_periods = 0
 
     def start(self) -> None:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            self.spin_s = 0.0
         self._start = self._next = time.perf_counter()
         self.index = -1
 

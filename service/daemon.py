@@ -72,15 +72,11 @@ def build_loop(
     controller: str | None = None,
     on_event: Callable[[LoopEvent], None] | None = None,
     reopen_bus: Callable[[], can.BusABC] | None = None,
-    realtime: bool = False,
 ) -> ControlLoop:
-    """`realtime`: the calling thread runs under SCHED_FIFO, so the clock never busy-waits."""
     period = cfg.loop.period_s
     if clock is None:
         clock = (
-            LockstepClock(period)
-            if cfg.loop.clock == "lockstep"
-            else RealtimeClock(period, 0.0 if realtime else cfg.loop.spin_s)
+            LockstepClock(period) if cfg.loop.clock == "lockstep" else RealtimeClock(period, cfg.loop.spin_s)
         )
     joint_bus = JointBus(bus, [m.spec() for m in cfg.modules], pump=pump)
     estimator = Estimator(

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
 import resource
 from dataclasses import dataclass
@@ -88,6 +89,20 @@ def disable_transparent_huge_pages() -> bool:
     """
     libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
     return bool(libc.prctl(_PR_SET_THP_DISABLE, 1, 0, 0, 0) == 0)
+
+
+def quiet_gc() -> None:
+    """Keep the garbage collector's full passes out of a server's 1 kHz work.
+
+    WHY: a full (generation 2) collection walks every object of the process: with pybullet, numpy
+    and python-can loaded that took milliseconds in the emulator, a stalled reply. Objects that
+    exist once a server has started are frozen (never scanned again) and full collections are
+    left to the young generations' own thresholds, rarely.
+    """
+    gc.collect()
+    gc.freeze()
+    young, middle, _ = gc.get_threshold()
+    gc.set_threshold(young, middle, 1000)
 
 
 def unlock_memory() -> None:

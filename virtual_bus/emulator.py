@@ -27,6 +27,8 @@ from virtual_bus.device import FirmwareTwin
 from virtual_bus.faults import FaultInjector
 from virtual_bus.frame_age import FrameAge
 
+STALL_S = 0.002  # a gap in the wall-time serve loop this long can cost the host its FEEDBACK
+
 
 @dataclass(frozen=True)
 class EmulatedModule:
@@ -55,6 +57,8 @@ class EmulatorStats:
     frames_out: int = 0
     syncs: int = 0
     send_errors: int = 0
+    stalls: int = 0  # wall time: iterations of the serve loop more than STALL_S apart (this process held up)
+    max_gap_s: float = 0.0  # the longest such gap
 
 
 class _JointPort:
@@ -276,8 +280,14 @@ class Emulator:
         next_report = time.monotonic() + 1.0
         wall0, sim0 = time.monotonic(), self.now_s
         step_s = self.arm.step_s
+        last = wall0
         while not stop.is_set():
             if self.time_source == "wall":
+                now = time.monotonic()
+                if now - last > STALL_S:  # the loop never waits longer than a step: we were held up
+                    self.stats.stalls += 1
+                    self.stats.max_gap_s = max(self.stats.max_gap_s, now - last)
+                last = now
                 # Wait for a frame until the next physics step is due, so the physics is never a
                 # whole step behind when a SYNC arrives: the reply then needs no catch-up first.
                 due = wall0 + (self.now_s - sim0) + step_s

@@ -491,9 +491,12 @@ async def _serve(
     status_interval_s: float,
     ready: Callable[[int], None] | None,
     log: Callable[[str], None],
+    quiet_gc: Callable[[], None] | None = None,
 ) -> HubStats:
     hub = Hub(config)
     await hub.start()
+    if quiet_gc is not None:
+        quiet_gc()
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     installed: list[signal.Signals] = []
@@ -539,13 +542,15 @@ def serve(
     status_interval_s: float = 1.0,
     ready: Callable[[int], None] | None = None,
     log: Callable[[str], None] = print,
+    quiet_gc: Callable[[], None] | None = None,
 ) -> HubStats:
     """Run the hub in the foreground until SIGINT/SIGTERM; `log` a status line per interval.
 
     `ready(port)` is called once the port is bound. Returns the final stats. `log` must not block
-    (the CLI passes `drivers.console`): the hub's event loop runs it.
+    (the CLI passes `drivers.console`): the hub's event loop runs it. `quiet_gc` (the CLI passes
+    `service.rtsched.quiet_gc`) runs once the hub is up.
     """
-    return run_event_loop(_serve(config, status_interval_s, ready, log))
+    return run_event_loop(_serve(config, status_interval_s, ready, log, quiet_gc))
 
 
 def run_event_loop(main: Coroutine[Any, Any, T]) -> T:

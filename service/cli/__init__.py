@@ -15,6 +15,7 @@ from pathlib import Path
 DEFAULT_CONFIG = Path("config/mrm2.toml")
 
 Handler = Callable[[argparse.Namespace], int]
+SERVERS = frozenset({"bus", "emulate", "run", "dashboard"})  # long-running: output must never block them
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -109,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, help="override bus.port")
     p.add_argument("--channel", help="override bus.channel")
     p.add_argument("--bitrate", type=int, help="override bus.bitrate_bps (for the bus-load figure)")
+    p.add_argument(
+        "--status-interval", type=_positive_seconds, default=1.0, metavar="S", help="status line period (1 s)"
+    )
     p.set_defaults(handler=_lazy("service.cli.bus", "main"))
 
     p = sub.add_parser("emulate", help="run the module emulator (firmware twins + pybullet arm) on a bus")
@@ -220,6 +224,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from service.rtsched import disable_transparent_huge_pages
 
     disable_transparent_huge_pages()  # inherited: the telemetry publisher, the demo's processes
+    if args.command in SERVERS:
+        from drivers.console import protect_std_streams
+
+        protect_std_streams()  # a full or closed stdout/stderr never blocks or kills a server
     from drivers.bus import BusOpenError
     from drivers.tomlconf import EXIT_CONFIG_ERROR, ConfigError
 

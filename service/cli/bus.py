@@ -11,6 +11,7 @@ import argparse
 from drivers.console import console
 from service.cli import enter_realtime
 from service.config import load_config
+from service.rtsched import quiet_gc
 from virtual_bus.hub import HubConfig, serve
 
 
@@ -28,6 +29,12 @@ def main(args: argparse.Namespace) -> int:
     config = HubConfig(host=b.host, port=b.port, channel=b.channel, bitrate_bps=b.bitrate_bps)
     enter_realtime("mrm-hil bus", args.rt_priority, cfg.realtime.bus_priority, cfg.realtime.lock_memory)
     out = console()
-    serve(config, log=out.print, ready=lambda port: out.print(f"mrm-hil bus: listening on {b.host}:{port}"))
+    serve(
+        config,
+        status_interval_s=args.status_interval,
+        log=out.print,
+        ready=lambda port: out.print(f"mrm-hil bus: listening on {b.host}:{port}"),
+        quiet_gc=quiet_gc,
+    )
     out.close()
     return 0

@@ -12,6 +12,7 @@ from drivers.console import console
 from service.cli import enter_realtime
 from service.cli.sim import configured_faults, make_emulator
 from service.config import load_config
+from service.rtsched import quiet_gc
 from virtual_bus.emulator import Emulator
 
 
@@ -21,7 +22,8 @@ def _status(emu: Emulator) -> None:
     states = " ".join(f"{tw.node}:{tw.state.name}" for tw in emu.twins)
     console().print(
         f"t={emu.now_s:8.3f} s  q=[{q}] rad  {states}  syncs={emu.stats.syncs} "
-        f"rx={emu.stats.frames_in} tx={emu.stats.frames_out}"
+        f"rx={emu.stats.frames_in} tx={emu.stats.frames_out} "
+        f"stalls={emu.stats.stalls} (max {emu.stats.max_gap_s * 1e3:.1f} ms)"
     )
 
 
@@ -52,6 +54,7 @@ def main(args: argparse.Namespace) -> int:
         f"time {emu.time_source}, seed {cfg.emulator.seed}"
     )
     emu.boot()
+    quiet_gc()
     try:
         emu.run(stop, on_second=_status)
     finally:

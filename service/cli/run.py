@@ -1,9 +1,8 @@
 """`mrm-hil run`: the daemon on the configured bus (vcan/can0, the userspace hub, any python-can bus).
 
 Start-up order, each step a clear error and exit code if it fails: config → telemetry publisher
-process (before real-time scheduling, so it stays a normal process) → real-time scheduling →
-bus → module discovery and identity → loop. Output goes through `drivers.console`: a stdout or
-stderr that nobody reads never blocks the loop.
+process → bus → module discovery and identity → real-time scheduling → loop. Output goes through
+`drivers.console`: a stdout or stderr that nobody reads never blocks the loop.
 """
 
 from __future__ import annotations
@@ -56,9 +55,6 @@ def _run(args: argparse.Namespace) -> int:
             err.print(f"mrm-hil run: telemetry ({cfg.telemetry.zenoh_config}): {exc}")
             return 2
         sink = telemetry.sink
-    fifo = enter_realtime(
-        "mrm-hil run", args.rt_priority, cfg.realtime.daemon_priority, cfg.realtime.lock_memory
-    )
 
     def make_bus() -> can.BusABC:
         if args.bus_log is not None:
@@ -74,9 +70,7 @@ def _run(args: argparse.Namespace) -> int:
         if telemetry is not None:
             telemetry.close()
         raise
-    loop = build_loop(
-        cfg, bus, sink=sink, controller=args.controller, on_event=on_event, reopen_bus=make_bus, realtime=fifo
-    )
+    loop = build_loop(cfg, bus, sink=sink, controller=args.controller, on_event=on_event, reopen_bus=make_bus)
     try:
         try:
             check_modules(loop, timeout_s=1.5)
@@ -94,6 +88,10 @@ def _run(args: argparse.Namespace) -> int:
             if refused:
                 err.print(f"mrm-hil run: {refused}")
                 return 1
+        # Real time only now that start-up (imports, allocations, discovery) is done: at FIFO 80
+        # that work held a CPU for 30 ms and starved the emulator (traced with perf sched).
+        rt = cfg.realtime
+        enter_realtime("mrm-hil run", args.rt_priority, rt.daemon_priority, rt.lock_memory)
         with StopOnSignal(loop):
             loop.run(args.duration)
     finally:

@@ -242,8 +242,12 @@ def _dispatch(
 def main(argv: list[str]) -> int:
     spec_json, layout_json, ring_fd, msg_fd, cmd_fd = argv
     spec = WorkerSpec(**json.loads(spec_json))
+    # Never real time, whatever the daemon's process was started with (a systemd unit with
+    # CPUSchedulingPolicy=fifo): encoding and Zenoh's threads must yield to the 1 kHz chain.
     with contextlib.suppress(OSError):
-        os.nice(5)  # below the daemon, the bus and the emulator if they run at normal priority
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        os.nice(5)
     layout = RowLayout.from_spec(json.loads(layout_json))
     return serve(spec, layout, int(ring_fd), int(msg_fd), int(cmd_fd))
 

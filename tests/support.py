@@ -1,0 +1,46 @@
+"""Helpers the test modules share (import as `from support import ...`: pytest puts tests/ on the path)."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from dashboards.sinks import free_port
+from service.sample import CycleSample
+
+__all__ = ["free_port", "make_sample", "wait_until"]
+
+
+def wait_until(pred: Callable[[], bool], timeout_s: float, what: str) -> None:
+    """Poll `pred` (a condition another thread or process makes true) with a deadline."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.005)
+
+
+def make_sample(seq: int, t_s: float, n_joints: int = 2, nodes: int = 5) -> CycleSample:
+    q = np.full(n_joints, math.sin(t_s))
+    return CycleSample(
+        seq=seq,
+        t_s=t_s,
+        q_d_rad=q,
+        q_rad=q * 0.99,
+        e_rad=q * 0.01,
+        r_rad_s=q * 2.0,
+        tau_cmd_nm=q * 3.0,
+        tau_est_nm=q * 2.9,
+        current_cmd_a=q * 0.1,
+        w_z=np.full((n_joints, nodes), seq * 1e-3),
+        w_d=np.full((n_joints, nodes), -seq * 1e-3),
+        u_robust_nm=q * 0.5,
+        u_adaptive_nm=q * 0.25,
+        period_s=1e-3,
+        compute_latency_s=1e-4,
+        deadline_missed=seq % 7 == 0,
+        enabled=seq % 2 == 0,
+    )

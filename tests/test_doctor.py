@@ -1,0 +1,126 @@
+"""`mrm-hil doctor`: the verdict from given facts, the floor measurement, and the command itself."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.doctor import Facts, Floor, measure_floor, preemption_model, thp_mode, verdict
+
+ROOT = Path(__file__).resolve().parents[1]
+PERIOD = 1e-3
+
+
+def floor(scheduling: str, p99_s: float, max_s: float) -> Floor:
+    late = np.full(1000, p99_s / 2)
+    late[-20:] = p99_s
+    late[-1] = max_s
+    return Floor.of(scheduling, late, PERIOD)
+
+
+def good_machine(**changes: object) -> Facts:
+    facts = Facts(
+        rate_hz=1000.0,
+        missing_cycles_limit=3,
+        cpus=2,
+        fifo_allowed=True,
+        fifo_error="",
+        rtprio_limit=0,
+        memlock_ok=True,
+        memlock_error="",
+        rt_runtime_us=950_000,
+        rt_period_us=1_000_000,
+        preemption="full",
+        thp="madvise",
+        bus="ok (the userspace bus answers on 127.0.0.1:29536)",
+        floors=[floor("normal", 4e-4, 3e-3), floor("SCHED_FIFO 80", 4e-5, 4e-4)],
+    )
+    return dataclasses.replace(facts, **changes)  # type: ignore[arg-type]
+
+
+def levels(facts: Facts) -> dict[str, str]:
+    _, findings = verdict(facts)
+    return {f.what.split(":")[0].split(" (")[0]: f.level for f in findings}
+
+
+def test_a_good_machine_holds() -> None:
+    hold, findings = verdict(good_machine())
+    assert hold
+    assert all(f.level == "ok" for f in findings)
+
+
+def test_no_real_time_priority_fails_and_says_how_to_grant_it() -> None:
+    hold, findings = verdict(good_machine(fifo_allowed=False, fifo_error="Operation not permitted",
+                                          floors=[floor("normal", 4e-4, 3e-3)]))  # fmt: skip
+    assert not hold
+    refused = next(f for f in findings if "refused" in f.what)
+    assert refused.level == "fail" and "setcap" in refused.fix and "limits.conf" in refused.fix
+
+
+def test_a_floor_that_stalls_past_the_feedback_rule_fails() -> None:
+    hold, findings = verdict(good_machine(floors=[floor("SCHED_FIFO 80", 4e-5, 2.5e-3)]))
+    assert not hold
+    assert next(f for f in findings if f.what.startswith("real-time floor")).level == "fail"
+
+
+def test_a_noisy_p99_fails_even_without_stalls() -> None:
+    assert not verdict(good_machine(floors=[floor("SCHED_FIFO 80", 2e-4, 5e-4)]))[0]
+
+
+def test_one_cpu_fails_and_soft_problems_only_warn() -> None:
+    assert not verdict(good_machine(cpus=1))[0]
+    soft = good_machine(memlock_ok=False, memlock_error="ENOMEM", preemption="none", thp="always", bus="down")
+    hold, findings = verdict(soft)
+    assert hold  # each of these costs latency, none makes the rate impossible
+    assert [f.level for f in findings if f.level != "ok"] == ["warn"] * 4
+
+
+def test_rt_throttling_below_90_percent_warns() -> None:
+    _, findings = verdict(good_machine(rt_runtime_us=500_000))
+    assert next(f for f in findings if "RT throttling" in f.what).level == "warn"
+
+
+def test_the_floor_measures_a_real_clock() -> None:
+    fl = measure_floor(PERIOD, 0.2, 0)
+    assert fl.scheduling == "normal" and fl.seconds == pytest.approx(0.2)
+    assert 0.0 <= fl.p50_s <= fl.p99_s <= fl.p999_s <= fl.max_s
+
+
+def test_machine_readings_are_among_the_known_values() -> None:
+    assert preemption_model() in ("none", "voluntary", "full", "rt", "unknown", "lazy", "dynamic")
+    assert thp_mode() in ("always", "madvise", "never", "unknown")
+
+
+def test_doctor_command_prints_a_verdict_and_writes_json(tmp_path: Path) -> None:
+    out = tmp_path / "doctor.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "service.cli", "doctor", "--seconds", "1", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert r.returncode in (0, 1), r.stderr
+    assert "verdict:" in r.stdout and "floor, normal" in r.stdout
+    data = json.loads(out.read_text())
+    assert data["hold"] == (r.returncode == 0)
+    assert data["facts"]["cpus"] >= 1 and data["findings"]
+
+
+def test_floor_only_prints_json_for_the_bench() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "service.cli", "doctor", "--floor-only", "0.2", "--rt-priority", "0"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    fl = json.loads(r.stdout.strip().splitlines()[-1])
+    assert fl["scheduling"] == "normal" and fl["p99_s"] >= 0
