@@ -39,7 +39,7 @@ class RealtimeClock:
         self.skipped_periods = 0
 
     def start(self) -> None:
-        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+        if os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK in (os.SCHED_FIFO, os.SCHED_RR):
             self.spin_s = 0.0
         self._start = self._next = time.perf_counter()
         self.index = -1
