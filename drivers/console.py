@@ -58,6 +58,9 @@ class Console:
         if self.broken:
             return
         with self._wake:
+            if self._closing:  # after close(): the writer thread is gone, write it ourselves
+                self._write_now(line.encode("utf-8", "replace"))
+                return
             if len(self._queue) >= self._capacity:
                 self.dropped += 1
                 self._unreported += 1
@@ -87,7 +90,16 @@ class Console:
                 self.broken = True
                 return
 
+    def _write_now(self, data: bytes) -> None:
+        assert self._fd is not None
+        try:
+            while data:
+                data = data[os.write(self._fd, data) :]
+        except OSError:
+            self.broken = True
+
     def close(self, timeout_s: float = 2.0) -> None:
+        """Write what is queued (bounded wait); later lines are written directly, in the caller."""
         with self._wake:
             self._closing = True
             self._wake.notify()

@@ -110,3 +110,16 @@ def test_console_drops_and_counts_instead_of_blocking() -> None:
     out.print("after the reader left")
     out.close(timeout_s=2.0)
     stream.close()
+
+
+def test_lines_printed_after_close_are_still_written() -> None:
+    """A command closes its console, then the CLI prints the error that ended it: it must not vanish."""
+    r, w = os.pipe()
+    stream = os.fdopen(w, "w")
+    out = Console("t", stream)
+    out.print("before")
+    out.close()
+    out.print("after close")
+    stream.close()
+    with os.fdopen(r, "rb") as reader:
+        assert reader.read().decode().splitlines() == ["t: before", "t: after close"]
