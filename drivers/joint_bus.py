@@ -18,18 +18,22 @@ from numpy.typing import NDArray
 
 from drivers.codec import (
     Announce,
+    CurrentCmd,
     DeviceFrame,
     Emcy,
     Feedback,
+    Nmt,
     ProtocolError,
     Status,
+    Sync,
     decode_device_frame,
+    decode_host_frame,
     encode_current_cmd,
     encode_nmt,
     encode_sync,
 )
 from drivers.identity import ModuleIdentity, check_identity
-from drivers.protocol import SEQ_MODULO, NmtCommand
+from drivers.protocol import CURRENT_CMD_BASE, MAX_NODE_ID, NMT_ID, SEQ_MODULO, SYNC_ID, NmtCommand
 from drivers.unwrap import Unwrapper
 
 
@@ -70,6 +74,7 @@ class BusCounters:
     consecutive_send_errors: int = 0
     recv_errors: int = 0
     reopens: int = 0
+    other_master_frames: int = 0  # NMT / SYNC / CURRENT_CMD this host did not send
 
 
 class JointBus:
@@ -101,6 +106,8 @@ class JointBus:
         self._link = [Unwrapper() for _ in self.modules]
         self.counters = BusCounters()
         self.pending_events: list[DeviceFrame] = []
+        self.other_master: list[str] = []  # host frames someone else sent, described (drained by the loop)
+        self.failure: str | None = None  # why the bus stopped working (OSError, EOF); reset on replace_bus
 
     @property
     def seq(self) -> int:
@@ -113,7 +120,7 @@ class JointBus:
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
         try:
             self.bus.send(msg)
-        except can.CanError:
+        except (can.CanError, OSError):  # python-can raises CanError; some interfaces plain OSError
             self.counters.send_errors += 1
             self.counters.consecutive_send_errors += 1
             return False
@@ -152,7 +159,7 @@ class JointBus:
     ) -> bool:
         try:
             send_frames(frames)
-        except can.CanError:
+        except (can.CanError, OSError):
             self.counters.send_errors += len(frames)
             self.counters.consecutive_send_errors += len(frames)
             return False
@@ -162,16 +169,20 @@ class JointBus:
     def replace_bus(self, bus: can.BusABC) -> None:
         """Swap in a reopened bus (after bus-off); unwrapping restarts from the next sample."""
         self.bus = bus
+        self.failure = None
         self.counters.reopens += 1
         self.counters.consecutive_send_errors = 0
         self.reset_unwrapping()
 
     # -- receiving -------------------------------------------------------------------------
     def _recv(self, timeout: float) -> can.Message | None:
+        if self.failure is not None:
+            return None
         try:
             return self.bus.recv(timeout=timeout)
-        except can.CanError:
+        except (can.CanError, OSError) as exc:  # EOF of the hub, a dead interface: the bus is gone
             self.counters.recv_errors += 1
+            self.failure = f"{type(exc).__name__}: {exc}"
             return None
 
     def _classify(self, msg: can.Message) -> DeviceFrame | None:
@@ -186,6 +197,9 @@ class JointBus:
             return None
         if frame is None or frame.node not in self._index:
             self.counters.foreign_frames += 1
+            if frame is None and _is_host_id(msg.arbitration_id):
+                self.counters.other_master_frames += 1
+                self.other_master.append(describe_host_frame(msg.arbitration_id, bytes(msg.data)))
             return None
         return frame
 
@@ -232,7 +246,7 @@ class JointBus:
             remaining = deadline_s - self._clock()
             msg = self._recv(0.0 if self._pump is not None else max(remaining, 0.0))
             if msg is None:
-                if remaining <= 0.0 or self._pump is not None:
+                if remaining <= 0.0 or self._pump is not None or self.failure is not None:
                     break  # pumped (lockstep): everything that will come is already queued
                 continue
             frame = self._classify(msg)
@@ -288,6 +302,29 @@ class JointBus:
     def reset_unwrapping(self) -> None:
         for u in (*self._motor, *self._link):
             u.reset()
+
+
+def _is_host_id(arbitration_id: int) -> bool:
+    return arbitration_id in (NMT_ID, SYNC_ID) or (
+        CURRENT_CMD_BASE < arbitration_id <= CURRENT_CMD_BASE + MAX_NODE_ID
+    )
+
+
+def describe_host_frame(arbitration_id: int, data: bytes) -> str:
+    """A host frame in words (for the bus guard's event): what another master tried to do."""
+    raw = f"0x{arbitration_id:03X}#{data.hex().upper()}"
+    try:
+        frame = decode_host_frame(arbitration_id, data)
+    except ProtocolError as exc:
+        return f"{raw} ({exc})"
+    if isinstance(frame, Nmt):
+        to = "every node" if frame.target == 0 else f"node {frame.target}"
+        return f"NMT {frame.command.name} to {to} ({raw})"
+    if isinstance(frame, Sync):
+        return f"SYNC seq {frame.seq} ({raw})"
+    if isinstance(frame, CurrentCmd):
+        return f"CURRENT_CMD {frame.current_a:+.4f} A to node {frame.node} seq {frame.seq} ({raw})"
+    return raw
 
 
 def identity_of(ann: Announce) -> ModuleIdentity:

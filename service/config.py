@@ -104,6 +104,17 @@ class LoopSection(Strict):
     gil_switch_interval_s: float = Field(
         2e-4, gt=0.0, le=0.1, description="Python's GIL switch interval while the real-time loop runs"
     )
+    enable_confirm_s: float = Field(
+        0.05,
+        gt=0.0,
+        le=1.0,
+        description="every module must report ENABLED this soon after ENABLE, else module_not_enabled",
+    )
+    bus_guard: Literal["stop", "warn"] = Field(
+        "stop",
+        description="another master's frames (NMT/SYNC/CURRENT_CMD) or a module ENABLED while the robot "
+        "is not: stop = ESTOP on the wire and FAULT; warn = an event only (benches sharing a bus on purpose)",
+    )
 
     @property
     def period_s(self) -> float:

@@ -102,6 +102,8 @@ def build_loop(
         approach_threshold_rad=math.radians(cfg.loop.approach_threshold_deg),
         approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
         gil_switch_interval_s=cfg.loop.gil_switch_interval_s if isinstance(clock, RealtimeClock) else None,
+        enable_confirm_cycles=max(1, math.ceil(cfg.loop.enable_confirm_s / period)),
+        bus_guard=cfg.loop.bus_guard,
     )
 
 
@@ -110,6 +112,9 @@ def check_modules(loop: ControlLoop, timeout_s: float = 1.0) -> None:
     announces = loop.bus.discover(timeout_s)
     loop.announces.update(announces)
     loop.bus.check_identities(announces)
+    # A restarted daemon starts from what the modules say: latched FAULTs make the robot FAULT
+    # (enable refused until cleared); a module already ENABLED has another master.
+    loop.adopt_module_reports([*announces.values(), *loop.bus.pending_events])
 
 
 @dataclass

@@ -35,6 +35,8 @@ from service.trajectory import Approach, through_approach
 
 REOPEN_BACKOFF_MIN_S = 0.1
 REOPEN_BACKOFF_MAX_S = 3.2
+# Reports that make a DISABLED robot FAULT too: it must not look ready while a module is latched.
+LATCH_WHEN_DISABLED = frozenset({"module_fault", "bus_lost"})
 
 
 class RobotState(enum.Enum):
@@ -76,6 +78,8 @@ class ControlLoop:
         approach_threshold_rad: float = math.inf,
         approach_speed_rad_s: float = 0.5,
         gil_switch_interval_s: float | None = None,
+        enable_confirm_cycles: int = 50,
+        bus_guard: str = "stop",
     ) -> None:
         self.bus = joint_bus
         self.controller = controller
@@ -121,6 +125,14 @@ class ControlLoop:
         self.bus_trouble = False  # faulted because the bus refused frames: try to reopen it
         self._reopen_backoff_s = REOPEN_BACKOFF_MIN_S
         self._reopen_next_s = 0.0
+        self.enable_confirm_cycles = enable_confirm_cycles
+        self.bus_guard = bus_guard  # "stop" | "warn"
+        self.unconfirmed: set[int] = set()  # nodes told to ENABLE that have not yet reported ENABLED
+        self._confirm_by = 0  # cycle by which every node must have reported ENABLED
+        # Until this cycle, reports sent before our last DISABLE / ESTOP / CLEAR may still arrive
+        # (ENABLED after a disable, FAULT after a clear): not yet a sign of another master.
+        self._in_flight_until = 0
+        self._guard_warned_cycle = -(10**9)
 
     # -- requests (from the CLI or the command API; applied at a cycle boundary) ------------
     def request_enable(self) -> str | None:
@@ -136,6 +148,7 @@ class ControlLoop:
         self._enable_requested = False
         self._write_zero()
         self.bus.nmt(NmtCommand.DISABLE)
+        self._reports_in_flight()
         if self.state is RobotState.ENABLED:
             self._set_state(RobotState.DISABLED, reason)
 
@@ -143,13 +156,17 @@ class ControlLoop:
         self._enable_requested = False
         self.bus.nmt(NmtCommand.ESTOP)
         self._write_zero()
-        self.fault_cause = reason
+        self._reports_in_flight()
+        if self.state is not RobotState.FAULT:
+            self.fault_cause = reason
         self._set_state(RobotState.FAULT, reason)
 
     def clear(self) -> str | None:
         if self.state is not RobotState.FAULT:
             return None
-        self.bus.nmt(NmtCommand.CLEAR_FAULT)
+        for module in self.bus.modules:  # only our modules: another one's fault is not ours to clear
+            self.bus.nmt(NmtCommand.CLEAR_FAULT, module.node)
+        self._reports_in_flight()
         self.fault_cause = ""
         self.safety.reset()
         self._set_state(RobotState.DISABLED, "fault cleared")
@@ -157,6 +174,17 @@ class ControlLoop:
 
     def stop(self) -> None:
         self._stop.set()
+
+    def adopt_module_reports(self, reports: Sequence[DeviceFrame]) -> None:
+        """Start-up: take the modules' own reports (ANNOUNCE, STATUS) as the robot's truth."""
+        violations = self._module_events(reports)
+        self._guard()
+        latched = [v for v in violations if v.cause in LATCH_WHEN_DISABLED]
+        if latched and self.state is RobotState.DISABLED:
+            self.fault(latched)
+
+    def _reports_in_flight(self) -> None:
+        self._in_flight_until = self.cycle + self.enable_confirm_cycles
 
     # -- internals ---------------------------------------------------------------------------
     def _emit(self, kind: str, message: str, **fields: object) -> None:
@@ -185,6 +213,7 @@ class ControlLoop:
         self._enable_requested = False
         self._write_zero()
         self.bus.nmt(NmtCommand.DISABLE)
+        self._reports_in_flight()
         # One line per (node, cause): EMCY + STATUS of one fault, or STATUS + ANNOUNCE of one reboot.
         violations = list({(v.node, v.cause): v for v in reversed(violations)}.values())[::-1]
         causes = "; ".join(f"node {v.node}: {v.cause} ({v.detail})" for v in violations)
@@ -195,34 +224,75 @@ class ControlLoop:
             self._set_state(RobotState.FAULT, causes)
 
     def _module_events(self, events: Sequence[DeviceFrame]) -> list[Violation]:
+        """The robot's view of each module from its STATUS / EMCY / ANNOUNCE; violations to act on."""
         out: list[Violation] = []
+        enabled = self.state is RobotState.ENABLED
+        settled = self.cycle >= self._in_flight_until  # older reports can no longer be in flight
         for ev in events:
-            if isinstance(ev, Status | Emcy):
-                prev = self.module_state.get(ev.node)
-                self.module_state[ev.node] = ev.state
-                self.module_faults[ev.node] = ev.faults
-                # a state this protocol version does not define is a fault too: the module may not be safe
-                if (ev.state is ModuleState.FAULT or ev.state is None) and self.state is RobotState.ENABLED:
-                    what = f"{state_name(ev.state, ev.state_raw)}, faults {fault_names(ev.faults)}"
-                    out.append(Violation(ev.node, "module_fault", f"module reports {what}"))
-                if ev.state is ModuleState.BOOT or (
-                    prev is ModuleState.ENABLED
-                    and ev.state is ModuleState.DISABLED
-                    and self.state is RobotState.ENABLED
-                ):
-                    out.append(
-                        Violation(ev.node, "module_reset", f"module left ENABLED ({state_name(ev.state, 0)})")
-                    )
-            elif isinstance(ev, Announce):
+            if isinstance(ev, Announce):
                 self.announces[ev.node] = ev
                 self._check_identity(ev)
-                # a rebooted (or replugged) module announces itself in BOOT; a DISABLED announce may
-                # simply have left the module just before our ENABLE reached it
-                if self.state is RobotState.ENABLED and ev.state is ModuleState.BOOT:
-                    out.append(
-                        Violation(ev.node, "module_reset", f"module announced itself in {ev.state.name}")
+            if not isinstance(ev, Status | Emcy | Announce):
+                continue
+            self.module_state[ev.node] = ev.state
+            if not isinstance(ev, Announce):
+                self.module_faults[ev.node] = ev.faults
+            known = self.module_faults.get(ev.node)  # an ANNOUNCE carries the state, not the faults
+            faults = "not yet reported" if known is None else fault_names(known)
+            what = f"{state_name(ev.state, ev.state_raw)}, faults {faults}"
+            if ev.state is ModuleState.FAULT or ev.state is None:
+                # a state this protocol version does not define is a fault too: the module may not be safe
+                if enabled or settled:
+                    out.append(Violation(ev.node, "module_fault", f"module reports {what}"))
+            elif ev.state is ModuleState.ENABLED:
+                if enabled:
+                    self.unconfirmed.discard(ev.node)
+                elif settled:
+                    self.bus.other_master.append(
+                        f"node {ev.node} reports ENABLED while the robot is {self.state.value}"
                     )
+            elif enabled and ev.state is ModuleState.BOOT:
+                # a rebooted (or replugged) module announces itself in BOOT
+                out.append(Violation(ev.node, "module_reset", f"module reports {what}"))
+            elif enabled and ev.node not in self.unconfirmed and not isinstance(ev, Announce):
+                # DISABLED after it had confirmed ENABLED (an ANNOUNCE may have left before our ENABLE)
+                out.append(Violation(ev.node, "module_reset", f"module left ENABLED ({what})"))
         return out
+
+    def _unconfirmed_enable(self) -> list[Violation]:
+        if not self.unconfirmed or self.state is not RobotState.ENABLED or self.cycle < self._confirm_by:
+            return []
+        ms = self.enable_confirm_cycles * self.period_s * 1e3
+        out = []
+        for node in sorted(self.unconfirmed):
+            last = self.module_state.get(node, ModuleState.BOOT)
+            raw = self.announces[node].state_raw if node in self.announces else -1
+            seen = state_name(last, raw) if node in self.module_state else "nothing"
+            out.append(
+                Violation(
+                    node, "module_not_enabled", f"no ENABLED report {ms:g} ms after ENABLE (last: {seen})"
+                )
+            )
+        self.unconfirmed.clear()
+        return out
+
+    def _guard(self) -> None:
+        """Frames of another master on our bus: stop the robot (ESTOP on the wire), or warn."""
+        seen, self.bus.other_master = self.bus.other_master, []
+        if not seen:
+            return
+        more = f" (+{len(seen) - 1} more)" if len(seen) > 1 else ""
+        what = f"another master on the bus: {seen[0]}{more}"
+        if self.bus_guard == "warn":
+            if self.cycle - self._guard_warned_cycle >= round(1.0 / self.period_s):  # once a second
+                self._guard_warned_cycle = self.cycle
+                self._emit("warning", what, cause="other_master")
+            return
+        if self.state is RobotState.FAULT and self.fault_cause.startswith("another master"):
+            self.bus.nmt(NmtCommand.ESTOP)  # it is still at it: keep the modules stopped
+            return
+        self._emit("fault", what, node=0, cause="other_master")
+        self.estop(what)
 
     def _try_reopen(self) -> None:
         """Bus-off or a dead interface: reopen with exponential backoff, then resume DISABLED."""
@@ -240,6 +310,11 @@ class ControlLoop:
             return
         self.bus_trouble = False
         self._reopen_backoff_s = REOPEN_BACKOFF_MIN_S
+        # Our DISABLE may never have reached a module while the bus was gone: say it again, and
+        # its ENABLED reports until then are ours, not another master's.
+        self._write_zero()
+        self.bus.nmt(NmtCommand.DISABLE)
+        self._reports_in_flight()
         self.fault_cause = ""
         self.safety.reset()
         self._emit("info", "bus reopened; robot stays disabled until an explicit enable")
@@ -267,9 +342,14 @@ class ControlLoop:
             self._try_reopen()
         if self.commands is not None:
             self.commands(self)
+        if self.bus_trouble:  # no bus: serve commands and status, touch nothing else
+            return self._busless_cycle()
         if self._enable_requested and self.state is RobotState.DISABLED:
             self._enable_requested = False
-            self.bus.nmt(NmtCommand.ENABLE)
+            for module in self.bus.modules:  # never node 0: an unconfigured module must stay braked
+                self.bus.nmt(NmtCommand.ENABLE, module.node)
+            self.unconfirmed = {m.node for m in self.bus.modules}
+            self._confirm_by = self.cycle + self.enable_confirm_cycles
             self.controller.reset()
             self.t_enabled_s = 0.0
             self.approach = Approach.from_position(
@@ -287,18 +367,15 @@ class ControlLoop:
         plan = self._plan(self.bus.seq)  # while the modules answer: nothing here needs their FEEDBACK
         readout = self.bus.collect(window_end_s)
         fed_s = time.perf_counter()
-        if (
-            not self.bus_trouble
-            and self.state is not RobotState.ENABLED
-            and self.bus.counters.consecutive_send_errors >= self.send_error_limit
-        ):
-            self.bus_trouble = True
-            self._reopen_next_s = time.monotonic() + self._reopen_backoff_s
-            self._emit(
-                "warning", f"bus refuses frames ({self.bus.counters.consecutive_send_errors} in a row)"
-            )
+        if self.bus.failure is not None:
+            return self._bus_lost(self.bus.failure, readout)
+        if self.bus.counters.consecutive_send_errors >= self.send_error_limit:
+            errors = self.bus.counters.consecutive_send_errors
+            return self._bus_lost(f"the bus refused {errors} frames in a row", readout)
         violations = self.safety.feedback(readout.missing_nodes)
         violations += self._module_events(readout.events)
+        violations += self._unconfirmed_enable()
+        self._guard()
         sample = self._compute(readout, violations, plan)
         done_s = self._commands_sent_s  # the deadline is for the commands, not the telemetry sample
         latency_s = done_s - readout.sync_sent_s
@@ -352,18 +429,15 @@ class ControlLoop:
         if violations and enabled:
             self.fault(violations)
             tau, current = self._zero, self._zero
-        elif violations and self.state is RobotState.DISABLED:  # report, do not fault a disabled robot
-            for v in violations:
+        elif violations and self.state is RobotState.DISABLED:
+            latched = [v for v in violations if v.cause in LATCH_WHEN_DISABLED]
+            if latched:  # a module latched in FAULT: the robot is not ready, whatever we last asked
+                self.fault(latched)
+            for v in violations:  # report, do not fault a disabled robot
                 if v.cause == "feedback_missing":
                     self._emit("warning", f"node {v.node}: {v.detail}", node=v.node, cause=v.cause)
         if self.state is RobotState.ENABLED:
-            sent = self.bus.write_currents(current)
-            if not sent and self.bus.counters.consecutive_send_errors >= self.send_error_limit:
-                self.fault(
-                    [Violation(0, "send_errors", f"{self.bus.counters.consecutive_send_errors} in a row")]
-                )
-                self.bus_trouble = True
-                self._reopen_next_s = time.monotonic() + self._reopen_backoff_s
+            self.bus.write_currents(current)  # a refused send shows as a lost bus at the next cycle
             self._tau_prev, self._current_prev = tau, current
             self.t_enabled_s += dt
         else:
@@ -371,6 +445,32 @@ class ControlLoop:
             tau, current = self._zero, self._zero
         self._commands_sent_s = time.perf_counter()
         return self._sample(readout, est, ref, tau, current)
+
+    def _bus_lost(self, why: str, readout: CycleReadout) -> CycleSample:
+        """Any failure of the bus is a bus fault: FAULT with cause bus_lost, then reopen with backoff."""
+        self.bus_trouble = True
+        self._reopen_next_s = time.monotonic() + self._reopen_backoff_s
+        if self.state is not RobotState.FAULT:
+            self.fault([Violation(0, "bus_lost", why)])
+        else:  # already FAULT for another cause: still say it
+            self._emit("warning", f"bus lost: {why}", cause="bus_lost")
+        return self._busless_cycle(readout)
+
+    def _busless_cycle(self, readout: CycleReadout | None = None) -> CycleSample:
+        """A cycle without a bus: the sample says every node is missing and nothing is commanded."""
+        nodes = tuple(m.node for m in self.bus.modules)
+        if readout is None:
+            n = len(nodes)
+            readout = CycleReadout(
+                self.clock.index % SEQ_MODULO, time.perf_counter(), [None] * n, [None] * n, nodes
+            )
+        readout.missing_nodes = nodes
+        sample = self._sample(
+            readout, self._last_est, self.trajectory.sample(self.t_enabled_s), self._zero, self._zero
+        )
+        self.cycle += 1
+        self.sink.offer(sample)
+        return sample
 
     def _sample(
         self,

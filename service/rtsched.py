@@ -117,9 +117,18 @@ def enter_realtime(priority: int, *, lock: bool) -> RealtimeState:
     """
     if priority == 0:
         return RealtimeState(False, 0, False, "normal scheduler (--rt-priority 0)")
+    # Lock first, still under the normal scheduler: mlockall faults in every page in kernel mode
+    # (10 ms here) and at SCHED_FIFO that would hold a CPU against the rest of the chain.
+    lock_err = lock_memory() if lock else "not asked"
+    # Likewise the first full collection: it walks every live object (16 ms in the daemon), so
+    # it runs now and what exists is frozen; later collections at FIFO see only new objects.
+    gc.collect()
+    gc.freeze()
     try:
         what = apply_realtime(priority)
     except RealtimeUnavailable as exc:
+        if lock_err is None:
+            unlock_memory()
         return RealtimeState(
             False,
             0,
@@ -127,11 +136,9 @@ def enter_realtime(priority: int, *, lock: bool) -> RealtimeState:
             f"real-time scheduling refused, running under the normal scheduler: on a busy machine a "
             f"cycle can then wait a whole time slice (≥ 3 ms: missed deadlines and FEEDBACK faults). {exc}",
         )
-    locked = False
+    locked = lock_err is None
     if lock:
-        err = lock_memory()
-        locked = err is None
-        what += ", memory locked" if locked else f", memory NOT locked ({err}: raise the memlock limit)"
+        what += ", memory locked" if locked else f", memory NOT locked ({lock_err}: raise the memlock limit)"
     return RealtimeState(True, priority, locked, what)
 
 

@@ -244,8 +244,9 @@ def test_persistent_send_errors_escalate_to_a_fault() -> None:
         _enabled(sim)
         flaky.fail_sends(1000)
         k = _until(sim, lambda: sim.loop.state is RobotState.FAULT, 10)
-        assert k == 2  # 3 frames a cycle (SYNC + 2 commands): the 6th failure is in cycle 2
-        assert "send_errors" in sim.loop.fault_cause
+        # 3 frames a cycle (SYNC + 2 commands): the 6th failure is in cycle 2, seen at the next SYNC
+        assert k == 3
+        assert "bus_lost" in sim.loop.fault_cause and "frames in a row" in sim.loop.fault_cause
 
 
 def test_bus_off_is_reported_reopened_with_backoff_and_resumes_disabled() -> None:
@@ -262,10 +263,13 @@ def test_bus_off_is_reported_reopened_with_backoff_and_resumes_disabled() -> Non
         failed = [m for k, m, _ in sink.events if k == "warning" and "reopen failed" in m]
         assert 1 <= len(failed) <= 4  # 0.1 s, 0.2 s, 0.4 s: backoff, not one attempt per cycle
         flaky.bus_off(False)
-        assert _until(sim, lambda: sim.loop.state is RobotState.DISABLED, 100_000) > 0
-        assert sim.loop.bus.counters.reopens == 1
+        assert _until(sim, lambda: sim.loop.bus.counters.reopens == 1, 100_000) > 0
         assert any("bus reopened" in m for k, m, _ in sink.events if k == "info")
-        sim.loop.clear()  # the modules latched WATCHDOG meanwhile
+        for _ in range(60):  # the repeated DISABLE reaches the modules; their reports come in
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.DISABLED  # never re-enabled on its own
+        assert sim.emulator.twins[0].state is ModuleState.DISABLED
+        sim.loop.clear()
         for _ in range(5):
             sim.loop.run_once()
         assert sim.loop.request_enable() is None
@@ -350,6 +354,8 @@ def _daemon(port: int, *extra: str) -> subprocess.Popen[str]:
             "trajectory.amplitude_deg=[0.0, 0.0]",
             "--set",
             "loop.missing_cycles_limit=100",
+            "--set",
+            "loop.enable_confirm_s=1.0",  # the emulator here is a thread of the (unprioritised) test
             *extra,
         ],
         cwd=ROOT,
@@ -408,7 +414,7 @@ def test_sigterm_disables_on_the_wire_and_exits_0(hub: HubThread) -> None:
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline and not all(t.state is ModuleState.DISABLED for t in emu.twins):  # type: ignore[attr-defined]
             time.sleep(0.005)
-        assert [t.state for t in emu.twins] == [ModuleState.DISABLED] * 2  # type: ignore[attr-defined]
+        assert [t.state for t in emu.twins] == [ModuleState.DISABLED] * 2, out  # type: ignore[attr-defined]
         assert not any(tr.faults & FaultFlag.WATCHDOG for tr in emu.transitions)  # type: ignore[attr-defined]
     finally:
         stop.set()

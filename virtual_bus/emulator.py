@@ -309,9 +309,27 @@ class Emulator:
                 msg = self.bus.recv(timeout=0.1)
             if msg is not None:
                 self.handle(msg)
+                if self.time_source == "wall" and _is_sync(msg):
+                    self._look_ahead()
             if on_second is not None and time.monotonic() >= next_report:
                 next_report += 1.0
                 on_second(self)
+
+    def _look_ahead(self) -> None:
+        """Compute the coming period's physics now, right after answering its SYNC.
+
+        WHY: under synchronous actuation (protocol v2) the currents are fixed from one SYNC to the
+        next, so the whole period's motion is known the moment a SYNC is answered. Doing it now,
+        not step by step as the wall clock passes, means the next SYNC is answered at once from
+        the state already computed, and this process wakes once per period instead of once per
+        physics step (the serve loop's CPU fell by more than half). If no SYNC comes, the loop
+        goes on stepping in wall time from the end of this period. An NMT frame (DISABLE, ESTOP)
+        arriving mid-period acts from the end of the period already computed: at most one
+        period late.
+        """
+        steps = round(self.period_s / self.arm.step_s)
+        for _ in range(steps):
+            self._advance(self.arm.step_s)
 
     def truth(self) -> ArmState:
         """True arm state: for tests and the dashboard only, never on the wire."""
@@ -320,3 +338,7 @@ class Emulator:
     def add_tick_hook(self, hook: Callable[[Emulator], None]) -> None:
         """Run after every physics advance (fault injection uses it)."""
         self._tick_hooks.append(hook)
+
+
+def _is_sync(msg: can.Message) -> bool:
+    return msg.arbitration_id == SYNC_ID and not msg.is_extended_id and len(msg.data) == DLC["SYNC"]
