@@ -37,6 +37,7 @@ from service.telemetry.schema import (
     robot_from_key,
     telemetry_key,
 )
+from service.telemetry.session import check_config
 
 F64 = NDArray[np.float64]
 LEVELS = {"fault": "ERROR", "warning": "WARN", "state": "INFO"}
@@ -450,6 +451,7 @@ def zenoh_config(connect: Sequence[str], *, config_file: Path | None = None) -> 
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    check_config(conf)  # the same loopback rule as the daemon's: no listening beyond this machine
     return conf
 
 

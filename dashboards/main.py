@@ -117,7 +117,13 @@ def run_dashboard(args: argparse.Namespace) -> int:
 
     from dashboards import sinks
     from dashboards.bridge import Bridge, BridgeStats, ZenohFeed, run_loop, zenoh_config
+    from service.telemetry.session import UnsafeZenohConfig
 
+    try:  # before anything starts: a config that would listen beyond loopback is refused, as in `run`
+        conf = zenoh_config(args.connect or [DEFAULT_CONNECT], config_file=args.zenoh_config)
+    except (UnsafeZenohConfig, zenoh.ZError) as exc:
+        print(f"dashboard: {args.zenoh_config or '--connect'}: {exc}", file=sys.stderr, flush=True)
+        return 2
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -145,7 +151,7 @@ def run_dashboard(args: argparse.Namespace) -> int:
         )
     flush_s = (args.flush_ms if args.flush_ms is not None else (250.0 if args.web else 100.0)) / 1e3
     bridge = Bridge(rec, urdf_path=_resolve_urdf(args.urdf), arm_hz=args.arm_hz, live=True)
-    session = zenoh.open(zenoh_config(args.connect or [DEFAULT_CONNECT], config_file=args.zenoh_config))
+    session = zenoh.open(conf)
     feed = ZenohFeed(session, args.robot)
     for m in opened.messages:
         print(f"dashboard: {m}", flush=True)

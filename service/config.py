@@ -11,7 +11,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
 
 from drivers.bus import BusConfig
 from drivers.busload import cycle_time_s
@@ -31,7 +31,7 @@ MAX_WIRE_CURRENT_A = 32767 * CURRENT_SCALE_A
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=False)
 
 
 class BusSection(Strict):
@@ -58,12 +58,14 @@ class ModuleSection(Strict):
     motor_counts_per_rev: int = Field(2000, ge=4, le=65535)
     link_bits: int = Field(17, ge=8, le=30)
     torque_constant_nm_per_a: float = Field(0.321, gt=0.0, le=6.5535)
-    rotor_inertia_kgm2: float = Field(1.08e-5, gt=0.0, description="controller's nominal I_m")
+    rotor_inertia_kgm2: float = Field(1.08e-5, gt=0.0, le=1.0, description="controller's nominal I_m")
     current_limit_a: float = Field(1.5, gt=0.0, le=MAX_WIRE_CURRENT_A)
     q_min_deg: float = Field(-90.0, ge=-360.0, le=360.0)
     q_max_deg: float = Field(90.0, ge=-360.0, le=360.0)
-    dq_max_rad_s: float = Field(3.0, gt=0.0)
-    max_torsion_mrad: float = Field(3.0, gt=0.0, description="larger |q_link − θ_m/γ| = encoder fault")
+    dq_max_rad_s: float = Field(3.0, gt=0.0, le=100.0)
+    max_torsion_mrad: float = Field(
+        3.0, gt=0.0, le=100.0, description="larger |q_link − θ_m/γ| = encoder fault"
+    )
 
     @model_validator(mode="after")
     def _limits_ordered(self) -> ModuleSection:
@@ -96,7 +98,7 @@ class LoopSection(Strict):
         3, ge=1, le=100, description="consecutive cycles without FEEDBACK → fault"
     )
     send_error_limit: int = Field(10, ge=1, le=10_000, description="consecutive send errors → fault")
-    status_every: int = Field(10, ge=1)
+    status_every: int = Field(10, ge=1, le=1000)
     approach_threshold_deg: float = Field(
         0.5, ge=0.0, le=180.0, description="blend into the trajectory on enable when farther away"
     )
@@ -127,7 +129,7 @@ class RealtimeSection(Strict):
     daemon_priority: int = Field(80, ge=0, le=99, description="`mrm-hil run`'s loop thread; 0 = normal")
     bus_priority: int = Field(75, ge=0, le=99, description="`mrm-hil bus`")
     emulator_priority: int = Field(70, ge=0, le=99, description="`mrm-hil emulate`")
-    lock_memory: bool = Field(True, description="mlockall: no page faults in the loop")
+    lock_memory: StrictBool = Field(True, description="mlockall: no page faults in the loop")
 
 
 class ControllerSection(Strict):
@@ -138,11 +140,11 @@ class ControllerSection(Strict):
 
 
 class TelemetrySection(Strict):
-    enabled: bool = False
+    enabled: StrictBool = False
     zenoh_config: str = "zenoh/peer-loopback.json5"
     batch_samples: int = Field(50, ge=1, le=10_000)
     batch_period_s: float = Field(0.05, gt=0.0, le=5.0)
-    queue_samples: int = Field(20_000, ge=10)
+    queue_samples: int = Field(20_000, ge=10, le=10_000_000)
     max_amplitude_deg: float = Field(
         45.0, ge=0.0, le=180.0, description="largest remote trajectory amplitude"
     )
@@ -152,7 +154,7 @@ class TelemetrySection(Strict):
 class EmulatorSection(Strict):
     truth: str = "mrm2-emulator.toml"
     time_source: Literal["sync", "wall"] = "sync"
-    seed: int = Field(1, ge=0)
+    seed: int = Field(1, ge=0, le=2**32 - 1)
     nodes: list[int] | None = Field(None, description="emulate only these node IDs (default: all modules)")
     watchdog_ms: float = Field(20.0, gt=0.0, le=10_000.0)
     settle_s: float = Field(1.0, ge=0.0, le=60.0, description="arm rests on its brakes this long before boot")

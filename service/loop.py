@@ -162,11 +162,13 @@ class ControlLoop:
         self._set_state(RobotState.FAULT, reason)
 
     def clear(self) -> str | None:
-        if self.state is not RobotState.FAULT:
-            return None
+        """CLEAR_FAULT to each configured module (also when the robot is not in FAULT: a module may
+        have latched one we have not heard of yet, e.g. its watchdog while the bus was gone)."""
         for module in self.bus.modules:  # only our modules: another one's fault is not ours to clear
             self.bus.nmt(NmtCommand.CLEAR_FAULT, module.node)
         self._reports_in_flight()
+        if self.state is not RobotState.FAULT:
+            return None
         self.fault_cause = ""
         self.safety.reset()
         self._set_state(RobotState.DISABLED, "fault cleared")

@@ -48,10 +48,12 @@ def test_package_imports_only_downward(package: str) -> None:
 
 
 def test_dashboards_use_only_the_telemetry_schema_of_service() -> None:
+    """The schema, and the one loopback rule every Zenoh participant's config must pass (session)."""
+    allowed = ("service.telemetry.schema", "service.telemetry.session")
     bad = []
     for f in _files("dashboards"):
         for mod in _imports(f):
-            if mod.startswith("service") and not mod.startswith("service.telemetry.schema"):
+            if mod.startswith("service") and not mod.startswith(allowed):
                 bad.append(f"{f.relative_to(ROOT)} imports {mod}")
     assert not bad, "\n".join(bad)
 

@@ -222,7 +222,10 @@ def load_truth(path: Path = DEFAULT_TRUTH_PATH) -> ArmTruth:
     truth = truth_from_dict(data, source=str(path))
     urdf = Path(truth.physics.urdf)
     if not urdf.is_absolute():
-        truth = merge_truth(truth, {"physics": {"urdf": str((path.resolve().parent / urdf).resolve())}})
+        urdf = (path.resolve().parent / urdf).resolve()
+        truth = merge_truth(truth, {"physics": {"urdf": str(urdf)}})
+    if not urdf.is_file():
+        raise ConfigError(f"{path}: physics.urdf names {urdf}, which is not a file")
     return truth
 
 

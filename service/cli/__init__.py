@@ -42,8 +42,52 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+def _int_in(low: int, high: int | None, what: str) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of {what}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(
+                f"{value} is not in {low}..{'' if high is None else high} {what}"
+            )
+        return value
+
+    return parse
+
+
+_port = _int_in(1, 65535, "(TCP port)")
+_byte_count = _int_in(0, None, "bytes")
+_count = _int_in(1, None, "")
+
+
+def _bus_log_path(text: str) -> Path:
+    """A file to write the traffic log to: a known format, in a directory that exists."""
+    path = Path(text)
+    if path.suffix.lower() not in (".log", ".blf", ".asc"):
+        raise argparse.ArgumentTypeError(
+            f"{text}: the format comes from the suffix: .log (candump), .blf or .asc"
+        )
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a directory; name a file in it")
+    if not path.resolve().parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: directory {path.resolve().parent} does not exist")
+    return path
+
+
+def _existing_file(text: str) -> Path:
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text}: no such file")
+    return path
+
+
 def _rt_priority(text: str) -> int:
-    value = int(text)
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a priority 0..99") from None
     if not 0 <= value <= 99:
         raise argparse.ArgumentTypeError(f"{value} is not in 0..99")
     return value
@@ -107,9 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_rt(p)
     _add_config(p)
     p.add_argument("--host", help="override bus.host (default 127.0.0.1)")
-    p.add_argument("--port", type=int, help="override bus.port")
+    p.add_argument("--port", type=_port, help="override bus.port")
     p.add_argument("--channel", help="override bus.channel")
-    p.add_argument("--bitrate", type=int, help="override bus.bitrate_bps (for the bus-load figure)")
+    p.add_argument("--bitrate", type=_count, help="override bus.bitrate_bps (for the bus-load figure)")
     p.add_argument(
         "--status-interval", type=_positive_seconds, default=1.0, metavar="S", help="status line period (1 s)"
     )
@@ -125,27 +169,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--time", dest="time_source", choices=["sync", "wall"], help="override emulator.time_source"
     )
-    p.add_argument("--duration", type=float, default=None, help="stop after this many wall seconds")
+    p.add_argument(
+        "--duration", type=_positive_seconds, default=None, help="stop after this many wall seconds"
+    )
     p.set_defaults(handler=_lazy("service.cli.emulate", "main"))
 
     p = sub.add_parser("run", help="run the control daemon on the configured bus")
     _add_rt(p)
     _add_config(p)
     p.add_argument("--enable", action="store_true", help="enable the modules at start (never implicit)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--duration", type=_positive_seconds, default=None, help="stop after this many seconds")
     p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
     p.add_argument(
         "--telemetry", action="store_true", help="publish telemetry over Zenoh (telemetry.enabled)"
     )
-    p.add_argument("--bus-log", type=Path, default=None, help="log every frame (.log candump, .blf, .asc)")
-    p.add_argument("--bus-log-max-bytes", type=int, default=0, help="rotate the bus log at this size")
+    p.add_argument(
+        "--bus-log", type=_bus_log_path, default=None, help="log every frame (.log candump, .blf, .asc)"
+    )
+    p.add_argument("--bus-log-max-bytes", type=_byte_count, default=0, help="rotate the bus log at this size")
     p.set_defaults(handler=_lazy("service.cli.run", "main"))
 
     p = sub.add_parser("sim", help="emulator + daemon in one process on the in-process virtual bus")
     _add_faults(p)
     _add_config(p)
     p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
-    p.add_argument("--duration", type=float, default=36.0, help="simulated seconds (default: %(default)s)")
+    p.add_argument(
+        "--duration", type=_positive_seconds, default=36.0, help="simulated seconds (default: %(default)s)"
+    )
     p.add_argument("--realtime", action="store_true", help="wall-clock time instead of lockstep")
     p.add_argument("--telemetry", action="store_true", help="publish telemetry over Zenoh")
     p.set_defaults(handler=_lazy("service.cli.sim", "main"))
@@ -154,7 +204,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.add_argument("--out", type=Path, default=Path("out/experiment"))
     p.add_argument(
-        "--duration", type=float, default=None, help="simulated seconds (default: one joint-1 period)"
+        "--duration",
+        type=_positive_seconds,
+        default=None,
+        help="simulated seconds (default: one joint-1 period)",
     )
     p.add_argument("--controllers", default="rbf_robust,robust,pd")
     p.add_argument("--no-report", action="store_true", help="skip the PNG figures")
@@ -168,8 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "protocol-demo", help="hub + emulated twins + a host in another process, ≥ 10,000 cycles"
     )
-    p.add_argument("--cycles", type=int, default=10_000)
-    p.add_argument("--modules", type=int, default=2)
+    p.add_argument("--cycles", type=_count, default=10_000)
+    p.add_argument("--modules", type=_count, default=2)
     p.add_argument("--log", type=Path, default=Path("out/protocol-demo/candump.log"))
     p.set_defaults(handler=_lazy("service.cli.protocol_demo", "main"))
 
@@ -198,8 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("payload", nargs="?", default=None, help="JSON payload (trajectory, controller)")
     p.add_argument("--robot", default="mrm2")
-    p.add_argument("--zenoh", type=Path, default=Path("config/zenoh/client-loopback.json5"))
-    p.add_argument("--timeout", type=float, default=2.0)
+    p.add_argument("--zenoh", type=_existing_file, default=Path("config/zenoh/client-loopback.json5"))
+    p.add_argument("--timeout", type=_positive_seconds, default=2.0)
     p.set_defaults(handler=_lazy("service.cli.ctl", "main"))
 
     p = sub.add_parser(

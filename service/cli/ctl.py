@@ -26,6 +26,9 @@ def main(args: argparse.Namespace) -> int:
         except json.JSONDecodeError as exc:
             print(json.dumps({"ok": False, "error": f"payload is not JSON: {exc}"}))
             return 2
+        if not isinstance(payload, dict):
+            print(json.dumps({"ok": False, "error": f"payload must be a JSON object, got {args.payload}"}))
+            return 2
     reply = ctl(args.verb, payload, robot=args.robot, zenoh_config=str(args.zenoh), timeout_s=args.timeout)
     print(json.dumps(reply))
     return 0 if reply.get("ok") else 1

@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import threading
 from types import FrameType
 
-from drivers.bus import open_bus
+import can
+
+from drivers.bus import BusOpenError, open_bus
 from drivers.console import console
 from service.cli import enter_realtime
 from service.cli.sim import configured_faults, make_emulator
-from service.config import load_config
+from service.config import MrmConfig, load_config
 from service.rtsched import quiet_gc
+from virtual_bus.arm import load_truth
 from virtual_bus.emulator import Emulator
 
 
@@ -36,6 +40,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides)
     cfg.emulator.faults.extend(args.faults)
     configured_faults(cfg)  # a bad --fault stops here, before the bus is opened
+    load_truth(cfg.path(cfg.emulator.truth))  # and so does a truth file naming a missing URDF
     rt = cfg.realtime
     enter_realtime("mrm-hil emulate", args.rt_priority, rt.emulator_priority, rt.lock_memory)
     bus = open_bus(cfg.bus.to_bus_config())
@@ -56,9 +61,29 @@ def main(args: argparse.Namespace) -> int:
     emu.boot()
     quiet_gc()
     try:
-        emu.run(stop, on_second=_status)
+        while not stop.is_set():
+            try:
+                emu.run(stop, on_second=_status)
+            except (can.CanError, OSError) as exc:  # the hub died, the interface went down
+                console().print(f"mrm-hil emulate: bus lost ({exc}); reconnecting")
+                emu.bus = _reconnect(cfg, emu.bus, stop)
+                if not stop.is_set():
+                    console().print("mrm-hil emulate: bus back; the modules kept their state")
     finally:
         emu.arm.close()
-        bus.shutdown()
+        emu.bus.shutdown()
         console().close()
     return 0
+
+
+def _reconnect(cfg: MrmConfig, old: can.BusABC, stop: threading.Event) -> can.BusABC:
+    """Reopen the bus with exponential backoff (0.1 s … 3.2 s) until it opens or we are stopped."""
+    with contextlib.suppress(Exception):
+        old.shutdown()
+    backoff_s = 0.1
+    while not stop.wait(backoff_s):
+        try:
+            return open_bus(cfg.bus.to_bus_config())
+        except BusOpenError:
+            backoff_s = min(2 * backoff_s, 3.2)
+    return old
