@@ -16,9 +16,11 @@ from typing import Any
 
 import can
 
+from drivers.socketcand import DEFAULT_PORT
+
 USERSPACE_HINT = (
     "this kernel has no SocketCAN (no vcan/can0). Use the project's userspace bus instead: "
-    'start `mrm-hil bus` and set bus.interface = "socketcand" (host 127.0.0.1, port 29536), '
+    f'start `mrm-hil bus` and set bus.interface = "mrm_socketcand" (host 127.0.0.1, port {DEFAULT_PORT}), '
     'or bus.interface = "virtual" for a single process'
 )
 
@@ -38,7 +40,7 @@ class BusConfig:
     interface: str = "socketcand"  # socketcan | virtual | socketcand | pcan | kvaser | ...
     channel: str = "vcan0"
     host: str = "127.0.0.1"  # socketcand only
-    port: int = 29536  # socketcand only
+    port: int = DEFAULT_PORT  # socketcand only
     bitrate_bps: int = 1_000_000  # for bus-load figures; passed to interfaces that set it
     options: dict[str, Any] = field(default_factory=dict)  # extra keyword arguments for python-can
     connect_timeout_s: float = 2.0  # socketcand only: how long to wait for the hub to accept

@@ -7,7 +7,6 @@ The numbers here are the wire contract. `tests/test_dbc.py` proves they equal
 from __future__ import annotations
 
 import enum
-import math
 
 PROTOCOL_VERSION = 2
 MAX_NODE_ID = 127
@@ -66,11 +65,3 @@ def cob_id(base: int, node: int) -> int:
     if not 1 <= node <= MAX_NODE_ID:
         raise ValueError(f"node ID {node} outside 1..{MAX_NODE_ID}")
     return base + node
-
-
-def motor_angle_rad(count: int, counts_per_rev: int) -> float:
-    return count * (2.0 * math.pi / counts_per_rev)
-
-
-def link_angle_rad(count: int, link_bits: int) -> float:
-    return count * (2.0 * math.pi / (1 << link_bits))

@@ -27,6 +27,8 @@ from typing import Any
 
 import can
 
+DEFAULT_PORT = 29536  # the userspace hub's default (`mrm-hil bus`), everywhere the port has a default
+
 _FRAME_RE = re.compile(rb"<\s*frame\s+([0-9A-Fa-f]{1,8})\s+(\d+(?:\.\d+)?)\s+([0-9A-Fa-f]*)\s*>")
 _ERROR_RE = re.compile(rb"<\s*error\s+([0-9A-Fa-f]{1,8})\s+(\d+(?:\.\d+)?)[^>]*>")
 _HEX = [b"%x" % i for i in range(256)]
@@ -65,7 +67,7 @@ class SocketcandBus(can.BusABC):
         self,
         channel: str = "vcan0",
         host: str = "127.0.0.1",
-        port: int = 29536,
+        port: int = DEFAULT_PORT,
         can_filters: Any = None,
         connect_timeout_s: float = 2.0,
         prefer_unix: bool = True,

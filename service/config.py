@@ -18,7 +18,9 @@ from drivers.busload import cycle_time_s
 from drivers.identity import ModuleIdentity
 from drivers.joint_bus import ModuleSpec
 from drivers.protocol import CURRENT_SCALE_A, MAX_NODE_ID
+from drivers.socketcand import DEFAULT_PORT
 from drivers.tomlconf import ConfigError, apply_overrides, format_validation_error, load_toml
+from service.controllers import NAMES
 from service.controllers.params import (
     EstimatorParams,
     PdParams,
@@ -41,7 +43,7 @@ class BusSection(Strict):
     )
     channel: str = "vcan0"
     host: str = "127.0.0.1"
-    port: int = Field(29536, ge=1, le=65535)
+    port: int = Field(DEFAULT_PORT, ge=1, le=65535)
     bitrate_bps: int = Field(1_000_000, ge=10_000, le=1_000_000, description="classical CAN, bit/s")
     options: dict[str, Any] = Field(default_factory=dict)
 
@@ -112,6 +114,13 @@ class LoopSection(Strict):
         le=1.0,
         description="every module must report ENABLED this soon after ENABLE, else module_not_enabled",
     )
+    enable_warmup_s: float = Field(
+        0.5,
+        ge=0.0,
+        le=10.0,
+        description="real time only: cycles run disabled this long before an enable takes effect "
+        "(the first cycles of every process of the chain are slow: cold caches, first calls)",
+    )
     bus_guard: Literal["stop", "warn"] = Field(
         "stop",
         description="another master's frames (NMT/SYNC/CURRENT_CMD) or a module ENABLED while the robot "
@@ -133,10 +142,18 @@ class RealtimeSection(Strict):
 
 
 class ControllerSection(Strict):
-    name: Literal["rbf_robust", "robust", "pd"] = "rbf_robust"
+    """The law that runs (`name`, one of service.controllers.NAMES) and one table per registered law."""
+
+    name: str = NAMES[0]
     rbf_robust: RbfRobustParams = Field(default_factory=RbfRobustParams)
     robust: RobustParams = Field(default_factory=RobustParams)
     pd: PdParams = Field(default_factory=PdParams)
+
+    @model_validator(mode="after")
+    def _registered(self) -> ControllerSection:
+        if self.name not in NAMES:
+            raise ValueError(f"controller.name {self.name!r}: choose one of {', '.join(NAMES)}")
+        return self
 
 
 class TelemetrySection(Strict):

@@ -103,6 +103,9 @@ def build_loop(
         approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
         gil_switch_interval_s=cfg.loop.gil_switch_interval_s if isinstance(clock, RealtimeClock) else None,
         enable_confirm_cycles=max(1, math.ceil(cfg.loop.enable_confirm_s / period)),
+        enable_warmup_cycles=round(cfg.loop.enable_warmup_s / period)
+        if isinstance(clock, RealtimeClock)
+        else 0,
         bus_guard=cfg.loop.bus_guard,
     )
 

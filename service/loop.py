@@ -79,6 +79,7 @@ class ControlLoop:
         approach_speed_rad_s: float = 0.5,
         gil_switch_interval_s: float | None = None,
         enable_confirm_cycles: int = 50,
+        enable_warmup_cycles: int = 0,
         bus_guard: str = "stop",
     ) -> None:
         self.bus = joint_bus
@@ -126,6 +127,9 @@ class ControlLoop:
         self._reopen_backoff_s = REOPEN_BACKOFF_MIN_S
         self._reopen_next_s = 0.0
         self.enable_confirm_cycles = enable_confirm_cycles
+        # A requested enable waits until the loop has run this many cycles: measured, the first
+        # replies of a cold chain took 0.86 ms (> the feedback window) and faulted a fresh enable.
+        self.enable_warmup_cycles = enable_warmup_cycles
         self.bus_guard = bus_guard  # "stop" | "warn"
         self.unconfirmed: set[int] = set()  # nodes told to ENABLE that have not yet reported ENABLED
         self._confirm_by = 0  # cycle by which every node must have reported ENABLED
@@ -346,7 +350,11 @@ class ControlLoop:
             self.commands(self)
         if self.bus_trouble:  # no bus: serve commands and status, touch nothing else
             return self._busless_cycle()
-        if self._enable_requested and self.state is RobotState.DISABLED:
+        if (
+            self._enable_requested
+            and self.state is RobotState.DISABLED
+            and self.cycle >= self.enable_warmup_cycles
+        ):
             self._enable_requested = False
             for module in self.bus.modules:  # never node 0: an unconfigured module must stay braked
                 self.bus.nmt(NmtCommand.ENABLE, module.node)

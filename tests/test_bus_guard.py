@@ -15,6 +15,7 @@ from test_faults import CFG, _enabled, _until
 from drivers.codec import encode_current_cmd, encode_nmt, encode_status, encode_sync
 from drivers.protocol import FaultFlag, ModuleState, NmtCommand
 from service.cli.sim import Sim
+from service.clock import LockstepClock
 from service.config import load_config
 from service.loop import RobotState
 from service.recording import RecordingSink
@@ -196,7 +197,8 @@ def test_a_restarted_daemon_reports_latched_modules_and_refuses_to_enable() -> N
 
         bus = can.Bus(interface="virtual", channel=sim.channel)
         try:
-            fresh = build_loop(sim.cfg, bus, pump=sim.emulator.poll, controller="pd")
+            clock = LockstepClock(sim.cfg.loop.period_s)
+            fresh = build_loop(sim.cfg, bus, pump=sim.emulator.poll, clock=clock, controller="pd")
             check_modules(fresh, timeout_s=0.5)
             assert fresh.state is RobotState.FAULT
             assert "node 1: module_fault (module reports FAULT" in fresh.fault_cause

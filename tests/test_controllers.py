@@ -356,3 +356,20 @@ def test_non_positive_period_does_not_adapt(name: str) -> None:
     first = c.step(0.0, 0.0, STATE, REF).tolist()
     assert c.step(0.0, -1e-3, STATE, REF).tolist() == first
     assert not c.internals.u_adaptive_nm.any() and not c.internals.u_nn_nm.any()
+
+
+def test_every_registered_law_has_its_config_section_and_nothing_else() -> None:
+    from service.config import ControllerSection
+
+    assert set(ControllerSection.model_fields) - {"name"} == set(NAMES)
+    for name in NAMES:
+        assert ControllerSection.model_fields[name].annotation is PARAMS[name]
+
+
+def test_an_unregistered_controller_name_is_a_config_error() -> None:
+    from drivers.tomlconf import ConfigError
+    from service.config import load_config
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    with pytest.raises(ConfigError, match="choose one of rbf_robust, robust, pd"):
+        load_config(root / "config" / "mrm2.toml", ['controller.name="pid"'])

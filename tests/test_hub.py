@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import os
@@ -21,6 +22,7 @@ import can
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support import wait_until
 
 from drivers.busload import frame_time_s
 from virtual_bus.hub import HubConfig, HubStats, HubThread
@@ -594,3 +596,56 @@ def test_hub_thread_reports_final_stats_after_stop() -> None:
     h.stop()
     s = h.stats
     assert isinstance(s, HubStats) and s.clients_total == 1 and s.clients_now == 0
+
+
+def test_a_10_mb_burst_from_one_client_drops_nobody() -> None:
+    """One client floods 10 MB of valid frames as fast as TCP takes them: the hub reads it only as
+    fast as its budget allows, and the two clients that read keep exchanging every frame."""
+    from drivers.socketcand import SocketcandBus
+
+    with HubThread(HubConfig(port=0)) as h:
+        a, b = SocketcandBus(port=h.port), SocketcandBus(port=h.port)
+        flooder = RawClient(h.port)
+        flooder.handshake()
+        line = b"< send 123 8 01 02 03 04 05 06 07 08 >"
+        burst = line * (10_000_000 // len(line))
+        pings = {"sent": 0}
+        got: list[int] = []
+        stop = threading.Event()
+
+        def flood() -> None:
+            with contextlib.suppress(OSError):  # closed under it at the end of the test
+                flooder.send(burst)
+
+        def read_b() -> None:
+            while not stop.is_set():
+                m = b.recv(0.05)
+                if m is not None and m.arbitration_id == 0x101:
+                    got.append(int.from_bytes(m.data, "little"))
+
+        threads = [threading.Thread(target=flood, daemon=True), threading.Thread(target=read_b, daemon=True)]
+        try:
+            a.send(seq_msg(0x3FF, 0))  # past the join grace before the burst starts
+            wait_until(lambda: h.stats.frames_in >= 1, 5, "hub up")
+            for t in threads:
+                t.start()
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline:  # a ping every 10 ms, through the storm
+                while a.recv(0) is not None:  # a reads the storm too, like the emulator would
+                    pass
+                a.send(seq_msg(0x101, pings["sent"]))
+                pings["sent"] += 1
+                time.sleep(0.01)  # the ping rate, not synchronisation
+            wait_until(lambda: len(got) >= pings["sent"], 10, "every ping")
+            s = h.stats
+            assert got == list(range(pings["sent"]))
+            assert s.dropped_clients == 0 and s.clients_now == 3
+            assert s.throttled >= 1  # the flooder was held to its budget
+            assert s.frames_in < 0.5 * len(burst) // len(line)  # ... so most of it is still waiting
+        finally:
+            stop.set()
+            if threads[1].is_alive():
+                threads[1].join(5)  # the reader leaves its recv before its bus is shut
+            flooder.close()
+            a.shutdown()
+            b.shutdown()

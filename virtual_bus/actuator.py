@@ -333,10 +333,6 @@ class Friction:
         self.b, self.fc, self.fs, self.ftau = self.parameters_at(t_s)
         self._next_update_s = t_s + self._update_s
 
-    def maybe_update(self, t_s: float) -> None:
-        if t_s >= self._next_update_s:
-            self.update(t_s)
-
     def fq_nm(self, q_rad: float, theta_m_rad: float) -> float:
         """Position-dependent Coulomb modulation f_q (wave-generator and joint harmonics)."""
         return self._fq_wave * math.cos(self._nw * theta_m_rad + self._phw) + self._fq_joint * math.cos(

@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 from drivers.busload import BusLoadMeter
-from drivers.socketcand import unix_socket_path
+from drivers.socketcand import DEFAULT_PORT, unix_socket_path
 from virtual_bus.peers import JoinPolicy, tcp_peer_uid, unix_peer_uid
 
 T = TypeVar("T")
@@ -77,7 +77,7 @@ _HEX = _hex_table()
 @dataclass
 class HubConfig:
     host: str = "127.0.0.1"
-    port: int = 29536  # 0 = pick a free port (see Hub.port)
+    port: int = DEFAULT_PORT  # 0 = pick a free port (see Hub.port)
     channel: str = "vcan0"
     bitrate_bps: int = 1_000_000
     unix_socket: bool = True  # also listen on unix_socket_path(port), for local clients

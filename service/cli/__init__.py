@@ -12,6 +12,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from service.controllers import NAMES as CONTROLLERS
+
 DEFAULT_CONFIG = Path("config/mrm2.toml")
 
 Handler = Callable[[argparse.Namespace], int]
@@ -155,6 +157,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--channel", help="override bus.channel")
     p.add_argument("--bitrate", type=_count, help="override bus.bitrate_bps (for the bus-load figure)")
     p.add_argument(
+        "--join",
+        default="user",
+        metavar="WHO",
+        help="who may join: user (this user's processes, and root; default), group:NAME, or anyone",
+    )
+    p.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="allow a --host that is not loopback (the bus then has no authentication; a warning is printed)",
+    )
+    p.add_argument(
         "--status-interval", type=_positive_seconds, default=1.0, metavar="S", help="status line period (1 s)"
     )
     p.set_defaults(handler=_lazy("service.cli.bus", "main"))
@@ -179,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.add_argument("--enable", action="store_true", help="enable the modules at start (never implicit)")
     p.add_argument("--duration", type=_positive_seconds, default=None, help="stop after this many seconds")
-    p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
+    p.add_argument("--controller", choices=CONTROLLERS, default=None)
     p.add_argument(
         "--telemetry", action="store_true", help="publish telemetry over Zenoh (telemetry.enabled)"
     )
@@ -192,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="emulator + daemon in one process on the in-process virtual bus")
     _add_faults(p)
     _add_config(p)
-    p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
+    p.add_argument("--controller", choices=CONTROLLERS, default=None)
     p.add_argument(
         "--duration", type=_positive_seconds, default=36.0, help="simulated seconds (default: %(default)s)"
     )
@@ -209,7 +222,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="simulated seconds (default: one joint-1 period)",
     )
-    p.add_argument("--controllers", default="rbf_robust,robust,pd")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma separated (default: all)")
+    p.add_argument(
+        "--jobs",
+        type=_count,
+        default=None,
+        metavar="N",
+        help="processes (default: one per controller, ≤ CPUs)",
+    )
     p.add_argument("--no-report", action="store_true", help="skip the PNG figures")
     p.set_defaults(handler=_lazy("service.cli.experiment", "main"))
 
@@ -231,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("log", type=Path, help="traffic log (.log/.blf/.asc); a rotated set by its base name")
     _add_config(p)
-    p.add_argument("--controller", choices=["rbf_robust", "robust", "pd"], default=None)
+    p.add_argument("--controller", choices=CONTROLLERS, default=None)
     p.add_argument("--out", type=Path, default=None, metavar="FILE.npz", help="write the per-cycle arrays")
     p.set_defaults(handler=_lazy("service.cli.replay", "main"))
 

@@ -7,12 +7,14 @@ it from); --host/--port/--channel/--bitrate override it.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from drivers.console import console
 from service.cli import enter_realtime
 from service.config import load_config
 from service.rtsched import quiet_gc
 from virtual_bus.hub import HubConfig, serve
+from virtual_bus.peers import JoinPolicy
 
 
 def main(args: argparse.Namespace) -> int:
@@ -26,7 +28,20 @@ def main(args: argparse.Namespace) -> int:
         overrides.append(f"bus.bitrate_bps={args.bitrate}")
     cfg = load_config(args.config, overrides)
     b = cfg.bus
-    config = HubConfig(host=b.host, port=b.port, channel=b.channel, bitrate_bps=b.bitrate_bps)
+    try:
+        config = HubConfig(
+            host=b.host,
+            port=b.port,
+            channel=b.channel,
+            bitrate_bps=b.bitrate_bps,
+            join=JoinPolicy.parse(args.join),
+            allow_remote=args.allow_remote,
+        )
+        config.check()
+    except ValueError as exc:
+        err = "--allow-remote" if "--allow-remote" in str(exc) else "--join"
+        console(sys.stderr).print(f"mrm-hil bus: {err}: {exc}" if err == "--join" else f"mrm-hil bus: {exc}")
+        return 2
     enter_realtime("mrm-hil bus", args.rt_priority, cfg.realtime.bus_priority, cfg.realtime.lock_memory)
     out = console()
     serve(

@@ -22,6 +22,7 @@ from rich.console import Console
 
 from service.cli.experiment import print_table, run_experiment
 from service.config import load_config
+from service.controllers import NAMES
 
 PAPERLIKE = Path("config/mrm2-paperlike.toml")
 
@@ -108,7 +109,7 @@ def main(args: argparse.Namespace) -> int:
     config = args.config if args.config != Path("config/mrm2.toml") else PAPERLIKE
     cfg = load_config(config, args.overrides)
     console.print(f"[bold]experiment[/bold]: {config}, 36 s, three controllers, same trajectory and seed")
-    results = run_experiment(cfg, ["rbf_robust", "robust", "pd"], 36.0, out, console)
+    results = run_experiment(cfg, list(NAMES), 36.0, out, console)
     print_table(results, console)
     from dashboards.report import write_report
 

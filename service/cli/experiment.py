@@ -10,6 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +22,7 @@ from rich.table import Table
 
 from service.cli.sim import Sim
 from service.config import MrmConfig, load_config
+from service.controllers import NAMES
 from service.recording import RecordingSink, joint_metrics
 
 
@@ -48,15 +52,45 @@ def run_one(cfg: MrmConfig, controller: str, duration_s: float, progress: Any = 
     return sink
 
 
-def run_experiment(
-    cfg: MrmConfig, controllers: list[str], duration_s: float, out: Path, console: Console
+def _controller_entry(
+    cfg: MrmConfig, name: str, duration_s: float, out: Path, progress: Any
 ) -> dict[str, Any]:
-    names = [m.name for m in cfg.modules]
+    """One controller's run: its trace saved under `out/traces`, its metrics returned."""
+    sink = run_one(cfg, name, duration_s, progress)
+    faults = [m for k, m, _ in sink.events if k == "fault"]
+    sink.save(out / "traces" / f"{name}.npz")
+    entry: dict[str, Any] = {"joints": joint_metrics(sink.trace(), [m.name for m in cfg.modules])}
+    if faults:
+        entry["faults"] = faults
+    return entry
+
+
+def _worker(
+    cfg: MrmConfig, name: str, duration_s: float, out: Path, ticks: Any
+) -> tuple[str, dict[str, Any]]:
+    """In a worker process: the run reports its progress (simulated seconds) through `ticks`."""
+    return name, _controller_entry(cfg, name, duration_s, out, lambda s: ticks.put((name, s)))
+
+
+def run_experiment(
+    cfg: MrmConfig,
+    controllers: list[str],
+    duration_s: float,
+    out: Path,
+    console: Console,
+    *,
+    jobs: int | None = None,
+) -> dict[str, Any]:
+    """Every controller on the same trajectory and seed; in `jobs` processes (default: one per
+    controller, at most one per CPU). Each run is deterministic, so the results do not depend on
+    `jobs` (tests/test_experiment.py compares a parallel run with a serial one)."""
+    jobs = min(len(controllers), os.cpu_count() or 1) if jobs is None else max(1, jobs)
     results: dict[str, Any] = {
         "config": cfg.model_dump(mode="json"),
         "duration_s": duration_s,
         "controllers": {},
     }
+    entries: dict[str, dict[str, Any]] = {}
     with Progress(
         TextColumn("{task.description:<12}"),
         BarColumn(),
@@ -65,15 +99,28 @@ def run_experiment(
         console=console,
         transient=False,
     ) as progress:
-        for name in controllers:
-            task = progress.add_task(name, total=duration_s)
-            sink = run_one(cfg, name, duration_s, lambda s, t=task: progress.advance(t, s))
-            faults = [m for k, m, _ in sink.events if k == "fault"]
-            sink.save(out / "traces" / f"{name}.npz")
-            entry: dict[str, Any] = {"joints": joint_metrics(sink.trace(), names)}
-            if faults:
-                entry["faults"] = faults
-            results["controllers"][name] = entry
+        tasks = {name: progress.add_task(name, total=duration_s) for name in controllers}
+        if jobs == 1:
+            for name in controllers:
+                entries[name] = _controller_entry(
+                    cfg, name, duration_s, out, lambda s, t=tasks[name]: progress.advance(t, s)
+                )
+        else:
+            # spawn, not fork: each worker starts its own pybullet, never a copy of ours
+            ctx = mp.get_context("spawn")
+            with ctx.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+                ticks = manager.Queue()
+                pending = {pool.submit(_worker, cfg, name, duration_s, out, ticks) for name in controllers}
+                while pending:
+                    done, pending = wait(pending, timeout=0.2)
+                    while not ticks.empty():
+                        name, step = ticks.get()
+                        progress.advance(tasks[name], step)
+                    for fut in done:
+                        name, entry = fut.result()
+                        entries[name] = entry
+    for name in controllers:  # in the order asked, whatever order the workers finished in
+        results["controllers"][name] = entries[name]
     ctl = results["controllers"]
     if "rbf_robust" in ctl and "robust" in ctl:
         results["torque_rms_reduction"] = [
@@ -119,11 +166,11 @@ def main(args: argparse.Namespace) -> int:
     console = Console()
     duration = args.duration if args.duration is not None else default_duration_s(cfg)
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    unknown = set(controllers) - {"rbf_robust", "robust", "pd"}
+    unknown = set(controllers) - set(NAMES)
     if unknown:
         console.print(f"[red]unknown controllers: {', '.join(sorted(unknown))}[/red]")
         return 2
-    results = run_experiment(cfg, controllers, duration, args.out, console)
+    results = run_experiment(cfg, controllers, duration, args.out, console, jobs=args.jobs)
     print_table(results, console)
     if not args.no_report:
         from dashboards.report import write_report
