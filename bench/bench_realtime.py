@@ -62,7 +62,7 @@ def status_poller(client_cfg: str, rate_hz: float, seconds: float) -> None:
     from service.telemetry.client import status_on
     from service.telemetry.session import close_session, open_session
 
-    session = open_session(client_cfg)
+    session = open_session(client_cfg, retry_for_s=60.0)  # the daemon may not listen yet
     n = ok = 0
     t0 = time.monotonic()
     while time.monotonic() - t0 < seconds:

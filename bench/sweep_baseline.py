@@ -2,8 +2,9 @@
 
 The torque-RMS reduction of `rbf_robust` against `robust` (the paper's 33 % / 40 %) is
 measured against a baseline whose hard-switching amplitude the paper never states, so it is
-a function of that amplitude, not a constant. This sweep runs `rbf_robust` once (it does not
-depend on the baseline's parameters) and `robust` once per switching setting, on the same
+a function of that amplitude, not a constant. This is `mrm-hil sweep` over the baseline's
+settings (service/sweep.py: `rbf_robust` runs once, as it reads none of them; `robust` once per
+setting; every run kept, so a rerun is instant), on the same
 trajectory, seed and lockstep virtual bus as `mrm-hil experiment`, and prints a markdown table
 for the README / docs/results.md.
 
@@ -16,16 +17,15 @@ Usage (36 s ≈ 12 s wall per run on one free core):
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-
-from service.cli.experiment import default_duration_s, run_one
+from service.cli.experiment import default_duration_s
 from service.config import MrmConfig, load_config
-from service.recording import joint_metrics
+from service.sweep import Axis, RunSpec, Sweep, local_pool
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GAINS = (0.0, 0.05, 0.1455, 0.3, 0.6)
@@ -42,18 +42,16 @@ class Run:
     faults: list[str]
 
 
-def measure(cfg: MrmConfig, controller: str, duration_s: float) -> Run:
-    sink = run_one(cfg, controller, duration_s)
-    trace = sink.trace()
-    m = joint_metrics(trace, [mod.name for mod in cfg.modules])
-    limit_a = np.array([mod.current_limit_a for mod in cfg.modules])
-    sat = np.mean(np.abs(trace["current_cmd_a"]) >= 0.999 * limit_a, axis=0)
+def stored_run(store: Path, spec: RunSpec) -> Run:
+    """A run's figures as `mrm-hil sweep` stored them."""
+    data = json.loads((store / f"{spec.key}.json").read_text())
+    joints = data["joints"]
     return Run(
-        tracking_rms_deg=[j["tracking_rms_deg"] for j in m],
-        torque_rms_nm=[j["torque_rms_nm"] for j in m],
-        chattering_nm=[j["chattering_nm"] for j in m],
-        saturated_pct=[100.0 * float(s) for s in sat],
-        faults=[msg for kind, msg, _ in sink.events if kind == "fault"],
+        tracking_rms_deg=[j["tracking_rms_deg"] for j in joints],
+        torque_rms_nm=[j["torque_rms_nm"] for j in joints],
+        chattering_nm=[j["chattering_nm"] for j in joints],
+        saturated_pct=[j["saturated_pct"] for j in joints],
+        faults=data["faults"],
     )
 
 
@@ -135,14 +133,22 @@ def main() -> None:
 
     cfg = load_config(args.config, args.overrides)
     duration = args.duration if args.duration is not None else default_duration_s(cfg)
-    rbf = measure(cfg, "rbf_robust", duration)
     rho_fs = args.rho_f if args.rho_f is not None else [cfg.controller.robust.rho_f_nm]
-    rows: list[tuple[float, float, float, Run]] = []
-    for rho_f in rho_fs:
-        for gain in args.bound_gains:
-            extra: list[Any] = [f"controller.robust.rho_f_nm={rho_f}", f"controller.robust.bound_gain={gain}"]
-            c = load_config(args.config, [*args.overrides, *extra])
-            rows.append((rho_f, gain, switching_total_nm(c), measure(c, "robust", duration)))
+    axes = [
+        Axis("controller.robust.rho_f_nm", tuple(rho_fs)),
+        Axis("controller.robust.bound_gain", tuple(args.bound_gains)),
+    ]
+    sweep = Sweep(
+        args.config, axes, overrides=args.overrides, controllers=("rbf_robust", "robust"), duration_s=duration
+    )
+    store = ROOT / "out" / "sweep-baseline" / "runs"  # resumable: a rerun only does what is missing
+    sweep.execute(store, local_pool(os.cpu_count() or 1))  # rbf_robust runs once: it reads no robust.*
+    rbf = stored_run(store, RunSpec(sweep.configs[0], "rbf_robust", duration))
+    rows = [
+        (point["controller.robust.rho_f_nm"], point["controller.robust.bound_gain"], switching_total_nm(c),
+         stored_run(store, RunSpec(c, "robust", duration)))
+        for point, c in zip(sweep.points, sweep.configs, strict=True)
+    ]  # fmt: skip
     cmd = " ".join(
         [
             "python bench/sweep_baseline.py",

@@ -197,11 +197,27 @@ class JointBus:
             return None
         if frame is None or frame.node not in self._index:
             self.counters.foreign_frames += 1
-            if frame is None and _is_host_id(msg.arbitration_id):
+            if frame is None and self._commands_our_modules(msg.arbitration_id, bytes(msg.data)):
                 self.counters.other_master_frames += 1
                 self.other_master.append(describe_host_frame(msg.arbitration_id, bytes(msg.data)))
             return None
         return frame
+
+    def _commands_our_modules(self, arbitration_id: int, data: bytes) -> bool:
+        """A frame our modules would act on (a valid SYNC, an NMT for all or one of them, a
+        CURRENT_CMD for one of them) that we did not send: another master. Malformed host frames,
+        and commands for nodes we do not drive, are counted as foreign and left alone."""
+        if not _is_host_id(arbitration_id):
+            return False
+        try:
+            frame = decode_host_frame(arbitration_id, data)
+        except ProtocolError:
+            return False
+        if isinstance(frame, Nmt):
+            return frame.target == 0 or frame.target in self._index
+        if isinstance(frame, CurrentCmd):
+            return frame.node in self._index
+        return isinstance(frame, Sync)
 
     def drain(self) -> None:
         """Take whatever is queued (late FEEDBACK, STATUS, EMCY…) before a new SYNC."""

@@ -28,7 +28,7 @@ from drivers.protocol import SEQ_MODULO, FaultFlag, ModuleState, NmtCommand
 from service.clock import Clock
 from service.controllers.base import Controller, JointStates, Reference
 from service.estimator import Estimator, sample_interval_s
-from service.safety import Safety, Violation
+from service.safety import Cause, Safety, Violation
 from service.sample import CycleSample, TelemetrySink
 from service.stats import CycleStats
 from service.trajectory import Approach, through_approach
@@ -36,7 +36,7 @@ from service.trajectory import Approach, through_approach
 REOPEN_BACKOFF_MIN_S = 0.1
 REOPEN_BACKOFF_MAX_S = 3.2
 # Reports that make a DISABLED robot FAULT too: it must not look ready while a module is latched.
-LATCH_WHEN_DISABLED = frozenset({"module_fault", "bus_lost"})
+LATCH_WHEN_DISABLED = frozenset({Cause.MODULE_FAULT, Cause.BUS_LOST})
 
 
 class RobotState(enum.Enum):
@@ -51,9 +51,16 @@ class TrajectorySource(Protocol):
     def sample(self, t_s: float) -> Reference: ...
 
 
+class EventKind(enum.StrEnum):
+    FAULT = "fault"
+    STATE = "state"
+    WARNING = "warning"
+    INFO = "info"
+
+
 @dataclass
 class LoopEvent:
-    kind: str  # fault | state | warning | info
+    kind: EventKind
     message: str
     fields: dict[str, object] = field(default_factory=dict)
 
@@ -193,7 +200,7 @@ class ControlLoop:
         self._in_flight_until = self.cycle + self.enable_confirm_cycles
 
     # -- internals ---------------------------------------------------------------------------
-    def _emit(self, kind: str, message: str, **fields: object) -> None:
+    def _emit(self, kind: EventKind, message: str, **fields: object) -> None:
         event = LoopEvent(kind, message, dict(fields))
         self.sink.event(kind, message, **fields)
         if self.on_event is not None:
@@ -202,7 +209,7 @@ class ControlLoop:
     def _set_state(self, state: RobotState, why: str) -> None:
         if state is not self.state:
             old, self.state = self.state, state
-            self._emit("state", f"{old.value} → {state.value}: {why}", old=old.value, new=state.value)
+            self._emit(EventKind.STATE, f"{old.value} → {state.value}: {why}", old=old.value, new=state.value)
             self.publish_status()
 
     def publish_status(self) -> None:
@@ -226,7 +233,9 @@ class ControlLoop:
         if self.state is not RobotState.FAULT:
             self.fault_cause = causes
             for v in violations:
-                self._emit("fault", f"node {v.node}: {v.cause}: {v.detail}", node=v.node, cause=v.cause)
+                self._emit(
+                    EventKind.FAULT, f"node {v.node}: {v.cause}: {v.detail}", node=v.node, cause=v.cause
+                )
             self._set_state(RobotState.FAULT, causes)
 
     def _module_events(self, events: Sequence[DeviceFrame]) -> list[Violation]:
@@ -249,7 +258,7 @@ class ControlLoop:
             if ev.state is ModuleState.FAULT or ev.state is None:
                 # a state this protocol version does not define is a fault too: the module may not be safe
                 if enabled or settled:
-                    out.append(Violation(ev.node, "module_fault", f"module reports {what}"))
+                    out.append(Violation(ev.node, Cause.MODULE_FAULT, f"module reports {what}"))
             elif ev.state is ModuleState.ENABLED:
                 if enabled:
                     self.unconfirmed.discard(ev.node)
@@ -259,10 +268,10 @@ class ControlLoop:
                     )
             elif enabled and ev.state is ModuleState.BOOT:
                 # a rebooted (or replugged) module announces itself in BOOT
-                out.append(Violation(ev.node, "module_reset", f"module reports {what}"))
+                out.append(Violation(ev.node, Cause.MODULE_RESET, f"module reports {what}"))
             elif enabled and ev.node not in self.unconfirmed and not isinstance(ev, Announce):
                 # DISABLED after it had confirmed ENABLED (an ANNOUNCE may have left before our ENABLE)
-                out.append(Violation(ev.node, "module_reset", f"module left ENABLED ({what})"))
+                out.append(Violation(ev.node, Cause.MODULE_RESET, f"module left ENABLED ({what})"))
         return out
 
     def _unconfirmed_enable(self) -> list[Violation]:
@@ -276,7 +285,7 @@ class ControlLoop:
             seen = state_name(last, raw) if node in self.module_state else "nothing"
             out.append(
                 Violation(
-                    node, "module_not_enabled", f"no ENABLED report {ms:g} ms after ENABLE (last: {seen})"
+                    node, Cause.MODULE_NOT_ENABLED, f"no ENABLED report {ms:g} ms after ENABLE (last: {seen})"
                 )
             )
         self.unconfirmed.clear()
@@ -292,12 +301,12 @@ class ControlLoop:
         if self.bus_guard == "warn":
             if self.cycle - self._guard_warned_cycle >= round(1.0 / self.period_s):  # once a second
                 self._guard_warned_cycle = self.cycle
-                self._emit("warning", what, cause="other_master")
+                self._emit(EventKind.WARNING, what, cause=Cause.OTHER_MASTER)
             return
         if self.state is RobotState.FAULT and self.fault_cause.startswith("another master"):
             self.bus.nmt(NmtCommand.ESTOP)  # it is still at it: keep the modules stopped
             return
-        self._emit("fault", what, node=0, cause="other_master")
+        self._emit(EventKind.FAULT, what, node=0, cause=Cause.OTHER_MASTER)
         self.estop(what)
 
     def _try_reopen(self) -> None:
@@ -310,7 +319,9 @@ class ControlLoop:
         try:
             self.bus.replace_bus(self.reopen_bus())
         except Exception as exc:
-            self._emit("warning", f"bus reopen failed ({exc}); retry in {self._reopen_backoff_s:.1f} s")
+            self._emit(
+                EventKind.WARNING, f"bus reopen failed ({exc}); retry in {self._reopen_backoff_s:.1f} s"
+            )
             self._reopen_next_s = now + self._reopen_backoff_s
             self._reopen_backoff_s = min(2 * self._reopen_backoff_s, REOPEN_BACKOFF_MAX_S)
             return
@@ -323,7 +334,7 @@ class ControlLoop:
         self._reports_in_flight()
         self.fault_cause = ""
         self.safety.reset()
-        self._emit("info", "bus reopened; robot stays disabled until an explicit enable")
+        self._emit(EventKind.INFO, "bus reopened; robot stays disabled until an explicit enable")
         self._set_state(RobotState.DISABLED, "bus recovered")
 
     def _check_identity(self, ann: Announce) -> None:
@@ -336,10 +347,12 @@ class ControlLoop:
         except IdentityMismatch as exc:
             if self.identity_errors.get(ann.node) != str(exc):
                 self.identity_errors[ann.node] = str(exc)
-                self._emit("fault", str(exc), node=ann.node, cause="identity")
+                self._emit(EventKind.FAULT, str(exc), node=ann.node, cause="identity")
             return
         if self.identity_errors.pop(ann.node, None) is not None:
-            self._emit("info", f"node {ann.node} ({spec.name}): identity matches the configuration again")
+            self._emit(
+                EventKind.INFO, f"node {ann.node} ({spec.name}): identity matches the configuration again"
+            )
 
     # -- one cycle ---------------------------------------------------------------------------
     def run_once(self) -> CycleSample:
@@ -444,8 +457,8 @@ class ControlLoop:
             if latched:  # a module latched in FAULT: the robot is not ready, whatever we last asked
                 self.fault(latched)
             for v in violations:  # report, do not fault a disabled robot
-                if v.cause == "feedback_missing":
-                    self._emit("warning", f"node {v.node}: {v.detail}", node=v.node, cause=v.cause)
+                if v.cause is Cause.FEEDBACK_MISSING:
+                    self._emit(EventKind.WARNING, f"node {v.node}: {v.detail}", node=v.node, cause=v.cause)
         if self.state is RobotState.ENABLED:
             self.bus.write_currents(current)  # a refused send shows as a lost bus at the next cycle
             self._tau_prev, self._current_prev = tau, current
@@ -461,9 +474,9 @@ class ControlLoop:
         self.bus_trouble = True
         self._reopen_next_s = time.monotonic() + self._reopen_backoff_s
         if self.state is not RobotState.FAULT:
-            self.fault([Violation(0, "bus_lost", why)])
+            self.fault([Violation(0, Cause.BUS_LOST, why)])
         else:  # already FAULT for another cause: still say it
-            self._emit("warning", f"bus lost: {why}", cause="bus_lost")
+            self._emit(EventKind.WARNING, f"bus lost: {why}", cause=Cause.BUS_LOST)
         return self._busless_cycle(readout)
 
     def _busless_cycle(self, readout: CycleReadout | None = None) -> CycleSample:

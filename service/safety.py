@@ -6,6 +6,7 @@ send plus the violations that must fault the robot. The loop decides what to do.
 
 from __future__ import annotations
 
+import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -31,10 +32,24 @@ class JointLimits:
     max_torsion_rad: float = math.inf  # |q_link − θ_m/γ| beyond what the drive can carry
 
 
+class Cause(enum.StrEnum):
+    """Why the robot faulted: the `cause` of a fault event and of the status (a typo is an error)."""
+
+    POSITION = "position"
+    VELOCITY = "velocity"
+    ENCODER = "encoder"
+    FEEDBACK_MISSING = "feedback_missing"
+    MODULE_FAULT = "module_fault"
+    MODULE_RESET = "module_reset"
+    MODULE_NOT_ENABLED = "module_not_enabled"
+    BUS_LOST = "bus_lost"
+    OTHER_MASTER = "other_master"
+
+
 @dataclass(frozen=True)
 class Violation:
     node: int
-    cause: str  # "position", "velocity", "feedback_missing", "module_fault", "send_errors", ...
+    cause: Cause
     detail: str
 
 
@@ -69,7 +84,9 @@ class Safety:
                 self._missing[i] += 1
                 if self._missing[i] == self.missing_cycles_limit:
                     out.append(
-                        Violation(lim.node, "feedback_missing", f"no FEEDBACK for {self._missing[i]} cycles")
+                        Violation(
+                            lim.node, Cause.FEEDBACK_MISSING, f"no FEEDBACK for {self._missing[i]} cycles"
+                        )
                     )
             else:
                 self._missing[i] = 0
@@ -92,7 +109,9 @@ class Safety:
             m, k = motor_counts[i], link_counts[i]
             torsion = k * lim.link_rad_per_count - m * lim.motor_rad_per_count
             if abs(torsion) > lim.max_torsion_rad:
-                out.append(Violation(lim.node, "encoder", f"torsion {torsion * 1e3:.2f} mrad is implausible"))
+                out.append(
+                    Violation(lim.node, Cause.ENCODER, f"torsion {torsion * 1e3:.2f} mrad is implausible")
+                )
             elif prev is not None:
                 jump = max(
                     abs(m - prev[0][i]) * lim.motor_rad_per_count,
@@ -101,7 +120,9 @@ class Safety:
                 if jump > lim.max_jump_rad_s * window_s + lim.jump_slack_rad:
                     out.append(
                         Violation(
-                            lim.node, "encoder", f"jump of {jump * 1e3:.2f} mrad in {interval_s * 1e3:.1f} ms"
+                            lim.node,
+                            Cause.ENCODER,
+                            f"jump of {jump * 1e3:.2f} mrad in {interval_s * 1e3:.1f} ms",
                         )
                     )
         self._prev_counts = (list(motor_counts), list(link_counts))
@@ -115,7 +136,7 @@ class Safety:
                 out.append(
                     Violation(
                         lim.node,
-                        "position",
+                        Cause.POSITION,
                         f"{lim.name} at {math.degrees(q):.1f}° outside "
                         f"[{math.degrees(lim.q_min_rad):.1f}°, {math.degrees(lim.q_max_rad):.1f}°]",
                     )
@@ -123,7 +144,9 @@ class Safety:
             if not abs(dq) <= lim.dq_max_rad_s:
                 out.append(
                     Violation(
-                        lim.node, "velocity", f"{lim.name} at {dq:.2f} rad/s beyond {lim.dq_max_rad_s} rad/s"
+                        lim.node,
+                        Cause.VELOCITY,
+                        f"{lim.name} at {dq:.2f} rad/s beyond {lim.dq_max_rad_s} rad/s",
                     )
                 )
         # Python floats, not numpy: two or three joints, on the cycle's critical path

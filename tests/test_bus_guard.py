@@ -83,6 +83,22 @@ def test_another_masters_frame_while_disabled_stops_the_robot(
     assert sim.loop.request_enable() is not None  # latched until a person clears it
 
 
+@pytest.mark.parametrize(
+    "frame",
+    [encode_current_cmd(105, 0.5, 7), encode_nmt(NmtCommand.ENABLE, 105), (0x080, b"\x01\x02\x03")],
+    ids=["CURRENT_CMD for another node", "NMT for another node", "malformed SYNC"],
+)
+def test_frames_our_modules_would_not_act_on_are_only_counted(
+    sim: Sim, intruder: can.BusABC, frame: tuple[int, bytes]
+) -> None:
+    _enabled(sim)
+    _send(intruder, frame)
+    for _ in range(3):
+        sim.loop.run_once()
+    assert sim.loop.state is RobotState.ENABLED
+    assert sim.loop.bus.counters.foreign_frames == 1 and sim.loop.bus.counters.other_master_frames == 0
+
+
 def test_another_master_while_enabled_is_stopped_within_one_cycle(sim: Sim, intruder: can.BusABC) -> None:
     _enabled(sim)
     _send(intruder, encode_current_cmd(1, 1.0, sim.loop.bus.seq))  # reusing our SYNC's sequence

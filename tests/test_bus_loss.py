@@ -82,7 +82,9 @@ def _ctl(client: Path, *verb: str) -> dict[str, object]:
     return reply
 
 
-@pytest.mark.parametrize(("enabled", "telemetry"), [(False, False), (True, False), (True, True)])
+@pytest.mark.parametrize(
+    ("enabled", "telemetry"), [(False, False), (False, True), (True, False), (True, True)]
+)
 def test_hub_killed_and_restarted_under_the_daemon(tmp_path: Path, enabled: bool, telemetry: bool) -> None:
     port = free_port()
     on_port = ["--config", str(CFG), "--set", f"bus.port={port}"]

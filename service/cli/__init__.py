@@ -233,6 +233,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-report", action="store_true", help="skip the PNG figures")
     p.set_defaults(handler=_lazy("service.cli.experiment", "main"))
 
+    p = sub.add_parser("sweep", help="the experiment over a grid of config values: table, plots, resumable")
+    _add_config(p)
+    p.add_argument(
+        "--grid", action="append", default=[], metavar="KEY=V1,V2,…", help="a swept dotted key (repeatable)"
+    )
+    p.add_argument(
+        "--controllers", default="rbf_robust,robust", help="comma separated (default: %(default)s)"
+    )
+    p.add_argument(
+        "--duration", type=_positive_seconds, default=None, help="simulated s (default: one period)"
+    )
+    p.add_argument("--sample", type=_count, default=None, metavar="N", help="N random points of the grid")
+    p.add_argument("--seed", type=int, default=0, help="for --sample")
+    p.add_argument("--jobs", type=_count, default=None, metavar="N", help="local processes (default: CPUs)")
+    p.add_argument("--dask", default=None, metavar="ADDRESS", help="run on this Dask scheduler instead")
+    p.add_argument("--out", type=Path, default=Path("out/sweep"))
+    p.set_defaults(handler=_lazy("service.cli.sweep", "main"))
+
     p = sub.add_parser("demo", help="the full demo: the paper's 36 s experiment, report and .rrd")
     _add_config(p)
     p.add_argument("--out", type=Path, default=Path("out/demo"))
