@@ -92,11 +92,16 @@ def plot(rows: list[dict[str, Any]], keys: list[str], out: Path) -> list[Path]:
         else:
             xs = sorted({r[pair[0]] for r in rows})
             ys = sorted({r[pair[1]] for r in rows})
-            grid = [[float("nan")] * len(xs) for _ in ys]
-            for r in rows:  # other keys: their mean over the points sharing (x, y)
-                cell = grid[ys.index(r[pair[1]])]
-                i = xs.index(r[pair[0]])
-                cell[i] = r[metric] if cell[i] != cell[i] else (cell[i] + r[metric]) / 2
+            sums = [[0.0] * len(xs) for _ in ys]
+            counts = [[0] * len(xs) for _ in ys]
+            for r in rows:  # the other swept keys: the mean over the points sharing (x, y)
+                yi, xi = ys.index(r[pair[1]]), xs.index(r[pair[0]])
+                sums[yi][xi] += r[metric]
+                counts[yi][xi] += 1
+            grid = [
+                [t / n if n else float("nan") for t, n in zip(sr, cr, strict=True)]
+                for sr, cr in zip(sums, counts, strict=True)
+            ]
             im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
             ax.set_xticks(range(len(xs)), [f"{x:g}" for x in xs])
             ax.set_yticks(range(len(ys)), [f"{y:g}" for y in ys])
@@ -107,7 +112,7 @@ def plot(rows: list[dict[str, Any]], keys: list[str], out: Path) -> list[Path]:
             ax.set_xlabel(pair[0])
             ax.set_ylabel(pair[1])
             fig.colorbar(im, ax=ax, label=metric)
-        ax.set_title(metric)
+        ax.set_title(metric if len(keys) <= 2 else f"{metric} (mean over the other swept keys)")
         fig.tight_layout()
         path = out / ("sweep-" + "-".join(k.replace(".", "_") for k in pair) + ".png")
         fig.savefig(path, dpi=110)
