@@ -172,7 +172,9 @@ class EmulatorSection(Strict):
     truth: str = "mrm2-emulator.toml"
     time_source: Literal["sync", "wall"] = "sync"
     seed: int = Field(1, ge=0, le=2**32 - 1)
-    nodes: list[int] | None = Field(None, description="emulate only these node IDs (default: all modules)")
+    nodes: list[int] | None = Field(
+        None, min_length=1, description="emulate only these node IDs (default: all modules; [] is an error)"
+    )
     watchdog_ms: float = Field(20.0, gt=0.0, le=10_000.0)
     settle_s: float = Field(1.0, ge=0.0, le=60.0, description="arm rests on its brakes this long before boot")
     faults: list[str] = Field(

@@ -54,6 +54,10 @@ CASES = [
     (["bus", "--host", "0.0.0.0"], "--allow-remote"),
     (["bus", "--join", "group:no-such-group"], "--join"),
     (["bus", "--join", "everyone"], "--join"),
+    (["emulate", "--config", MRM2, "--nodes", ""], "--nodes"),
+    (["emulate", "--config", MRM2, "--nodes", "1,x"], "--nodes"),
+    (["emulate", "--config", MRM2, "--nodes", "3"], "emulator.nodes"),
+    (["emulate", "--config", MRM2, "--set", "emulator.nodes=[]"], "emulator.nodes"),
     (["run", "--config", MRM2, "--duration", "nan"], "--duration"),
     (["run", "--config", MRM2, "--duration", "-1"], "--duration"),
     (["run", "--config", MRM2, "--bus-log-max-bytes", "-5"], "--bus-log-max-bytes"),
@@ -82,3 +86,14 @@ def test_bad_input_is_one_clear_error_and_exit_2(tmp_path: Path, argv: list[str]
     out = res.stderr + res.stdout
     assert "Traceback" not in out, out
     assert any(named in line for line in out.splitlines()), out
+
+
+def test_emulate_nodes_emulates_only_those() -> None:
+    """`--nodes 2` beside a real node 1 on the same bus: only node 2 is emulated."""
+    res = subprocess.run(
+        [sys.executable, "-m", "service.cli", "emulate", "--config", MRM2, "--bus", "virtual", "--nodes", "2",
+         "--duration", "0.5", "--rt-priority", "0", "--set", "emulator.settle_s=0.3"],
+        capture_output=True, text=True, cwd=ROOT, timeout=60,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "mrm-hil emulate: nodes [2] on virtual" in res.stdout, res.stdout

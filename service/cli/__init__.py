@@ -78,6 +78,16 @@ def _bus_log_path(text: str) -> Path:
     return path
 
 
+def _node_list(text: str) -> list[int]:
+    try:
+        nodes = [int(n) for n in text.split(",") if n.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: node IDs separated by commas, e.g. 1,2") from None
+    if not nodes:
+        raise argparse.ArgumentTypeError("an empty node list would emulate nothing")
+    return nodes
+
+
 def _existing_file(text: str) -> Path:
     path = Path(text)
     if not path.is_file():
@@ -181,6 +191,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--time", dest="time_source", choices=["sync", "wall"], help="override emulator.time_source"
+    )
+    p.add_argument(
+        "--nodes",
+        type=_node_list,
+        default=None,
+        metavar="N,M",
+        help="emulate only these configured nodes (emulator.nodes), e.g. beside a real module",
     )
     p.add_argument(
         "--duration", type=_positive_seconds, default=None, help="stop after this many wall seconds"

@@ -37,6 +37,8 @@ def main(args: argparse.Namespace) -> int:
         overrides.append(f'bus.interface="{args.bus_interface}"')
     if args.time_source:
         overrides.append(f'emulator.time_source="{args.time_source}"')
+    if args.nodes is not None:
+        overrides.append(f"emulator.nodes={args.nodes}")
     cfg = load_config(args.config, overrides)
     cfg.emulator.faults.extend(args.faults)
     configured_faults(cfg)  # a bad --fault stops here, before the bus is opened
