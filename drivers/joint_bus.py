@@ -213,8 +213,9 @@ class JointBus:
             frame = decode_host_frame(arbitration_id, data)
         except ProtocolError:
             return False
-        if isinstance(frame, Nmt):
-            return frame.target == 0 or frame.target in self._index
+        if isinstance(frame, Nmt):  # IDENTIFY only makes modules announce themselves (mrm-hil scan)
+            ours = frame.target == 0 or frame.target in self._index
+            return ours and frame.command is not NmtCommand.IDENTIFY
         if isinstance(frame, CurrentCmd):
             return frame.node in self._index
         return isinstance(frame, Sync)

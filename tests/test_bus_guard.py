@@ -229,3 +229,12 @@ def test_a_restarted_daemon_reports_latched_modules_and_refuses_to_enable() -> N
         finally:
             fresh.shutdown()
             bus.shutdown()
+
+
+def test_a_scan_beside_a_running_daemon_is_not_another_master(sim: Sim, intruder: can.BusABC) -> None:
+    """`mrm-hil scan` sends NMT IDENTIFY to every node: that moves nothing, so the guard lets it be."""
+    _enabled(sim)
+    _send(intruder, encode_nmt(NmtCommand.IDENTIFY, 0))
+    for _ in range(3):
+        sim.loop.run_once()
+    assert sim.loop.state is RobotState.ENABLED

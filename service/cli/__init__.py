@@ -250,6 +250,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-report", action="store_true", help="skip the PNG figures")
     p.set_defaults(handler=_lazy("service.cli.experiment", "main"))
 
+    p = sub.add_parser("scan", help="find the joint modules on the bus (IDENTIFY; never enables anything)")
+    _add_config(p)
+    p.add_argument(
+        "--window", type=_positive_seconds, default=1.2, metavar="S", help="listen this long (1.2 s)"
+    )
+    p.add_argument("--toml", action="store_true", help="also print [[modules]] blocks for a config")
+    p.set_defaults(handler=_lazy("service.cli.scan", "main"))
+
     p = sub.add_parser("sweep", help="the experiment over a grid of config values: table, plots, resumable")
     _add_config(p)
     p.add_argument(
