@@ -48,7 +48,7 @@ def _cycles_until(sim: Sim, cond: Callable[[], bool], limit: int = 1000) -> int:
 
 
 def _inject(sim: Sim, frame: tuple[int, bytes]) -> None:
-    bus = can.Bus(interface="virtual", channel=sim.channel)
+    bus = can.Bus(interface=sim.interface, channel=sim.channel)
     bus.send(can.Message(arbitration_id=frame[0], data=frame[1], is_extended_id=False))
     bus.shutdown()
 

@@ -53,7 +53,7 @@ def bus_kwargs(config: BusConfig) -> dict[str, Any]:
         kwargs.update(host=config.host, port=config.port, tcp_tune=True)
     elif config.interface == SOCKETCAND_LEAN:
         kwargs.update(host=config.host, port=config.port, connect_timeout_s=config.connect_timeout_s)
-    elif config.interface not in ("socketcan", "virtual"):
+    elif config.interface not in ("socketcan", "virtual", "mrm_inproc"):
         kwargs["bitrate"] = config.bitrate_bps
     kwargs.update(config.options)
     kwargs["ignore_config"] = True

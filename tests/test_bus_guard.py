@@ -40,7 +40,7 @@ def sim() -> Iterator[Sim]:
 @pytest.fixture
 def intruder(sim: Sim) -> Iterator[can.BusABC]:
     """Another process's endpoint on the robot's bus."""
-    bus = can.Bus(interface="virtual", channel=sim.channel)
+    bus = can.Bus(interface=sim.interface, channel=sim.channel)
     yield bus
     bus.shutdown()
 
@@ -121,7 +121,7 @@ def test_a_module_enabled_behind_the_daemons_back_is_stopped(sim: Sim) -> None:
 
 def test_warn_mode_only_warns_once_a_second() -> None:
     with _sim('loop.bus_guard="warn"') as sim:
-        intruder = can.Bus(interface="virtual", channel=sim.channel)
+        intruder = can.Bus(interface=sim.interface, channel=sim.channel)
         try:
             for _ in range(5):
                 sim.loop.run_once()
@@ -140,7 +140,7 @@ def test_enable_goes_to_each_configured_node_never_to_all(sim: Sim) -> None:
     """An unconfigured module on the bus must keep its brake on when the robot is enabled."""
     port = SyntheticPort()
     stranger = FirmwareTwin(3, sim.emulator.twins[0].identity, port, current_limit_a=1.0)
-    bus = can.Bus(interface="virtual", channel=sim.channel)
+    bus = can.Bus(interface=sim.interface, channel=sim.channel)
     emulator_pump = sim.loop.bus._pump
     assert emulator_pump is not None
 
@@ -190,7 +190,7 @@ def test_a_confirmed_module_that_leaves_enabled_faults_the_robot(sim: Sim) -> No
 
 def test_unknown_fault_bit_faults_within_one_cycle_and_is_shown_raw(sim: Sim) -> None:
     _enabled(sim)
-    bus = can.Bus(interface="virtual", channel=sim.channel)
+    bus = can.Bus(interface=sim.interface, channel=sim.channel)
     try:  # the independent firmware's frame: FAULT with OVERTEMPERATURE and reserved bit 8
         node, data = encode_status(1, ModuleState.FAULT, FaultFlag(0x0108), 0.0, 0)
         bus.send(can.Message(arbitration_id=node, data=data, is_extended_id=False))
@@ -211,7 +211,7 @@ def test_a_restarted_daemon_reports_latched_modules_and_refuses_to_enable() -> N
         # a new daemon on the same bus and modules: discovery sees the latched FAULTs
         from service.daemon import build_loop, check_modules
 
-        bus = can.Bus(interface="virtual", channel=sim.channel)
+        bus = can.Bus(interface=sim.interface, channel=sim.channel)
         try:
             clock = LockstepClock(sim.cfg.loop.period_s)
             fresh = build_loop(sim.cfg, bus, pump=sim.emulator.poll, clock=clock, controller="pd")

@@ -282,7 +282,7 @@ def test_random_frame_storm_is_counted_and_ignored() -> None:
     for storm in (False, True):
         sink = RecordingSink(2000, 2)
         with _sim(sink=sink, controller="rbf_robust") as sim:
-            noise = open_bus(BusConfig("virtual", sim.channel))
+            noise = open_bus(BusConfig(sim.interface, sim.channel))
             try:
                 assert sim.loop.request_enable() is None
                 for _ in range(1500):

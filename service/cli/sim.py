@@ -94,8 +94,11 @@ class Sim:
         self.cfg = cfg
         self.channel = channel  # the in-process bus: tests may open a third endpoint on it
         self.realtime = realtime
-        self._emu_bus = open_bus(BusConfig("virtual", channel))
-        self._host_bus = open_bus(BusConfig("virtual", channel))
+        # lockstep: the in-process bus (no copies, no polling); real time: python-can's thread-safe virtual
+        interface = "virtual" if realtime else "mrm_inproc"
+        self.interface = interface  # tests may open a third endpoint: can.Bus(interface=sim.interface, ...)
+        self._emu_bus = open_bus(BusConfig(interface, channel))
+        self._host_bus = open_bus(BusConfig(interface, channel))
         self.emulator = make_emulator(
             cfg, self._emu_bus, time_source="wall" if realtime else "sync", record_frames=record_frames
         )
