@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -102,3 +104,18 @@ def test_run_does_not_import_pybullet_or_rerun() -> None:
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+@pytest.mark.parametrize(
+    ("blocked", "argv", "extra"),
+    [
+        ("pybullet", ["emulate", "--bus", "virtual", "--duration", "0.1", "--rt-priority", "0"], "sim"),
+        ("rerun", ["dashboard", "--no-viewer", "--duration", "0.1"], "dashboard"),
+    ],
+)
+def test_a_missing_optional_dependency_names_its_extra(blocked: str, argv: list[str], extra: str) -> None:
+    """pybullet, rerun and matplotlib are extras: `run` on a robot needs none of them."""
+    code = f"import sys; sys.modules[{blocked!r}] = None\nfrom service.cli import main\nsys.exit(main({argv!r}))"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert res.returncode == 1, res.stderr
+    assert f"needs {blocked}" in res.stderr and f"mrm-hil[{extra}]" in res.stderr, res.stderr

@@ -145,12 +145,27 @@ def _add_faults(p: argparse.ArgumentParser) -> None:
     )
 
 
+# optional dependency → the extra that installs it (pyproject.toml)
+EXTRAS = {"pybullet": "sim", "rerun": "dashboard", "matplotlib": "dashboard", "distributed": "cluster"}
+
+
 def _lazy(module: str, func: str) -> Handler:
     def run(args: argparse.Namespace) -> int:
         import importlib
 
-        handler: Handler = getattr(importlib.import_module(module), func)
-        return handler(args)
+        try:
+            handler: Handler = getattr(importlib.import_module(module), func)
+            return handler(args)
+        except ModuleNotFoundError as exc:
+            top = (exc.name or "").split(".")[0]
+            if top not in EXTRAS:
+                raise
+            print(
+                f"mrm-hil {args.command}: needs {top}, an optional dependency: "
+                f"pip install 'mrm-hil[{EXTRAS[top]}]' (make install has every extra)",
+                file=sys.stderr,
+            )
+            return 1
 
     return run
 
