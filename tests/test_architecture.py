@@ -116,8 +116,7 @@ def test_run_does_not_import_pybullet_or_rerun() -> None:
 def test_a_missing_optional_dependency_names_its_extra(blocked: str, argv: list[str], extra: str) -> None:
     """pybullet, rerun and matplotlib are extras: `run` on a robot needs none of them."""
     code = (
-        f"import sys; sys.modules[{blocked!r}] = None\n"
-        f"from service.cli import main\nsys.exit(main({argv!r}))"
+        f"import sys; sys.modules[{blocked!r}] = None\nfrom service.cli import main\nsys.exit(main({argv!r}))"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert res.returncode == 1, res.stderr
