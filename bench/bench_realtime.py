@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import can
 from chain import ROOT, Chain, daemon_stats, wait_dashboard
 
 OUT = ROOT / "out" / "bench_realtime"
@@ -51,9 +52,12 @@ def storm(port: int, rate_hz: float, seconds: float) -> None:
     while (now := time.monotonic() - t0) < seconds:
         due = int(now * rate_hz) - k  # absolute schedule: a stall is caught up, never lost
         if due > 0:
-            bus.send_many([storm_frame(rng, wrong_dlc_share=0.2) for _ in range(due)])
+            try:
+                bus.send_many([storm_frame(rng, wrong_dlc_share=0.2) for _ in range(due)])
+            except can.CanOperationError:  # the chain stopped (and its hub with it) before we did
+                break
             k += due
-        time.sleep(5e-4)
+        time.sleep(5e-4)  # the storm's pacing, not synchronisation
     bus.shutdown()
     print(f"storm: {k} frames in {seconds:g} s", flush=True)
 
