@@ -100,7 +100,12 @@ class LoopSection(Strict):
         3, ge=1, le=100, description="consecutive cycles without FEEDBACK → fault"
     )
     send_error_limit: int = Field(10, ge=1, le=10_000, description="consecutive send errors → fault")
-    status_every: int = Field(10, ge=1, le=1000)
+    status_every: int = Field(
+        10,
+        ge=1,
+        le=1000,
+        description="modules send STATUS every N SYNCs: the emulated ones do, the bus load assumes it",
+    )
     approach_threshold_deg: float = Field(
         0.5, ge=0.0, le=180.0, description="blend into the trajectory on enable when farther away"
     )

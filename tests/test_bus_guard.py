@@ -238,3 +238,12 @@ def test_a_scan_beside_a_running_daemon_is_not_another_master(sim: Sim, intruder
     for _ in range(3):
         sim.loop.run_once()
     assert sim.loop.state is RobotState.ENABLED
+
+
+def test_the_configured_status_cadence_reaches_the_emulated_modules() -> None:
+    with _sim("loop.status_every=5") as sim:
+        before = [t.counters.status_sent for t in sim.emulator.twins]
+        for _ in range(100):  # disabled: no state changes, only the periodic STATUS
+            sim.loop.run_once()
+        sent = [t.counters.status_sent - b for t, b in zip(sim.emulator.twins, before, strict=True)]
+        assert sent == [20, 20]

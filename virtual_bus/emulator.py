@@ -108,6 +108,7 @@ class Emulator:
     period_s: float
     time_source: str = "sync"
     watchdog_s: float = 0.020
+    status_every: int = 10  # each twin's STATUS cadence, in SYNCs
     record_frames: bool = False
     stats: EmulatorStats = field(default_factory=EmulatorStats)
     frame_log: list[tuple[float, str, int, bytes]] = field(default_factory=list)
@@ -128,6 +129,7 @@ class Emulator:
                 _JointPort(self, m.joint, m.node),
                 current_limit_a=m.current_limit_a,
                 watchdog_s=self.watchdog_s,
+                status_every=self.status_every,
             )
             for m in self.modules
         ]

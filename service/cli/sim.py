@@ -51,6 +51,7 @@ def make_emulator(
         period_s=cfg.loop.period_s,
         time_source=time_source or cfg.emulator.time_source,
         watchdog_s=cfg.emulator.watchdog_ms / 1e3,
+        status_every=cfg.loop.status_every,
         record_frames=record_frames,
     )
     for fault in faults:
