@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from chain import zenoh_files
 from procstat import cpu_s, rss_mb
 
 from dashboards.sinks import free_port, wait_port
@@ -49,18 +50,6 @@ class Proc:
         self.rss_mb.append(rss)
         self.t_s.append(t_s)
         return rss, cpu
-
-
-def _zenoh_files(out: Path, port: int) -> tuple[Path, Path]:
-    """A peer listening on a free loopback port for the daemon, and a client config for us."""
-    endpoint = [f"tcp/127.0.0.1:{port}"]
-    paths = []
-    for mode, links in (("peer", {"listen": {"endpoints": endpoint}, "connect": {"endpoints": []}}),
-                        ("client", {"connect": {"endpoints": endpoint}})):  # fmt: skip
-        path = out / f"zenoh-{mode}.json5"
-        path.write_text(json.dumps({"mode": mode, "scouting": {"multicast": {"enabled": False}}, **links}))
-        paths.append(path)
-    return paths[0], paths[1]
 
 
 def _start(name: str, argv: list[str], out: Path) -> Proc:
@@ -114,7 +103,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     seconds = args.minutes * 60.0
     bus_port, z_port = free_port(), free_port()
-    peer, client = _zenoh_files(out, z_port)
+    peer, client = zenoh_files(out, z_port)
     rrd = out / "soak.rrd"
     bus_set = ["--set", f"bus.port={bus_port}"]
 

@@ -81,13 +81,8 @@ class Console:
                 dropped, self._unreported = self._unreported, 0
             if dropped:
                 lines.append(f"{self.prefix}({dropped} lines dropped: output not read)\n".encode())
-            data = b"".join(lines)
-            try:
-                while data:
-                    n = os.write(self._fd, data)
-                    data = data[n:]
-            except OSError:  # EPIPE, EIO: nobody will read this any more
-                self.broken = True
+            self._write_now(b"".join(lines))
+            if self.broken:
                 return
 
     def _write_now(self, data: bytes) -> None:
@@ -95,7 +90,7 @@ class Console:
         try:
             while data:
                 data = data[os.write(self._fd, data) :]
-        except OSError:
+        except OSError:  # EPIPE, EIO: nobody will read this any more
             self.broken = True
 
     def close(self, timeout_s: float = 2.0) -> None:

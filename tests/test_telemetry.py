@@ -26,8 +26,8 @@ import pytest
 import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from support import make_sample
 
-from service.sample import CycleSample
 from service.telemetry import client, schema
 from service.telemetry.publisher import ZenohTelemetry
 from service.telemetry.session import (
@@ -54,29 +54,6 @@ def free_port() -> int:
         port = int(s.getsockname()[1])
     assert port != 7447
     return port
-
-
-def make_sample(seq: int, t_s: float, n_joints: int = len(JOINTS), nodes: int = NODES) -> CycleSample:
-    q = np.full(n_joints, math.sin(t_s))
-    return CycleSample(
-        seq=seq,
-        t_s=t_s,
-        q_d_rad=q,
-        q_rad=q * 0.99,
-        e_rad=q * 0.01,
-        r_rad_s=q * 2.0,
-        tau_cmd_nm=q * 3.0,
-        tau_est_nm=q * 2.9,
-        current_cmd_a=q * 0.1,
-        w_z=np.full((n_joints, nodes), seq * 1e-3),
-        w_d=np.full((n_joints, nodes), -seq * 1e-3),
-        u_robust_nm=q * 0.5,
-        u_adaptive_nm=q * 0.25,
-        period_s=1e-3,
-        compute_latency_s=1e-4,
-        deadline_missed=seq % 7 == 0,
-        enabled=seq % 2 == 0,
-    )
 
 
 def wait_until(pred: Callable[[], bool], timeout_s: float, what: str) -> None:

@@ -29,18 +29,22 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, overrides)
     b = cfg.bus
     try:
-        config = HubConfig(
-            host=b.host,
-            port=b.port,
-            channel=b.channel,
-            bitrate_bps=b.bitrate_bps,
-            join=JoinPolicy.parse(args.join),
-            allow_remote=args.allow_remote,
-        )
-        config.check()
+        join = JoinPolicy.parse(args.join)
     except ValueError as exc:
-        err = "--allow-remote" if "--allow-remote" in str(exc) else "--join"
-        console(sys.stderr).print(f"mrm-hil bus: {err}: {exc}" if err == "--join" else f"mrm-hil bus: {exc}")
+        console(sys.stderr).print(f"mrm-hil bus: --join: {exc}")
+        return 2
+    config = HubConfig(
+        host=b.host,
+        port=b.port,
+        channel=b.channel,
+        bitrate_bps=b.bitrate_bps,
+        join=join,
+        allow_remote=args.allow_remote,
+    )
+    try:
+        config.check()
+    except ValueError as exc:  # a non-loopback host without --allow-remote (the message says so)
+        console(sys.stderr).print(f"mrm-hil bus: {exc}")
         return 2
     enter_realtime("mrm-hil bus", args.rt_priority, cfg.realtime.bus_priority, cfg.realtime.lock_memory)
     out = console()

@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from service.sample import CycleSample
 from service.telemetry.ring import Field, RowLayout
+from service.telemetry.schema import JOINT_FIELDS, WEIGHT_FIELDS
 
 SCALARS = (
     "seq",
@@ -26,18 +27,8 @@ SCALARS = (
     "enabled",
     "missing_mask",
 )
-PER_JOINT = (
-    "q_d_rad",
-    "q_rad",
-    "e_rad",
-    "r_rad_s",
-    "tau_cmd_nm",
-    "tau_est_nm",
-    "current_cmd_a",
-    "u_robust_nm",
-    "u_adaptive_nm",
-)
-PER_NODE = ("w_z", "w_d")
+PER_JOINT = JOINT_FIELDS  # the ring carries what the wire carries, in the same order
+PER_NODE = WEIGHT_FIELDS
 
 
 def sample_layout(n_joints: int, nodes: int) -> RowLayout:
