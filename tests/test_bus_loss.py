@@ -123,7 +123,11 @@ def test_hub_killed_and_restarted_under_the_daemon(tmp_path: Path, enabled: bool
             assert _ctl(client, "clear")["ok"]  # the modules latched WATCHDOG while their bus was gone
             wait_until(lambda: _ctl(client, "status")["state"] == "disabled", 10, "cleared")
             assert _ctl(client, "enable")["ok"]
-            wait_until(lambda: _ctl(client, "status")["state"] == "enabled", 10, "enabled again")
+            wait_until(
+                lambda: _ctl(client, "status")["state"] == "enabled",
+                10,
+                "enabled again:\n" + "\n".join(run.lines),
+            )
         else:
             assert not run.said("→ enabled: bus") and run.lines.count("[state] disabled → enabled") <= 1
         assert run.stop() == 0, "\n".join(run.lines[-30:])

@@ -12,6 +12,7 @@ Two time sources:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import threading
 import time
@@ -277,9 +278,22 @@ class Emulator:
         return n
 
     # -- foreground runs -----------------------------------------------------------------------
-    def run(self, stop: threading.Event, on_second: Callable[[Emulator], None] | None = None) -> None:
-        """Serve until `stop` is set; `sync` blocks on frames, `wall` follows the monotonic clock."""
+    def run(
+        self,
+        stop: threading.Event,
+        on_second: Callable[[Emulator], None] | None = None,
+        reopen: Callable[[], can.BusABC | None] | None = None,
+        on_bus: Callable[[str], None] | None = None,
+    ) -> None:
+        """Serve until `stop` is set; `sync` blocks on frames, `wall` follows the monotonic clock.
+
+        In wall time with `reopen` (a new bus, or None when it cannot be opened yet), a lost bus
+        does not stop the modules: physics and firmware run on, as on hardware whose cable was
+        pulled (an ENABLED module's watchdog trips after 20 ms), their frames are counted as send
+        errors, and the bus is reopened with backoff 0.1 … 3.2 s; `on_bus` hears "lost: why"/"back".
+        """
         next_report = time.monotonic() + 1.0
+        lost_retry_s, retry_at = 0.0, 0.0
         wall0, sim0 = time.monotonic(), self.now_s
         step_s = self.arm.step_s
         last = wall0
@@ -293,7 +307,29 @@ class Emulator:
                 # Wait for a frame until the next physics step is due, so the physics is never a
                 # whole step behind when a SYNC arrives: the reply then needs no catch-up first.
                 due = wall0 + (self.now_s - sim0) + step_s
-                msg = self.bus.recv(timeout=max(due - time.monotonic(), 0.0))
+                if lost_retry_s and time.monotonic() >= retry_at:
+                    bus = reopen() if reopen is not None else None
+                    if bus is None:
+                        lost_retry_s = min(2 * lost_retry_s, 3.2)
+                        retry_at = time.monotonic() + lost_retry_s
+                    else:
+                        self.bus, lost_retry_s = bus, 0.0
+                        if on_bus is not None:
+                            on_bus("back")
+                try:
+                    if lost_retry_s:  # no bus: keep the physics clock, nothing to read
+                        time.sleep(max(due - time.monotonic(), 0.0))
+                        msg = None
+                    else:
+                        msg = self.bus.recv(timeout=max(due - time.monotonic(), 0.0))
+                except (can.CanError, OSError) as exc:
+                    if reopen is None:
+                        raise
+                    with contextlib.suppress(Exception):
+                        self.bus.shutdown()
+                    lost_retry_s, retry_at, msg = 0.1, time.monotonic() + 0.1, None
+                    if on_bus is not None:
+                        on_bus(f"lost: {exc}")
                 until = time.monotonic()
                 bus_s = None if msg is None else self.bus_time_s(msg)
                 if bus_s is not None:

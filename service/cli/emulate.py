@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import signal
 import threading
+from collections.abc import Callable
 from types import FrameType
 
 import can
@@ -14,7 +15,7 @@ from drivers.bus import BusOpenError, open_bus
 from drivers.console import console
 from service.cli import enter_realtime
 from service.cli.sim import configured_faults, make_emulator
-from service.config import MrmConfig, load_config
+from service.config import load_config
 from service.rtsched import quiet_gc
 from virtual_bus.arm import load_truth
 from virtual_bus.emulator import Emulator
@@ -62,15 +63,28 @@ def main(args: argparse.Namespace) -> int:
     )
     emu.boot()
     quiet_gc()
+
+    def reopen() -> can.BusABC | None:
+        try:
+            return open_bus(cfg.bus.to_bus_config())
+        except BusOpenError:
+            return None
+
+    def on_bus(event: str) -> None:
+        if event == "back":
+            console().print("mrm-hil emulate: bus back; the modules ran on meanwhile")
+        else:
+            console().print(f"mrm-hil emulate: bus {event.replace(': ', ' (', 1)}); reconnecting")
+
     try:
         while not stop.is_set():
             try:
-                emu.run(stop, on_second=_status)
-            except (can.CanError, OSError) as exc:  # the hub died, the interface went down
-                console().print(f"mrm-hil emulate: bus lost ({exc}); reconnecting")
-                emu.bus = _reconnect(cfg, emu.bus, stop)
+                emu.run(stop, on_second=_status, reopen=reopen, on_bus=on_bus)
+            except (can.CanError, OSError) as exc:  # sync time: no clock to run on, wait for the bus
+                on_bus(f"lost: {exc}")
+                emu.bus = _reconnect(emu.bus, reopen, stop)
                 if not stop.is_set():
-                    console().print("mrm-hil emulate: bus back; the modules kept their state")
+                    on_bus("back")
     finally:
         emu.arm.close()
         emu.bus.shutdown()
@@ -78,14 +92,14 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reconnect(cfg: MrmConfig, old: can.BusABC, stop: threading.Event) -> can.BusABC:
+def _reconnect(old: can.BusABC, reopen: Callable[[], can.BusABC | None], stop: threading.Event) -> can.BusABC:
     """Reopen the bus with exponential backoff (0.1 s … 3.2 s) until it opens or we are stopped."""
     with contextlib.suppress(Exception):
         old.shutdown()
     backoff_s = 0.1
     while not stop.wait(backoff_s):
-        try:
-            return open_bus(cfg.bus.to_bus_config())
-        except BusOpenError:
-            backoff_s = min(2 * backoff_s, 3.2)
+        bus = reopen()
+        if bus is not None:
+            return bus
+        backoff_s = min(2 * backoff_s, 3.2)
     return old
