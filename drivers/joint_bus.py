@@ -3,7 +3,9 @@
 SYNC out, FEEDBACK in until a deadline, CURRENT_CMD out. A module that did not
 answer is reported missing; its value is never invented or carried over. FEEDBACK
 carries the sequence of the SYNC it was latched at (protocol v2), so a late reply to an
-earlier SYNC is counted as stale and never read as this cycle's sample.
+earlier SYNC is counted as stale and never read as this cycle's sample, but it still shows
+that the module is there: `silent_nodes` are those that sent no FEEDBACK at all since the
+last readout, which is what the "no FEEDBACK for 3 cycles" rule counts.
 """
 
 from __future__ import annotations
@@ -54,8 +56,9 @@ class CycleReadout:
     sync_sent_s: float
     motor_counts: list[int | None]
     link_counts: list[int | None]
-    missing_nodes: tuple[int, ...]
+    missing_nodes: tuple[int, ...]  # no FEEDBACK for this SYNC within the window
     events: list[DeviceFrame] = field(default_factory=list)  # STATUS / EMCY / ANNOUNCE seen meanwhile
+    silent_nodes: tuple[int, ...] = ()  # missing, and no late FEEDBACK either since the last readout
 
     @property
     def complete(self) -> bool:
@@ -105,6 +108,7 @@ class JointBus:
         self._motor = [Unwrapper() for _ in self.modules]
         self._link = [Unwrapper() for _ in self.modules]
         self.counters = BusCounters()
+        self._heard = [False] * len(self.modules)  # a late FEEDBACK came since the last readout
         self.pending_events: list[DeviceFrame] = []
         self.other_master: list[str] = []  # host frames someone else sent, described (drained by the loop)
         self.failure: str | None = None  # why the bus stopped working (OSError, EOF); reset on replace_bus
@@ -228,6 +232,7 @@ class JointBus:
             frame = self._classify(msg)
             if isinstance(frame, Feedback):
                 self.counters.stale_feedback += 1
+                self._heard[self._index[frame.node]] = True
             elif frame is not None:
                 self.pending_events.append(frame)
 
@@ -273,6 +278,7 @@ class JointBus:
                 i = self._index[frame.node]
                 if frame.seq != self._seq:
                     self.counters.stale_feedback += 1
+                    self._heard[i] = True
                     continue
                 if motor[i] is not None:
                     self.counters.duplicate_feedback += 1
@@ -284,7 +290,17 @@ class JointBus:
             else:
                 events.append(frame)
         missing = tuple(m.node for m, c in zip(self.modules, motor, strict=True) if c is None)
-        return CycleReadout(self._seq, self._sync_sent_s, motor, link, missing, events)
+        silent: tuple[int, ...] = ()
+        if missing:
+            silent = tuple(
+                m.node
+                for m, c, h in zip(self.modules, motor, self._heard, strict=True)
+                if c is None and not h
+            )
+            self._heard = [False] * n
+        elif any(self._heard):
+            self._heard = [False] * n
+        return CycleReadout(self._seq, self._sync_sent_s, motor, link, missing, events, silent)
 
     # -- discovery -------------------------------------------------------------------------
     def discover(self, timeout_s: float = 0.5) -> dict[int, Announce]:

@@ -97,7 +97,14 @@ class LoopSection(Strict):
         description="FEEDBACK is awaited until this fraction of the period; the rest is for compute",
     )
     missing_cycles_limit: int = Field(
-        3, ge=1, le=100, description="consecutive cycles without FEEDBACK → fault"
+        3, ge=1, le=100, description="consecutive cycles without any FEEDBACK from a node → fault"
+    )
+    late_cycles_limit: int = Field(
+        10,
+        ge=1,
+        le=100,
+        description="consecutive cycles whose FEEDBACK came only after the window (held currents) → fault; "
+        "10 = half the modules' 20 ms watchdog",
     )
     send_error_limit: int = Field(10, ge=1, le=10_000, description="consecutive send errors → fault")
     status_every: int = Field(

@@ -90,7 +90,9 @@ def build_loop(
         make_configured_controller(cfg, controller),
         estimator,
         SineTrajectory.from_params(cfg.trajectory),
-        Safety(joint_limits(cfg), cfg.loop.missing_cycles_limit, cfg.loop.period_s),
+        Safety(
+            joint_limits(cfg), cfg.loop.missing_cycles_limit, cfg.loop.period_s, cfg.loop.late_cycles_limit
+        ),
         clock,
         torque_constant_nm_per_a=[m.torque_constant_nm_per_a for m in cfg.modules],
         sink=sink,

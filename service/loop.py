@@ -395,7 +395,7 @@ class ControlLoop:
         if self.bus.counters.consecutive_send_errors >= self.send_error_limit:
             errors = self.bus.counters.consecutive_send_errors
             return self._bus_lost(f"the bus refused {errors} frames in a row", readout)
-        violations = self.safety.feedback(readout.missing_nodes)
+        violations = self.safety.feedback(readout.missing_nodes, readout.silent_nodes)
         violations += self._module_events(readout.events)
         violations += self._unconfirmed_enable()
         self._guard()
@@ -457,7 +457,7 @@ class ControlLoop:
             if latched:  # a module latched in FAULT: the robot is not ready, whatever we last asked
                 self.fault(latched)
             for v in violations:  # report, do not fault a disabled robot
-                if v.cause is Cause.FEEDBACK_MISSING:
+                if v.cause in (Cause.FEEDBACK_MISSING, Cause.FEEDBACK_LATE):
                     self._emit(EventKind.WARNING, f"node {v.node}: {v.detail}", node=v.node, cause=v.cause)
         if self.state is RobotState.ENABLED:
             self.bus.write_currents(current)  # a refused send shows as a lost bus at the next cycle

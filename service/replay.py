@@ -146,7 +146,9 @@ class _Replayer:
             [m.link_bits for m in cfg.modules],
         )
         self.trajectory = SineTrajectory.from_params(cfg.trajectory)
-        self.safety = Safety(joint_limits(cfg), cfg.loop.missing_cycles_limit, cfg.loop.period_s)
+        self.safety = Safety(
+            joint_limits(cfg), cfg.loop.missing_cycles_limit, cfg.loop.period_s, cfg.loop.late_cycles_limit
+        )
         self.unwrap_motor = [Unwrapper() for _ in self.nodes]
         self.unwrap_link = [Unwrapper() for _ in self.nodes]
         self.zero = np.zeros(self.n)
@@ -165,6 +167,8 @@ class _Replayer:
         self.frames = 0
         self.enables = 0
         self.late_feedback = 0
+        self.heard_now = [False] * self.n  # a late FEEDBACK per node, for this cycle's silence rule
+        self.heard_next = [False] * self.n  # ... and for the next cycle's
         self.daemon_faults = 0
         self.malformed = 0
         self.other = 0
@@ -207,6 +211,9 @@ class _Replayer:
             i = self.index[frame.node]
             if cycle is None or cycle.commands_seen or cycle.motor[i] is not None or frame.seq != cycle.seq:
                 self.late_feedback += 1
+                # the module is there: the daemon saw this frame in this cycle's collect, or (after
+                # the commands) in the next cycle's drain
+                (self.heard_next if cycle is None or cycle.commands_seen else self.heard_now)[i] = True
                 return cycle
             cycle.motor[i] = self.unwrap_motor[i].update(frame.motor_count)
             cycle.link[i] = self.unwrap_link[i].update(frame.link_count)
@@ -254,7 +261,13 @@ class _Replayer:
     def finish(self, cycle: _Cycle) -> None:
         missing = tuple(node for node, c in zip(self.nodes, cycle.motor, strict=True) if c is None)
         complete = not missing
-        violations = self.safety.feedback(missing)
+        silent = tuple(
+            node
+            for node, c, heard in zip(self.nodes, cycle.motor, self.heard_now, strict=True)
+            if c is None and not heard
+        )
+        self.heard_now, self.heard_next = self.heard_next, [False] * self.n
+        violations = self.safety.feedback(missing, silent)
         # The daemon zeroed its output and disabled inside this cycle (fault()): exactly one
         # CURRENT_CMD set (the zeros) and then DISABLE. A requested disable/shutdown sends the
         # cycle's real set first, then zeros, then DISABLE.

@@ -39,6 +39,7 @@ class Cause(enum.StrEnum):
     VELOCITY = "velocity"
     ENCODER = "encoder"
     FEEDBACK_MISSING = "feedback_missing"
+    FEEDBACK_LATE = "feedback_late"
     MODULE_FAULT = "module_fault"
     MODULE_RESET = "module_reset"
     MODULE_NOT_ENABLED = "module_not_enabled"
@@ -60,36 +61,68 @@ class SafetyVerdict:
 
 
 class Safety:
+    """Two FEEDBACK rules, because a module can be gone or merely late:
+
+    - `missing_cycles_limit` (3) cycles in a row with no FEEDBACK at all from a node: the module,
+      its cable or the bus is gone (`feedback_missing`);
+    - `late_cycles_limit` (10) cycles in a row with no FEEDBACK inside the window (replies came,
+      but after it): the loop has run that long on held currents (`feedback_late`).
+    A hiccup of two or three periods somewhere in the chain (the replies then come in a burst,
+    late) is ridden out on held currents; a module answering consistently late is not.
+    """
+
     def __init__(
-        self, limits: Sequence[JointLimits], missing_cycles_limit: int = 3, period_s: float = math.inf
+        self,
+        limits: Sequence[JointLimits],
+        missing_cycles_limit: int = 3,
+        period_s: float = math.inf,
+        late_cycles_limit: int | None = None,
     ) -> None:
         self.limits = tuple(limits)
         self.missing_cycles_limit = missing_cycles_limit
+        self.late_cycles_limit = missing_cycles_limit if late_cycles_limit is None else late_cycles_limit
         # a jump is never judged over more than the FEEDBACK gap the loop tolerates: a long stall
         # must not excuse any jump
-        self.max_jump_window_s = missing_cycles_limit * period_s
+        self.max_jump_window_s = max(missing_cycles_limit, self.late_cycles_limit) * period_s
         self._limit_list = [lim.current_limit_a for lim in self.limits]
-        self._missing = [0] * len(self.limits)
+        self.reset_feedback()
         self._prev_counts: tuple[list[int], list[int]] | None = None
 
     def reset(self) -> None:
-        self._missing = [0] * len(self.limits)
+        self.reset_feedback()
         self._prev_counts = None
 
-    def feedback(self, missing_nodes: Sequence[int]) -> list[Violation]:
-        """Count consecutive missing FEEDBACK per node; a violation at the limit."""
+    def reset_feedback(self) -> None:
+        n = len(self.limits)
+        self._silent, self._late, self._late_told = [0] * n, [0] * n, [False] * n
+
+    def feedback(
+        self, missing_nodes: Sequence[int], silent_nodes: Sequence[int] | None = None
+    ) -> list[Violation]:
+        """Count, per node, cycles in a row without FEEDBACK in the window (`missing_nodes`) and
+        without any FEEDBACK at all (`silent_nodes`, default: the missing ones); a violation at
+        either limit."""
         out: list[Violation] = []
+        if not missing_nodes:
+            if any(self._late):
+                self.reset_feedback()
+            return out
+        silent = missing_nodes if silent_nodes is None else silent_nodes
         for i, lim in enumerate(self.limits):
-            if lim.node in missing_nodes:
-                self._missing[i] += 1
-                if self._missing[i] == self.missing_cycles_limit:
-                    out.append(
-                        Violation(
-                            lim.node, Cause.FEEDBACK_MISSING, f"no FEEDBACK for {self._missing[i]} cycles"
-                        )
-                    )
-            else:
-                self._missing[i] = 0
+            late = lim.node in missing_nodes
+            self._late[i] = self._late[i] + 1 if late else 0
+            self._silent[i] = self._silent[i] + 1 if late and lim.node in silent else 0
+            if self._silent[i] == self.missing_cycles_limit:
+                out.append(
+                    Violation(lim.node, Cause.FEEDBACK_MISSING, f"no FEEDBACK for {self._silent[i]} cycles")
+                )
+            elif self._silent[i] == 0 and self._late[i] >= self.late_cycles_limit and not self._late_told[i]:
+                # replies keep coming, after the window (a silent node is the rule above's)
+                self._late_told[i] = True
+                detail = f"no FEEDBACK in its window for {self._late[i]} cycles (replies late)"
+                out.append(Violation(lim.node, Cause.FEEDBACK_LATE, detail))
+            if not late:
+                self._late_told[i] = False
         return out
 
     def encoders(

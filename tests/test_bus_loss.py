@@ -24,7 +24,8 @@ PY = [sys.executable, "-m", "service.cli"]
 # Holding position with a soft PD and tolerant timing: this test is about the bus, not the floor.
 CALM = [
     "--controller", "pd", "--set", "controller.pd.lambda_=30", "--set", "trajectory.amplitude_deg=[0.0, 0.0]",
-    "--set", "loop.missing_cycles_limit=100", "--set", "loop.enable_confirm_s=1.0",
+    "--set", "loop.missing_cycles_limit=100", "--set", "loop.late_cycles_limit=100",
+    "--set", "loop.enable_confirm_s=1.0",
 ]  # fmt: skip
 
 

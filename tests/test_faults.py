@@ -25,7 +25,7 @@ from service.cli.sim import Sim, make_emulator
 from service.config import load_config
 from service.loop import RobotState
 from service.recording import RecordingSink
-from service.safety import JointLimits, Safety, Violation
+from service.safety import Cause, JointLimits, Safety, Violation
 from virtual_bus.faults import Fault, FlakyBus, storm_frame
 from virtual_bus.hub import HubConfig, HubThread
 
@@ -115,12 +115,43 @@ def _cycles_with_delayed_feedback(cycles: int, **fault: float) -> tuple[int, int
 
 def test_feedback_later_than_a_period_is_never_taken_for_the_next_cycles_reply() -> None:
     """FEEDBACK carries the seq of its SYNC (protocol v2): replies consistently 1.5 periods late
-    are all stale, every cycle misses node 2, and the 3-cycle rule faults the robot. (In protocol
-    v1 they passed as the next cycle's sample: an estimate one cycle old, unnoticed.)"""
-    missing, stale, state = _cycles_with_delayed_feedback(5, delay_s=1.5e-3)
+    are all stale, every cycle misses node 2, and the late rule (10 cycles) faults the robot. (In
+    protocol v1 they passed as the next cycle's sample: an estimate one cycle old, unnoticed.)"""
+    missing, stale, state = _cycles_with_delayed_feedback(9, delay_s=1.5e-3)
+    assert state is RobotState.ENABLED  # late, not gone: the module is still there
+    missing, stale, state = _cycles_with_delayed_feedback(10, delay_s=1.5e-3)
     assert state is RobotState.FAULT
-    assert missing == 5  # not one of them was taken for a fresh sample
+    assert missing == 10  # not one of them was taken for a fresh sample
     assert stale >= 2
+
+
+def test_a_burst_of_three_late_replies_is_ridden_out_not_taken_for_a_dead_module() -> None:
+    """A hiccup of two or three periods somewhere in the chain: three replies in a row come after
+    their window, in a burst. Three cycles without a fresh sample, but not without FEEDBACK: the
+    loop holds its currents and goes on (before, the 3-cycle rule read this as a lost module)."""
+    missing, stale, state = _cycles_with_delayed_feedback(30, duration_s=2.5e-3, delay_s=2.2e-3)
+    assert missing == 3
+    assert stale == 3
+    assert state is RobotState.ENABLED
+
+
+def test_a_silent_module_faults_at_three_cycles_a_late_one_at_five() -> None:
+    lim = JointLimits("j", 1, 1.0, -1.0, 1.0, 1.0)
+    for pattern, cause, at in (
+        ("SSS", Cause.FEEDBACK_MISSING, 3),  # S: no FEEDBACK at all
+        ("LLLLL", Cause.FEEDBACK_LATE, 5),  # L: FEEDBACK, but after the window
+        ("LSLSL", Cause.FEEDBACK_LATE, 5),  # never 3 silent in a row, never a fresh sample
+        ("LLSSS", Cause.FEEDBACK_MISSING, 5),
+    ):
+        safety = Safety([lim], missing_cycles_limit=3, period_s=1e-3, late_cycles_limit=5)
+        seen = []
+        for k, c in enumerate(pattern, 1):
+            for v in safety.feedback([1], [1] if c == "S" else []):
+                seen.append((k, v.cause))
+        assert seen == [(at, cause)], pattern
+    safety = Safety([lim], missing_cycles_limit=3, period_s=1e-3, late_cycles_limit=5)
+    for c in "LLLLFLLLL":  # F: a fresh sample resets both counts
+        assert safety.feedback([] if c == "F" else [1], []) == []
 
 
 def test_a_short_delay_burst_is_tolerated() -> None:
@@ -354,6 +385,8 @@ def _daemon(port: int, *extra: str) -> subprocess.Popen[str]:
             "trajectory.amplitude_deg=[0.0, 0.0]",
             "--set",
             "loop.missing_cycles_limit=100",
+            "--set",
+            "loop.late_cycles_limit=100",
             "--set",
             "loop.enable_confirm_s=1.0",  # the emulator here is a thread of the (unprioritised) test
             *extra,
