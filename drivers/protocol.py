@@ -28,6 +28,15 @@ CURRENT_SCALE_A = 1e-4  # i16 current in 0.1 mA
 GEAR_RATIO_SCALE = 100  # u16 gear ratio x 100
 TORQUE_CONSTANT_SCALE_NM_PER_A = 1e-4  # u16 in 1e-4 Nm/A
 SEQ_MODULO = 1 << 16
+
+
+class TimeSource(enum.StrEnum):
+    """What moves a simulated module's time on (the emulator's `time_source`)."""
+
+    SYNC = "sync"  # one control period per SYNC: lockstep, deterministic, as fast as the CPU allows
+    WALL = "wall"  # the monotonic clock, as on hardware: hardware-in-the-loop runs
+
+
 COUNT_BITS = 24  # FEEDBACK carries each encoder count as a wrapping i24
 COUNT_MODULO = 1 << COUNT_BITS
 FAULT_WORD_MASK = 0xFFFF  # the u16 fault word; bits the FaultFlag enum does not name are reserved

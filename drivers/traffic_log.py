@@ -123,9 +123,11 @@ class LoggingBus(can.BusABC):
         return self._inner
 
     def __getattr__(self, name: str) -> Any:
-        # Only reached for names this class and BusABC do not define.
+        # Only reached for names this class and BusABC do not define. Never a way to move frames:
+        # a forwarded batch send (the socketcand client's `send_frames`) left every CURRENT_CMD
+        # of a hub run out of its log.
         inner = self.__dict__.get("_inner")
-        if inner is None or name.startswith("__"):
+        if inner is None or name.startswith(("__", "send", "recv", "_recv", "_send")):
             raise AttributeError(name)
         return getattr(inner, name)
 
@@ -166,6 +168,21 @@ class LoggingBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._inner.send(msg, timeout)
         self._log(msg, False, time.time())
+
+    def send_frames(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        """A cycle's 11-bit data frames: in one write where the inner bus can, each one logged."""
+        frames = list(frames)
+        batch = getattr(self._inner, "send_frames", None)
+        if batch is not None:
+            batch(frames)
+            now = time.time()
+            for arbitration_id, data in frames:
+                self._log(
+                    can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False), False, now
+                )
+            return
+        for arbitration_id, data in frames:
+            self.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self._inner.recv(timeout)

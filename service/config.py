@@ -17,7 +17,7 @@ from drivers.bus import BusConfig
 from drivers.busload import cycle_time_s
 from drivers.identity import ModuleIdentity
 from drivers.joint_bus import ModuleSpec
-from drivers.protocol import CURRENT_SCALE_A, MAX_NODE_ID
+from drivers.protocol import CURRENT_SCALE_A, MAX_NODE_ID, TimeSource
 from drivers.socketcand import DEFAULT_PORT
 from drivers.tomlconf import ConfigError, apply_overrides, format_validation_error, load_toml
 from service.controllers import NAMES
@@ -182,7 +182,7 @@ class TelemetrySection(Strict):
 
 class EmulatorSection(Strict):
     truth: str = "mrm2-emulator.toml"
-    time_source: Literal["sync", "wall"] = "sync"
+    time_source: TimeSource = TimeSource.SYNC
     seed: int = Field(1, ge=0, le=2**32 - 1)
     nodes: list[int] | None = Field(
         None, min_length=1, description="emulate only these node IDs (default: all modules; [] is an error)"

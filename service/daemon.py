@@ -22,8 +22,9 @@ from service.clock import Clock, LockstepClock, RealtimeClock
 from service.config import MrmConfig
 from service.controllers import make_controller
 from service.controllers.base import Controller, PlantModel
+from service.cycle import CycleCore
 from service.estimator import Estimator
-from service.loop import ControlLoop, LoopEvent
+from service.loop import ControlLoop, LoopEvent, LoopSettings
 from service.safety import JointLimits, Safety
 from service.sample import TelemetrySink
 from service.trajectory import SineTrajectory
@@ -62,6 +63,46 @@ def joint_limits(cfg: MrmConfig) -> list[JointLimits]:
     ]
 
 
+def build_core(cfg: MrmConfig, controller: str | Controller | None = None) -> CycleCore:
+    """The cycle step for `cfg`: what `run` and `replay` both compute each cycle."""
+    law = (
+        make_configured_controller(cfg, controller)
+        if controller is None or isinstance(controller, str)
+        else controller
+    )
+    estimator = Estimator(
+        cfg.estimator,
+        plant_model(cfg),
+        [m.motor_counts_per_rev for m in cfg.modules],
+        [m.link_bits for m in cfg.modules],
+    )
+    loop = cfg.loop
+    return CycleCore(
+        law,
+        estimator,
+        SineTrajectory.from_params(cfg.trajectory),
+        Safety(joint_limits(cfg), loop.missing_cycles_limit, loop.period_s, loop.late_cycles_limit),
+        torque_constant_nm_per_a=[m.torque_constant_nm_per_a for m in cfg.modules],
+        period_s=loop.period_s,
+        approach_threshold_rad=math.radians(loop.approach_threshold_deg),
+        approach_speed_rad_s=loop.approach_speed_rad_s,
+    )
+
+
+def loop_settings(cfg: MrmConfig, *, realtime: bool) -> LoopSettings:
+    """`[loop]` as the supervisor's settings; GC/GIL control and the warm-up only in real time."""
+    loop = cfg.loop
+    return LoopSettings(
+        send_error_limit=loop.send_error_limit,
+        feedback_deadline_fraction=loop.feedback_deadline_fraction,
+        enable_confirm_cycles=max(1, math.ceil(loop.enable_confirm_s / loop.period_s)),
+        enable_warmup_cycles=round(loop.enable_warmup_s / loop.period_s) if realtime else 0,
+        bus_guard=loop.bus_guard,
+        gc_control=realtime,
+        gil_switch_interval_s=loop.gil_switch_interval_s if realtime else None,
+    )
+
+
 def build_loop(
     cfg: MrmConfig,
     bus: can.BusABC,
@@ -72,43 +113,22 @@ def build_loop(
     controller: str | None = None,
     on_event: Callable[[LoopEvent], None] | None = None,
     reopen_bus: Callable[[], can.BusABC] | None = None,
+    commands: Callable[[ControlLoop], None] | None = None,
 ) -> ControlLoop:
     period = cfg.loop.period_s
     if clock is None:
         clock = (
             LockstepClock(period) if cfg.loop.clock == "lockstep" else RealtimeClock(period, cfg.loop.spin_s)
         )
-    joint_bus = JointBus(bus, [m.spec() for m in cfg.modules], pump=pump)
-    estimator = Estimator(
-        cfg.estimator,
-        plant_model(cfg),
-        [m.motor_counts_per_rev for m in cfg.modules],
-        [m.link_bits for m in cfg.modules],
-    )
     return ControlLoop(
-        joint_bus,
-        make_configured_controller(cfg, controller),
-        estimator,
-        SineTrajectory.from_params(cfg.trajectory),
-        Safety(
-            joint_limits(cfg), cfg.loop.missing_cycles_limit, cfg.loop.period_s, cfg.loop.late_cycles_limit
-        ),
+        JointBus(bus, [m.spec() for m in cfg.modules], pump=pump),
+        build_core(cfg, controller),
         clock,
-        torque_constant_nm_per_a=[m.torque_constant_nm_per_a for m in cfg.modules],
+        loop_settings(cfg, realtime=isinstance(clock, RealtimeClock)),
         sink=sink,
-        send_error_limit=cfg.loop.send_error_limit,
-        feedback_deadline_fraction=cfg.loop.feedback_deadline_fraction,
         on_event=on_event,
-        gc_control=isinstance(clock, RealtimeClock),
         reopen_bus=reopen_bus,
-        approach_threshold_rad=math.radians(cfg.loop.approach_threshold_deg),
-        approach_speed_rad_s=cfg.loop.approach_speed_rad_s,
-        gil_switch_interval_s=cfg.loop.gil_switch_interval_s if isinstance(clock, RealtimeClock) else None,
-        enable_confirm_cycles=max(1, math.ceil(cfg.loop.enable_confirm_s / period)),
-        enable_warmup_cycles=round(cfg.loop.enable_warmup_s / period)
-        if isinstance(clock, RealtimeClock)
-        else 0,
-        bus_guard=cfg.loop.bus_guard,
+        commands=commands,
     )
 
 

@@ -10,13 +10,11 @@ from __future__ import annotations
 import contextlib
 import enum
 import gc
-import math
 import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import can
 import numpy as np
@@ -26,12 +24,10 @@ from drivers.identity import IdentityMismatch, check_identity
 from drivers.joint_bus import CycleReadout, JointBus, identity_of
 from drivers.protocol import SEQ_MODULO, FaultFlag, ModuleState, NmtCommand
 from service.clock import Clock
-from service.controllers.base import Controller, JointStates, Reference
-from service.estimator import Estimator, sample_interval_s
-from service.safety import Cause, Safety, Violation
+from service.cycle import CycleCore, Plan
+from service.safety import Cause, Violation
 from service.sample import CycleSample, TelemetrySink
 from service.stats import CycleStats
-from service.trajectory import Approach, through_approach
 
 REOPEN_BACKOFF_MIN_S = 0.1
 REOPEN_BACKOFF_MAX_S = 3.2
@@ -43,12 +39,6 @@ class RobotState(enum.Enum):
     DISABLED = "disabled"
     ENABLED = "enabled"
     FAULT = "fault"
-
-
-class TrajectorySource(Protocol):
-    """Anything with `sample(t_s) -> Reference` (service.trajectory)."""
-
-    def sample(self, t_s: float) -> Reference: ...
 
 
 class EventKind(enum.StrEnum):
@@ -65,44 +55,49 @@ class LoopEvent:
     fields: dict[str, object] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class LoopSettings:
+    """The supervisor's knobs, from `[loop]` (service.daemon.loop_settings builds it)."""
+
+    send_error_limit: int = 10  # consecutive refused sends → bus_lost
+    feedback_deadline_fraction: float = 0.75  # FEEDBACK is awaited until this fraction of the period
+    enable_confirm_cycles: int = 50  # every module must report ENABLED within this many cycles
+    # A requested enable waits until the loop has run this many cycles: measured, the first
+    # replies of a cold chain took 0.86 ms (> the feedback window) and faulted a fresh enable.
+    enable_warmup_cycles: int = 0
+    bus_guard: str = "stop"  # another master on the bus: "stop" (ESTOP) | "warn"
+    gc_control: bool = False  # real time: GC frozen and kept out of the cycle
+    gil_switch_interval_s: float | None = None  # real time: hand the GIL back this fast
+
+
 class ControlLoop:
+    """The supervisor around the cycle core: the robot state machine (enable, disable, fault,
+    clear), module reports and identity, another master, bus recovery with backoff, timing."""
+
     def __init__(
         self,
         joint_bus: JointBus,
-        controller: Controller,
-        estimator: Estimator,
-        trajectory: TrajectorySource,
-        safety: Safety,
+        core: CycleCore,
         clock: Clock,
+        settings: LoopSettings,
         *,
-        torque_constant_nm_per_a: Sequence[float],
         sink: TelemetrySink | None = None,
-        send_error_limit: int,
-        feedback_deadline_fraction: float,
         on_event: Callable[[LoopEvent], None] | None = None,
-        gc_control: bool = False,
         reopen_bus: Callable[[], can.BusABC] | None = None,
-        approach_threshold_rad: float = math.inf,
-        approach_speed_rad_s: float = 0.5,
-        gil_switch_interval_s: float | None = None,
-        enable_confirm_cycles: int = 50,
-        enable_warmup_cycles: int = 0,
-        bus_guard: str = "stop",
+        commands: Callable[[ControlLoop], None] | None = None,
     ) -> None:
         self.bus = joint_bus
-        self.controller = controller
-        self.estimator = estimator
-        self.trajectory = trajectory
-        self.safety = safety
+        self.core = core
+        self.controller = core.controller
+        self.trajectory = core.trajectory
+        self.safety = core.safety
         self.clock = clock
+        self.settings = settings
         self.sink = sink or TelemetrySink()
-        self.kt = np.asarray(torque_constant_nm_per_a, dtype=float)
-        self.n = len(self.kt)
+        self.n = core.n
         self.period_s = clock.period_s
-        self.send_error_limit = send_error_limit
-        self.feedback_window_s = feedback_deadline_fraction * clock.period_s
+        self.feedback_window_s = settings.feedback_deadline_fraction * clock.period_s
         self.on_event = on_event
-        self.gc_control = gc_control
         self.stats = CycleStats()
         self._e_sq = np.zeros(self.n)  # Σ e² over enabled cycles with feedback: tracking RMS at exit
         self._e_max = np.zeros(self.n)
@@ -114,36 +109,26 @@ class ControlLoop:
         self.announces: dict[int, Announce] = {}
         self.identity_errors: dict[int, str] = {}  # node → mismatch message; blocks enabling
         self.cycle = 0
-        self.t_enabled_s = 0.0  # controller time since the last enable
-        self.approach_threshold_rad = approach_threshold_rad
-        self.approach_speed_rad_s = approach_speed_rad_s
-        self.approach: Approach | None = None  # blend into the trajectory after this enable
-        self.gil_switch_interval_s = gil_switch_interval_s
-        self._tau_prev = np.zeros(self.n)
-        self._current_prev = np.zeros(self.n)
         self._enable_requested = False
         self._stop = threading.Event()
         self._zero = np.zeros(self.n)
-        self._last_est: JointStates | None = None
-        self._est_seq = -1  # SYNC seq of the FEEDBACK the estimate was last updated from
-        self._prev_seq = -1  # SYNC seq of the previous cycle: periods between cycles come from it
         self._commands_sent_s = 0.0  # perf_counter time the last command of this cycle left
-        self.commands: Callable[[ControlLoop], None] | None = None  # drains remote commands each cycle
+        self.commands = commands  # drains remote commands at each cycle boundary
         self.reopen_bus = reopen_bus
         self.bus_trouble = False  # faulted because the bus refused frames: try to reopen it
         self._reopen_backoff_s = REOPEN_BACKOFF_MIN_S
         self._reopen_next_s = 0.0
-        self.enable_confirm_cycles = enable_confirm_cycles
-        # A requested enable waits until the loop has run this many cycles: measured, the first
-        # replies of a cold chain took 0.86 ms (> the feedback window) and faulted a fresh enable.
-        self.enable_warmup_cycles = enable_warmup_cycles
-        self.bus_guard = bus_guard  # "stop" | "warn"
         self.unconfirmed: set[int] = set()  # nodes told to ENABLE that have not yet reported ENABLED
         self._confirm_by = 0  # cycle by which every node must have reported ENABLED
         # Until this cycle, reports sent before our last DISABLE / ESTOP / CLEAR may still arrive
         # (ENABLED after a disable, FAULT after a clear): not yet a sign of another master.
         self._in_flight_until = 0
         self._guard_warned_cycle = -(10**9)
+
+    @property
+    def t_enabled_s(self) -> float:
+        """Controller time since the last enable."""
+        return self.core.t_enabled_s
 
     # -- requests (from the CLI or the command API; applied at a cycle boundary) ------------
     def request_enable(self) -> str | None:
@@ -197,7 +182,7 @@ class ControlLoop:
             self.fault(latched)
 
     def _reports_in_flight(self) -> None:
-        self._in_flight_until = self.cycle + self.enable_confirm_cycles
+        self._in_flight_until = self.cycle + self.settings.enable_confirm_cycles
 
     # -- internals ---------------------------------------------------------------------------
     def _emit(self, kind: EventKind, message: str, **fields: object) -> None:
@@ -218,8 +203,7 @@ class ControlLoop:
 
     def _write_zero(self) -> None:
         self.bus.write_currents(self._zero)
-        self._tau_prev[:] = 0.0
-        self._current_prev[:] = 0.0
+        self.core.hold_zero()
 
     def fault(self, violations: Sequence[Violation]) -> None:
         """Zero current to all, DISABLE on the wire, one fault event per cause."""
@@ -277,7 +261,7 @@ class ControlLoop:
     def _unconfirmed_enable(self) -> list[Violation]:
         if not self.unconfirmed or self.state is not RobotState.ENABLED or self.cycle < self._confirm_by:
             return []
-        ms = self.enable_confirm_cycles * self.period_s * 1e3
+        ms = self.settings.enable_confirm_cycles * self.period_s * 1e3
         out = []
         for node in sorted(self.unconfirmed):
             last = self.module_state.get(node, ModuleState.BOOT)
@@ -298,7 +282,7 @@ class ControlLoop:
             return
         more = f" (+{len(seen) - 1} more)" if len(seen) > 1 else ""
         what = f"another master on the bus: {seen[0]}{more}"
-        if self.bus_guard == "warn":
+        if self.settings.bus_guard == "warn":
             if self.cycle - self._guard_warned_cycle >= round(1.0 / self.period_s):  # once a second
                 self._guard_warned_cycle = self.cycle
                 self._emit(EventKind.WARNING, what, cause=Cause.OTHER_MASTER)
@@ -366,37 +350,31 @@ class ControlLoop:
         if (
             self._enable_requested
             and self.state is RobotState.DISABLED
-            and self.cycle >= self.enable_warmup_cycles
+            and self.cycle >= self.settings.enable_warmup_cycles
         ):
             self._enable_requested = False
             for module in self.bus.modules:  # never node 0: an unconfigured module must stay braked
                 self.bus.nmt(NmtCommand.ENABLE, module.node)
             self.unconfirmed = {m.node for m in self.bus.modules}
-            self._confirm_by = self.cycle + self.enable_confirm_cycles
-            self.controller.reset()
-            self.t_enabled_s = 0.0
-            self.approach = Approach.from_position(
-                None if self._last_est is None else self._last_est.q_rad,
-                self.trajectory.sample(0.0),
-                threshold_rad=self.approach_threshold_rad,
-                speed_rad_s=self.approach_speed_rad_s,
-            )
-            how = f", blending in over {self.approach.duration_s:.2f} s" if self.approach else ""
+            self._confirm_by = self.cycle + self.settings.enable_confirm_cycles
+            self.core.on_enable()
+            approach = self.core.approach
+            how = f", blending in over {approach.duration_s:.2f} s" if approach else ""
             self._set_state(RobotState.ENABLED, "enable requested" + how)
         start_s = time.perf_counter()
         # FEEDBACK may come until the window closes; what is left of the period is for compute and commands
         window_end_s = self.clock.deadline_s() - self.period_s + self.feedback_window_s
         self.bus.start_cycle(seq=self.clock.index)
-        plan = self._plan(self.bus.seq)  # while the modules answer: nothing here needs their FEEDBACK
+        # while the modules answer: nothing here needs their FEEDBACK
+        plan = self.core.plan(self.bus.seq, self.state is RobotState.ENABLED)
         readout = self.bus.collect(window_end_s)
         fed_s = time.perf_counter()
         if self.bus.failure is not None:
             return self._bus_lost(self.bus.failure, readout)
-        if self.bus.counters.consecutive_send_errors >= self.send_error_limit:
+        if self.bus.counters.consecutive_send_errors >= self.settings.send_error_limit:
             errors = self.bus.counters.consecutive_send_errors
             return self._bus_lost(f"the bus refused {errors} frames in a row", readout)
-        violations = self.safety.feedback(readout.missing_nodes, readout.silent_nodes)
-        violations += self._module_events(readout.events)
+        violations = self._module_events(readout.events)
         violations += self._unconfirmed_enable()
         self._guard()
         sample = self._compute(readout, violations, plan)
@@ -416,58 +394,24 @@ class ControlLoop:
         self.sink.offer(sample)
         return sample
 
-    def _plan(self, seq: int) -> tuple[float, float, Reference]:
-        """(dt, controller time, reference) of the cycle that SYNC `seq` started."""
-        # a skipped period (a late cycle) advances the SYNC seq, and controller time with it
-        periods = 1 if self._prev_seq < 0 else max((seq - self._prev_seq) % SEQ_MODULO, 1)
-        self._prev_seq = seq
-        t = self.t_enabled_s
-        ref = self.trajectory.sample(t)
-        if self.state is RobotState.ENABLED:
-            ref, self.approach = through_approach(self.approach, ref, t)
-        return periods * self.period_s, t, ref
-
-    def _compute(
-        self, readout: CycleReadout, violations: list[Violation], plan: tuple[float, float, Reference]
-    ) -> CycleSample:
-        dt, t, ref = plan
-        enabled = self.state is RobotState.ENABLED
-        est = self._last_est
-        if readout.complete:
-            motor = [c for c in readout.motor_counts if c is not None]
-            link = [c for c in readout.link_counts if c is not None]
-            interval_s = self._sample_interval_s(readout)
-            violations += self.safety.encoders(motor, link, interval_s)
-            est = self.estimator.update(motor, link, self._tau_prev, interval_s)
-            self._last_est = est
-            self._est_seq = readout.seq
-        tau = self._tau_prev
-        current = self._current_prev
-        if enabled and readout.complete and est is not None and not violations:
-            tau = self.controller.step(t, dt, est, ref)
-            verdict = self.safety.check(est.q_rad, est.dq_rad_s, tau / self.kt)
-            violations += verdict.violations
-            current = verdict.current_a
-            tau = current * self.kt
-        if violations and enabled:
-            self.fault(violations)
-            tau, current = self._zero, self._zero
-        elif violations and self.state is RobotState.DISABLED:
-            latched = [v for v in violations if v.cause in LATCH_WHEN_DISABLED]
+    def _compute(self, readout: CycleReadout, violations: list[Violation], plan: Plan) -> CycleSample:
+        """The shared cycle step, then what only the live loop does: fault, write, say so."""
+        result = self.core.step(readout, plan, self.state is RobotState.ENABLED, violations)
+        if result.violations and self.state is RobotState.ENABLED:
+            self.fault(result.violations)
+        elif result.violations and self.state is RobotState.DISABLED:
+            latched = [v for v in result.violations if v.cause in LATCH_WHEN_DISABLED]
             if latched:  # a module latched in FAULT: the robot is not ready, whatever we last asked
                 self.fault(latched)
-            for v in violations:  # report, do not fault a disabled robot
+            for v in result.violations:  # report, do not fault a disabled robot
                 if v.cause in (Cause.FEEDBACK_MISSING, Cause.FEEDBACK_LATE):
                     self._emit(EventKind.WARNING, f"node {v.node}: {v.detail}", node=v.node, cause=v.cause)
-        if self.state is RobotState.ENABLED:
-            self.bus.write_currents(current)  # a refused send shows as a lost bus at the next cycle
-            self._tau_prev, self._current_prev = tau, current
-            self.t_enabled_s += dt
-        else:
-            self._tau_prev, self._current_prev = self._zero, self._zero
-            tau, current = self._zero, self._zero
+        enabled = self.state is RobotState.ENABLED
+        if enabled:
+            self.bus.write_currents(result.current_a)  # a refused send shows as a lost bus at the next cycle
+        tau, current = self.core.commit(result, plan, enabled)
         self._commands_sent_s = time.perf_counter()
-        return self._sample(readout, est, ref, tau, current)
+        return self.core.sample(self.cycle, readout, result.est, plan.ref, tau, current, enabled)
 
     def _bus_lost(self, why: str, readout: CycleReadout) -> CycleSample:
         """Any failure of the bus is a bus fault: FAULT with cause bus_lost, then reopen with backoff."""
@@ -488,44 +432,13 @@ class ControlLoop:
                 self.clock.index % SEQ_MODULO, time.perf_counter(), [None] * n, [None] * n, nodes
             )
         readout.missing_nodes = nodes
-        sample = self._sample(
-            readout, self._last_est, self.trajectory.sample(self.t_enabled_s), self._zero, self._zero
-        )
+        core = self.core
+        ref = core.trajectory.sample(core.t_enabled_s)
+        enabled = self.state is RobotState.ENABLED
+        sample = core.sample(self.cycle, readout, core.last_est, ref, self._zero, self._zero, enabled)
         self.cycle += 1
         self.sink.offer(sample)
         return sample
-
-    def _sample(
-        self,
-        readout: CycleReadout,
-        est: JointStates | None,
-        ref: Reference,
-        tau: np.ndarray,
-        current: np.ndarray,
-    ) -> CycleSample:
-        nan = np.full(self.n, math.nan)
-        q = est.q_rad.copy() if est is not None else nan
-        ints = self.controller.internals
-        return CycleSample(
-            seq=self.cycle,
-            t_s=self.t_enabled_s,
-            q_d_rad=ref.q_rad.copy(),
-            q_rad=q,
-            e_rad=q - ref.q_rad,
-            r_rad_s=ints.r_rad_s.copy(),
-            tau_cmd_nm=np.array(tau, dtype=float),
-            tau_est_nm=est.tau_fc_nm.copy() if est is not None else nan,
-            current_cmd_a=np.array(current, dtype=float),
-            w_z=ints.w_z.copy(),
-            w_d=ints.w_d.copy(),
-            u_robust_nm=ints.u_robust_nm.copy(),
-            u_adaptive_nm=ints.u_adaptive_nm.copy(),
-            period_s=0.0,
-            compute_latency_s=0.0,
-            deadline_missed=False,
-            missing_nodes=readout.missing_nodes,
-            enabled=self.state is RobotState.ENABLED,
-        )
 
     # -- running -------------------------------------------------------------------------------
     def run(
@@ -535,11 +448,11 @@ class ControlLoop:
         n_cycles = None if duration_s is None else round(duration_s / self.period_s)
         was_enabled = gc.isenabled()
         switch_interval_s = sys.getswitchinterval()
-        if self.gil_switch_interval_s is not None:
+        if self.settings.gil_switch_interval_s is not None:
             # WHY: a telemetry thread encoding a batch holds the GIL; the woken loop thread gets it
             # back only at the next forced switch (5 ms by default, five control periods).
-            sys.setswitchinterval(self.gil_switch_interval_s)
-        if self.gc_control:
+            sys.setswitchinterval(self.settings.gil_switch_interval_s)
+        if self.settings.gc_control:
             gc.collect()
             gc.freeze()
             gc.disable()
@@ -549,17 +462,13 @@ class ControlLoop:
                 sample = self.run_once()
                 if on_cycle is not None:
                     on_cycle(sample)
-                if self.gc_control and self.cycle % 1000 == 0:
+                if self.settings.gc_control and self.cycle % 1000 == 0:
                     gc.collect(0)  # young generation only, between cycles
         finally:
             sys.setswitchinterval(switch_interval_s)
-            if self.gc_control and was_enabled:
+            if self.settings.gc_control and was_enabled:
                 gc.unfreeze()
                 gc.enable()
-
-    def _sample_interval_s(self, readout: CycleReadout) -> float:
-        periods = (readout.seq - self._est_seq) % SEQ_MODULO
-        return sample_interval_s(self.period_s, first=self._est_seq < 0, periods=periods)
 
     def tracking_summary(self) -> dict[str, object]:
         """Tracking RMS and max per joint [deg] over the enabled cycles so far."""

@@ -32,15 +32,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.codec import CurrentCmd, Feedback, Nmt, ProtocolError, Sync, decode_frame
-from drivers.protocol import CURRENT_SCALE_A, SEQ_MODULO, NmtCommand
+from drivers.joint_bus import CycleReadout
+from drivers.protocol import CURRENT_SCALE_A, NmtCommand
 from drivers.traffic_log import read_frames
 from drivers.unwrap import Unwrapper
 from service.config import MrmConfig
-from service.controllers.base import Controller, JointStates
-from service.daemon import joint_limits, make_configured_controller, plant_model
-from service.estimator import Estimator, sample_interval_s
-from service.safety import Safety
-from service.trajectory import Approach, SineTrajectory, through_approach
+from service.controllers.base import Controller
+from service.daemon import build_core, make_configured_controller
+from service.safety import Cause, Violation
 
 __all__ = ["ReplayResult", "ReplaySummary", "replay"]
 
@@ -133,33 +132,13 @@ class _Cycle:
 class _Replayer:
     def __init__(self, cfg: MrmConfig, controller: Controller) -> None:
         self.cfg = cfg
+        self.core = build_core(cfg, controller)
         self.controller = controller
         self.nodes = [m.node for m in cfg.modules]
         self.index = {node: i for i, node in enumerate(self.nodes)}
         self.n = len(self.nodes)
-        self.dt = cfg.loop.period_s
-        self.kt = np.array([m.torque_constant_nm_per_a for m in cfg.modules], dtype=float)
-        self.estimator = Estimator(
-            cfg.estimator,
-            plant_model(cfg),
-            [m.motor_counts_per_rev for m in cfg.modules],
-            [m.link_bits for m in cfg.modules],
-        )
-        self.trajectory = SineTrajectory.from_params(cfg.trajectory)
-        self.safety = Safety(
-            joint_limits(cfg), cfg.loop.missing_cycles_limit, cfg.loop.period_s, cfg.loop.late_cycles_limit
-        )
         self.unwrap_motor = [Unwrapper() for _ in self.nodes]
         self.unwrap_link = [Unwrapper() for _ in self.nodes]
-        self.zero = np.zeros(self.n)
-        self.tau_prev = self.zero
-        self.current_prev = self.zero
-        self.t = 0.0
-        self.est_seq = -1
-        self.prev_seq = -1
-        self.last_est: JointStates | None = None
-        self.approach: Approach | None = None
-        self.approach_threshold_rad = math.radians(cfg.loop.approach_threshold_deg)
         self.enabled = False
         self.pending_enable = False
         self.first_time_s: float | None = None
@@ -237,7 +216,7 @@ class _Replayer:
             self.enabled = False
             self.pending_enable = False
         elif nmt.command is NmtCommand.CLEAR_FAULT:
-            self.safety.reset()
+            self.core.safety.reset()
 
     def start(self, seq: int, time_s: float) -> _Cycle:
         if self.pending_enable:
@@ -245,86 +224,50 @@ class _Replayer:
             if not self.enabled:  # the daemon sends ENABLE only while disabled
                 self.enabled = True
                 self.enables += 1
-                self.controller.reset()
-                self.t = 0.0
-                self.approach = Approach.from_position(
-                    None if self.last_est is None else self.last_est.q_rad,
-                    self.trajectory.sample(0.0),
-                    threshold_rad=self.approach_threshold_rad,
-                    speed_rad_s=self.cfg.loop.approach_speed_rad_s,
-                )
+                self.core.on_enable()
         none_i: list[int | None] = [None] * self.n
         none_f: list[float | None] = [None] * self.n
         return _Cycle(seq, time_s, list(none_i), list(none_i), none_f)
 
-    # -- one cycle (mirrors ControlLoop._compute) ------------------------------------------
+    # -- one cycle: the loop's own step (service.cycle) --------------------------------------
     def finish(self, cycle: _Cycle) -> None:
         missing = tuple(node for node, c in zip(self.nodes, cycle.motor, strict=True) if c is None)
-        complete = not missing
         silent = tuple(
             node
             for node, c, heard in zip(self.nodes, cycle.motor, self.heard_now, strict=True)
             if c is None and not heard
         )
         self.heard_now, self.heard_next = self.heard_next, [False] * self.n
-        violations = self.safety.feedback(missing, silent)
+        readout = CycleReadout(cycle.seq, cycle.time_s, cycle.motor, cycle.link, missing, [], silent)
         # The daemon zeroed its output and disabled inside this cycle (fault()): exactly one
         # CURRENT_CMD set (the zeros) and then DISABLE. A requested disable/shutdown sends the
-        # cycle's real set first, then zeros, then DISABLE.
+        # cycle's real set first, then zeros, then DISABLE. The log cannot say why (a module's
+        # report, say), only that it happened: the step then runs no law, as in the loop.
         daemon_fault = (
             self.enabled and cycle.disabled_by is NmtCommand.DISABLE and cycle.cmd_sets_before_disable == 1
         )
         enabled = self.enabled
-        t = self.t
-        periods = 1 if self.prev_seq < 0 else max((cycle.seq - self.prev_seq) % SEQ_MODULO, 1)
-        self.prev_seq = cycle.seq
-        dt = periods * self.dt
-        est: JointStates | None = None
-        if complete:
-            motor = [c for c in cycle.motor if c is not None]
-            link = [c for c in cycle.link if c is not None]
-            interval_s = self._sample_interval_s(cycle)
-            violations += self.safety.encoders(motor, link, interval_s)
-            est = self.estimator.update(motor, link, self.tau_prev, interval_s)
-            self.last_est = est
-            self.est_seq = cycle.seq
-        tau, current = self.tau_prev, self.current_prev
-        ref = self.trajectory.sample(t)
-        if enabled:
-            ref, self.approach = through_approach(self.approach, ref, t)
-        if enabled and est is not None and not violations and not daemon_fault:
-            tau = self.controller.step(t, dt, est, ref)
-            verdict = self.safety.check(est.q_rad, est.dq_rad_s, tau / self.kt)
-            violations += verdict.violations
-            current = verdict.current_a
-            tau = current * self.kt
-        if enabled and (violations or daemon_fault):
+        plan = self.core.plan(cycle.seq, enabled)
+        logged = [Violation(0, Cause.MODULE_FAULT, "the daemon faulted here (log)")] if daemon_fault else []
+        result = self.core.step(readout, plan, enabled, logged)
+        if enabled and result.violations:
             self.enabled = False
             self.daemon_faults += int(daemon_fault)
-        if self.enabled:
-            self.tau_prev, self.current_prev = tau, current
-            self.t += dt
-        else:
-            self.tau_prev, self.current_prev = self.zero, self.zero
-            current = self.zero
+        _, current = self.core.commit(result, plan, self.enabled)
         for nmt in cycle.nmts:
             self.apply_nmt(nmt)
 
+        est = result.est if not missing else None
         nan = np.full(self.n, math.nan)
-        self.rows_t.append(t if enabled else math.nan)
+        self.rows_t.append(plan.t_s if enabled else math.nan)
         self.rows_time.append(cycle.time_s - (self.first_time_s or 0.0))
         self.rows_seq.append(cycle.seq)
         self.rows_enabled.append(enabled)
-        self.rows_complete.append(complete)
+        self.rows_complete.append(not missing)
         self.rows_q.append(est.q_rad if est is not None else nan)
         self.rows_tau.append(est.tau_fc_nm if est is not None else nan)
         self.rows_rec.append([math.nan if c is None else c for c in cycle.recorded])
         self.rows_rep.append(np.array(current, dtype=float))
-
-    def _sample_interval_s(self, cycle: _Cycle) -> float:
-        """As ControlLoop: from the SYNC sequences, which are in the log."""
-        periods = (cycle.seq - self.est_seq) % SEQ_MODULO
-        return sample_interval_s(self.dt, first=self.est_seq < 0, periods=periods)
 
     def result(self, files: list[str]) -> ReplayResult:
         n = self.n

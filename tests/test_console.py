@@ -54,9 +54,11 @@ def test_a_full_stdout_pipe_nobody_reads_does_not_stall_the_hub() -> None:
         wait_port(port, 20.0)
         deadline = time.monotonic() + 30
         # 2000 status lines per second: the 64 KiB pipe is full within a second
-        while _pipe_bytes(r) < 60_000 and time.monotonic() < deadline:
+        # "full" is not 65,536 bytes: a pipe is 16 pages and a write that does not fit the last
+        # one's rest starts a new page (measured: writes blocked at 58,341 bytes)
+        while _pipe_bytes(r) < 48_000 and time.monotonic() < deadline:
             time.sleep(0.05)  # waiting for the pipe to fill (the condition under test)
-        assert _pipe_bytes(r) >= 60_000, "the pipe never filled"
+        assert _pipe_bytes(r) >= 48_000, "the pipe never filled"
         assert _exchange(port) == 200  # the hub still carries every frame
         assert hub.poll() is None
         drained = b""

@@ -206,7 +206,7 @@ def test_estimator_matches_true_torque_within_quantisation(tmp_path: Path) -> No
             true_tau = np.array(sim.emulator.truth().tau_f_nm)  # what the next SYNC latches
             sample = sim.loop.run_once()
             errors.append(np.abs(sample.tau_est_nm - true_tau))
-            bounds.append(sim.loop.estimator.quantisation_bound_nm(true_tau))
+            bounds.append(sim.loop.core.estimator.quantisation_bound_nm(true_tau))
     err, bound = np.array(errors[50:]), np.array(bounds[50:])
     assert np.all(err <= bound), f"max error {err.max(axis=0)} vs bound {bound.min(axis=0)}"
 

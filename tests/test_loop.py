@@ -226,16 +226,16 @@ def test_velocity_after_a_feedback_gap_spans_the_whole_gap() -> None:
         for k in range(3000):
             sim.loop.run_once()
             if k >= 2800:
-                assert sim.loop._last_est is not None
-                recent.append(np.abs(sim.loop._last_est.dq_rad_s))
-        assert sim.loop._last_est is not None
-        q_before = sim.loop._last_est.q_rad.copy()
+                assert sim.loop.core.last_est is not None
+                recent.append(np.abs(sim.loop.core.last_est.dq_rad_s))
+        assert sim.loop.core.last_est is not None
+        q_before = sim.loop.core.last_est.q_rad.copy()
         sim.emulator.faults.add(Fault("drop_feedback", 2, sim.emulator.now_s, duration_s=5.5e-3))
         for _ in range(7):
             sim.loop.run_once()
         assert sim.loop.stats.missing_replies == 6
         assert sim.loop.state is RobotState.ENABLED
-        est = sim.loop._last_est
+        est = sim.loop.core.last_est
         mean_dq = (est.q_rad - q_before) / 7e-3
         assert float(np.max(np.abs(mean_dq))) > 0.1  # moving
         assert est.dq_rad_s == pytest.approx(mean_dq, rel=0.02, abs=1e-3)  # the filter's α ≈ 1 over 7 ms

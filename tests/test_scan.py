@@ -12,7 +12,7 @@ import can
 import pytest
 
 from drivers.bus import BusConfig, open_bus
-from drivers.protocol import ModuleState
+from drivers.protocol import ModuleState, TimeSource
 from drivers.scan import modules_toml, scan
 from service.cli.sim import make_emulator
 from service.config import load_config
@@ -27,7 +27,7 @@ def emulated() -> Iterator[tuple[Emulator, str]]:
     channel = f"scan-{id(object())}"
     cfg = load_config(CFG, ["emulator.settle_s=0.3"])
     bus = open_bus(BusConfig("virtual", channel))
-    emu = make_emulator(cfg, bus, time_source="sync")
+    emu = make_emulator(cfg, bus, time_source=TimeSource.SYNC)
     emu.boot()
     stop = threading.Event()
     th = threading.Thread(target=emu.run, args=(stop,), daemon=True)

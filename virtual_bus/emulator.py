@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import can
 
 from drivers.identity import ModuleIdentity
-from drivers.protocol import DLC, SYNC_ID, FaultFlag, ModuleState
+from drivers.protocol import DLC, SYNC_ID, FaultFlag, ModuleState, TimeSource
 from virtual_bus.arm import Arm, ArmState
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.faults import FaultInjector
@@ -107,7 +107,7 @@ class Emulator:
     arm: Arm
     modules: Sequence[EmulatedModule]
     period_s: float
-    time_source: str = "sync"
+    time_source: TimeSource = TimeSource.SYNC
     watchdog_s: float = 0.020
     status_every: int = 10  # each twin's STATUS cadence, in SYNCs
     record_frames: bool = False
@@ -256,7 +256,7 @@ class Emulator:
         if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             return
         now = self.now_s
-        if self.time_source == "sync":
+        if self.time_source is TimeSource.SYNC:
             self._latched = None
         for twin in self.twins:
             if self.faults.faults and self.faults.unplugged(twin.node, now):
@@ -265,7 +265,7 @@ class Emulator:
             self._send_all(frames, twin.node)
         self._flush()
         self._note_transitions()
-        if self.time_source == "sync" and msg.arbitration_id == SYNC_ID and len(data) == DLC["SYNC"]:
+        if self.time_source is TimeSource.SYNC and msg.arbitration_id == SYNC_ID and len(data) == DLC["SYNC"]:
             self.stats.syncs += 1
             self._advance(self.period_s)
 
@@ -298,7 +298,7 @@ class Emulator:
         step_s = self.arm.step_s
         last = wall0
         while not stop.is_set():
-            if self.time_source == "wall":
+            if self.time_source is TimeSource.WALL:
                 now = time.monotonic()
                 if now - last > STALL_S:  # the loop never waits longer than a step: we were held up
                     self.stats.stalls += 1
@@ -347,7 +347,7 @@ class Emulator:
                 msg = self.bus.recv(timeout=0.1)
             if msg is not None:
                 self.handle(msg)
-                if self.time_source == "wall" and _is_sync(msg):
+                if self.time_source is TimeSource.WALL and _is_sync(msg):
                     self._look_ahead()
             if on_second is not None and time.monotonic() >= next_report:
                 next_report += 1.0

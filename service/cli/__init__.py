@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from drivers.protocol import TimeSource
 from service.controllers import NAMES as CONTROLLERS
 
 DEFAULT_CONFIG = Path("config/mrm2.toml")
@@ -205,7 +206,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--bus", dest="bus_interface", help="override bus.interface (socketcand, virtual, socketcan)"
     )
     p.add_argument(
-        "--time", dest="time_source", choices=["sync", "wall"], help="override emulator.time_source"
+        "--time",
+        dest="time_source",
+        choices=[t.value for t in TimeSource],
+        help="override emulator.time_source",
     )
     p.add_argument(
         "--nodes",

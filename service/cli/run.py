@@ -70,7 +70,16 @@ def _run(args: argparse.Namespace) -> int:
         if telemetry is not None:
             telemetry.close()
         raise
-    loop = build_loop(cfg, bus, sink=sink, controller=args.controller, on_event=on_event, reopen_bus=make_bus)
+    commands = telemetry.commands() if telemetry is not None else None
+    loop = build_loop(
+        cfg,
+        bus,
+        sink=sink,
+        controller=args.controller,
+        on_event=on_event,
+        reopen_bus=make_bus,
+        commands=commands,
+    )
     try:
         try:
             check_modules(loop, timeout_s=1.5)
@@ -82,7 +91,7 @@ def _run(args: argparse.Namespace) -> int:
             f"{cfg.loop.rate_hz:g} Hz {cfg.loop.clock}, controller {args.controller or cfg.controller.name}"
         )
         if telemetry is not None:
-            telemetry.attach(loop)
+            loop.publish_status()  # a viewer's status query has an answer before the first cycle
         if args.enable:
             refused = loop.request_enable()
             if refused:

@@ -16,6 +16,7 @@ import threading
 from typing import Any
 
 from drivers.bus import BusConfig, open_bus
+from drivers.protocol import TimeSource
 from drivers.tomlconf import ConfigError
 from service.clock import Clock, LockstepClock, RealtimeClock
 from service.config import MrmConfig, load_config
@@ -30,7 +31,7 @@ _channels = itertools.count()
 
 
 def make_emulator(
-    cfg: MrmConfig, bus: Any, *, time_source: str | None = None, record_frames: bool = False
+    cfg: MrmConfig, bus: Any, *, time_source: TimeSource | None = None, record_frames: bool = False
 ) -> Emulator:
     faults = configured_faults(cfg)  # before pybullet starts: a bad entry starts nothing
     truth = load_truth(cfg.path(cfg.emulator.truth))
@@ -101,7 +102,10 @@ class Sim:
         self._emu_bus = open_bus(BusConfig(interface, channel))
         self._host_bus = open_bus(BusConfig(interface, channel))
         self.emulator = make_emulator(
-            cfg, self._emu_bus, time_source="wall" if realtime else "sync", record_frames=record_frames
+            cfg,
+            self._emu_bus,
+            time_source=TimeSource.WALL if realtime else TimeSource.SYNC,
+            record_frames=record_frames,
         )
         clock: Clock = (
             RealtimeClock(cfg.loop.period_s, cfg.loop.spin_s)

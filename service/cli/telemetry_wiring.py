@@ -6,6 +6,8 @@ which owns the session, publishes, answers `status` and forwards validated comma
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from service.config import MrmConfig
 from service.controllers import NAMES
 from service.daemon import make_configured_controller
@@ -43,10 +45,9 @@ class Telemetry:
         self.cfg = cfg
         self.sink = TelemetryLink(worker_spec(cfg), lockstep=lockstep).start()
 
-    def attach(self, loop: ControlLoop) -> None:
-        """Serve the cmd/* verbs for `loop`: commands are applied at its cycle boundaries."""
-        loop.commands = RemoteCommands(self.sink, lambda name: make_configured_controller(self.cfg, name))
-        loop.publish_status()
+    def commands(self) -> Callable[[ControlLoop], None]:
+        """The cmd/* verbs for the loop (`build_loop(commands=…)`), applied at its cycle boundaries."""
+        return RemoteCommands(self.sink, lambda name: make_configured_controller(self.cfg, name))
 
     def close(self) -> None:
         self.sink.close()

@@ -1,0 +1,102 @@
+"""Replay of a wall-time log: the real hub, the emulator in wall time, the daemon's real-time loop.
+
+The log is what the daemon's LoggingBus saw, in the order it handled it. Lateness is whatever
+this machine produced, plus a burst the emulator injects (node 2's FEEDBACK 1.2 ms late for
+10 ms, node 1's dropped for 2 ms): replies after the window, stale ones in the next cycle's
+drain, and a disable and a second enable in the middle. Replay must give every enabled cycle's
+currents back to one wire step: it runs the loop's own cycle step (service.cycle), so only the
+log's reading could differ.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dashboards.sinks import free_port, wait_port
+from drivers.traffic_log import open_logged_bus
+from service.config import load_config
+from service.daemon import build_loop, check_modules
+from service.loop import ControlLoop, RobotState
+from service.replay import replay
+from service.rtsched import enter_realtime, leave_realtime
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "config" / "mrm2.toml"
+PY = [sys.executable, "-m", "service.cli"]
+WIRE_LSB_A = 1e-4
+# Tolerant timing: this test is about replay, not the machine. The chain takes real-time
+# priority where it may (as a user starts it): unprioritised on a loaded machine, SYNCs sent
+# milliseconds late make the estimated velocities jump and trip the velocity limit.
+TOLERANT = ["loop.missing_cycles_limit=100", "loop.late_cycles_limit=100", "loop.enable_confirm_s=1.0"]
+
+
+@pytest.fixture
+def chain(tmp_path: Path) -> Iterator[int]:
+    """`mrm-hil bus` and `mrm-hil emulate --time wall` as a user starts them; yields the port."""
+    port = free_port()
+    sets = ["--set", f"bus.port={port}"]
+    logs = [(tmp_path / f"{name}.log").open("w") for name in ("bus", "emulate")]
+    procs = [subprocess.Popen([*PY, "bus", *sets], stdout=logs[0], stderr=subprocess.STDOUT, cwd=ROOT)]
+    try:
+        wait_port(port, 20.0)
+        faults = [
+            "drop_feedback:node=1,at=1.5,duration=0.002",
+            "delay_feedback:node=2,at=2.0,duration=0.01,delay=0.0012",
+        ]
+        emulate = [*PY, "emulate", "--time", "wall", *sets, *(a for f in faults for a in ("--fault", f))]
+        procs.append(subprocess.Popen(emulate, stdout=logs[1], stderr=subprocess.STDOUT, cwd=ROOT))
+        yield port
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            p.wait(20)
+        for f in logs:
+            f.close()
+
+
+def _schedule(loop: ControlLoop) -> None:
+    """Enable at once (it acts after the 0.5 s real-time warm-up), disable at 1.3 s, enable again
+    at 1.7 s: commands act at cycle boundaries."""
+    if loop.cycle in (100, 1700):
+        refused = loop.request_enable()
+        assert refused is None, refused
+    elif loop.cycle == 1300:
+        loop.disable("test")
+
+
+def test_replay_of_a_wall_time_hub_log_gives_every_enabled_cycles_currents(
+    chain: int, tmp_path: Path
+) -> None:
+    cfg = load_config(CONFIG, [f"bus.port={chain}", *TOLERANT])
+    log = tmp_path / "run.log"
+    loop = build_loop(cfg, open_logged_bus(cfg.bus.to_bus_config(), log), commands=_schedule)
+    try:
+        check_modules(loop, timeout_s=10.0)
+        rt = enter_realtime(cfg.realtime.daemon_priority, lock=False)  # this thread only
+        try:
+            loop.run(3.2)
+        finally:
+            if rt.fifo:
+                leave_realtime()
+        assert loop.state is RobotState.ENABLED, loop.fault_cause
+    finally:
+        loop.shutdown()
+        loop.bus.bus.shutdown()
+    assert loop.bus.counters.stale_feedback >= 5  # the delayed burst (and whatever the machine added)
+
+    result = replay(log, cfg)
+    s = result.summary
+    assert s.enables == 2
+    assert s.daemon_faults == 0
+    assert s.late_feedback >= 5
+    # every enabled cycle has a recorded command set to compare with
+    assert s.compared_cycles == s.enabled_cycles > 2000
+    assert s.max_abs_current_diff_a <= WIRE_LSB_A
+    moving = np.nanmax(np.abs(result.current_recorded_a), axis=0)
+    assert np.all(moving > 0.05)  # the comparison is of real commands, not of zeros
