@@ -212,3 +212,25 @@ def test_unknown_suffix_is_refused_and_the_bus_released(tmp_path: Path) -> None:
     from can.interfaces import virtual
 
     assert channel not in virtual.channels
+
+
+def test_a_batch_send_through_the_hub_client_is_logged_frame_by_frame(tmp_path: Path) -> None:
+    """The hub client's `send_frames` (a cycle's commands in one write) goes through the log too:
+    forwarded past it, a hub run's log once held no CURRENT_CMD at all."""
+    from virtual_bus.hub import HubConfig, HubThread
+
+    with HubThread(HubConfig(port=0)) as hub:
+        cfg = BusConfig("mrm_socketcand", "vcan0", port=hub.port)
+        peer = open_bus(cfg)
+        logged = LoggingBus(open_bus(cfg), tmp_path / "batch.log")
+        try:
+            frames = [(CURRENT_CMD_BASE + node, bytes([node, 0, 7, 0])) for node in (1, 2, 3)]
+            logged.send_frames(frames)
+            got = [peer.recv(5.0) for _ in frames]
+        finally:
+            logged.shutdown()
+            peer.shutdown()
+    assert [(m.arbitration_id, bytes(m.data)) for m in got if m is not None] == frames  # one batch, delivered
+    assert [(m.arbitration_id, bytes(m.data), m.is_rx) for m in read_frames([tmp_path / "batch.log"])] == [
+        (i, d, False) for i, d in frames
+    ]
