@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from dashboards.sinks import free_port
 from drivers.codec import encode_current_cmd, encode_status
 from drivers.protocol import FaultFlag, ModuleState, NmtCommand
-from service.cli.sim import Sim
 from service.config import load_config
+from service.harness.lockstep import Sim
 from service.loop import RobotState
 from virtual_bus.faults import FlakyBus
 

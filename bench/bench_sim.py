@@ -14,8 +14,8 @@ import pstats
 import time
 from pathlib import Path
 
-from service.cli.sim import Sim
 from service.config import load_config
+from service.harness.lockstep import Sim
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -3,7 +3,7 @@
 The torque-RMS reduction of `rbf_robust` against `robust` (the paper's 33 % / 40 %) is
 measured against a baseline whose hard-switching amplitude the paper never states, so it is
 a function of that amplitude, not a constant. This is `mrm-hil sweep` over the baseline's
-settings (service/sweep.py: `rbf_robust` runs once, as it reads none of them; `robust` once per
+settings (service/harness/sweep.py: `rbf_robust` runs once, as it reads none of them; `robust` once per
 setting; every run kept, so a rerun is instant), on the same
 trajectory, seed and lockstep virtual bus as `mrm-hil experiment`, and prints a markdown table
 for the README / docs/results.md.
@@ -23,9 +23,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from service.cli.experiment import default_duration_s
 from service.config import MrmConfig, load_config
-from service.sweep import Axis, RunSpec, Sweep, local_pool
+from service.harness.experiment import default_duration_s
+from service.harness.sweep import Axis, RunSpec, Sweep, local_pool
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GAINS = (0.0, 0.05, 0.1455, 0.3, 0.6)

@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 
 from service.cli.sweep import write_table
-from service.sweep import Sweep, local_pool, parse_axis
+from service.harness.sweep import Sweep, local_pool, parse_axis
 
 ROOT = Path(__file__).resolve().parents[1]
 GRID = [

@@ -5,13 +5,24 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from dashboards.sinks import free_port
+from service.config import load_config
+from service.harness.lockstep import Sim
+from service.recording import RecordingSink
 from service.sample import CycleSample
 
-__all__ = ["free_port", "make_sample", "wait_until"]
+__all__ = ["CONFIG", "free_port", "lockstep_sim", "make_sample", "wait_until"]
+
+CONFIG = Path(__file__).resolve().parents[1] / "config" / "mrm2.toml"
+
+
+def lockstep_sim(*overrides: str, controller: str = "pd", sink: RecordingSink | None = None) -> Sim:
+    """The project's config on the emulated arm in lockstep, settled 0.3 s on its brakes."""
+    return Sim(load_config(CONFIG, ["emulator.settle_s=0.3", *overrides]), controller=controller, sink=sink)
 
 
 def wait_until(pred: Callable[[], bool], timeout_s: float, what: str) -> None:

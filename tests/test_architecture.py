@@ -17,7 +17,7 @@ FORBIDDEN = {
     "service": {"pybullet", "rerun", "virtual_bus", "dashboards"},
     "dashboards": {"pybullet", "virtual_bus", "drivers"},
 }
-COMPOSITION_ROOT = "service/cli"
+COMPOSITION_ROOTS = ("service/cli", "service/harness")  # where the service meets the emulator
 
 
 def _imports(path: Path) -> set[str]:
@@ -40,7 +40,7 @@ def test_package_imports_only_downward(package: str) -> None:
     bad = []
     for f in _files(package):
         rel = f.relative_to(ROOT).as_posix()
-        if rel.startswith(COMPOSITION_ROOT):
+        if rel.startswith(COMPOSITION_ROOTS):
             continue
         for mod in _imports(f):
             top = mod.split(".")[0]
@@ -71,7 +71,7 @@ def test_zenoh_only_in_telemetry_within_service() -> None:
         for f in _files("service")
         if any(m.split(".")[0] == "zenoh" for m in _imports(f))
         and "service/telemetry/" not in f.as_posix()
-        and COMPOSITION_ROOT not in f.as_posix()
+        and not f.relative_to(ROOT).as_posix().startswith(COMPOSITION_ROOTS)
     ]
     assert not bad
 

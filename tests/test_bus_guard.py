@@ -10,13 +10,13 @@ from collections.abc import Iterator
 
 import can
 import pytest
-from test_faults import CFG, _enabled, _until
+from support import lockstep_sim
+from test_faults import _enabled, _until
 
 from drivers.codec import encode_current_cmd, encode_nmt, encode_status, encode_sync
 from drivers.protocol import FaultFlag, ModuleState, NmtCommand
-from service.cli.sim import Sim
 from service.clock import LockstepClock
-from service.config import load_config
+from service.harness.lockstep import Sim
 from service.loop import RobotState
 from service.recording import RecordingSink
 from virtual_bus.device import FirmwareTwin
@@ -24,17 +24,7 @@ from virtual_bus.ports import SyntheticPort
 
 
 def _sim(*overrides: str) -> Sim:
-    return Sim(
-        load_config(CFG, ["emulator.settle_s=0.3", *overrides]),
-        controller="pd",
-        sink=RecordingSink(10_000, 2),
-    )
-
-
-@pytest.fixture
-def sim() -> Iterator[Sim]:
-    with _sim() as s:
-        yield s
+    return lockstep_sim(*overrides, sink=RecordingSink(10_000, 2))
 
 
 @pytest.fixture

@@ -17,8 +17,8 @@ from drivers.bus import BusConfig, open_bus
 from drivers.codec import Feedback, decode_device_frame, encode_current_cmd, encode_nmt, encode_sync
 from drivers.joint_bus import JointBus
 from drivers.protocol import FaultFlag, ModuleState, NmtCommand
-from service.cli.sim import Sim, make_emulator
 from service.config import MrmConfig, load_config
+from service.harness.lockstep import Sim, make_emulator
 from virtual_bus.emulator import Emulator
 from virtual_bus.hub import HubConfig, HubThread
 
@@ -238,7 +238,13 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
             resume.wait(10)
 
     emu.boot()
-    emu.add_tick_hook(stall_once_enabled)
+    advance = emu._advance
+
+    def advance_then_stall(duration_s: float) -> None:  # the stall, inside the emulator's own thread
+        advance(duration_s)
+        stall_once_enabled(emu)
+
+    emu._advance = advance_then_stall  # type: ignore[method-assign]
     now = time.time()
     put(encode_nmt(NmtCommand.ENABLE), now)
     put(encode_sync(1), now)

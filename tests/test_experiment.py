@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from service.cli.experiment import run_experiment
 from service.config import load_config
+from service.harness.experiment import run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
 

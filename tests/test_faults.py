@@ -18,11 +18,12 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from support import lockstep_sim
 
 from drivers.bus import BusConfig, open_bus
 from drivers.protocol import FaultFlag, ModuleState
-from service.cli.sim import Sim, make_emulator
 from service.config import load_config
+from service.harness.lockstep import Sim, make_emulator
 from service.loop import RobotState
 from service.recording import RecordingSink
 from service.safety import Cause, JointLimits, Safety, Violation
@@ -31,10 +32,6 @@ from virtual_bus.hub import HubConfig, HubThread
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ROOT / "config" / "mrm2.toml"
-
-
-def _sim(*overrides: str, sink: RecordingSink | None = None, controller: str = "pd") -> Sim:
-    return Sim(load_config(CFG, ["emulator.settle_s=0.3", *overrides]), controller=controller, sink=sink)
 
 
 def _enabled(sim: Sim, cycles: int = 50) -> None:
@@ -59,7 +56,7 @@ def _until(sim: Sim, cond: object, limit: int) -> int:
 
 def test_unplug_then_replug_stays_disabled_until_explicit_enable() -> None:
     sink = RecordingSink(5000, 2)
-    with _sim(sink=sink) as sim:
+    with lockstep_sim(sink=sink) as sim:
         _enabled(sim)
         t = sim.emulator.now_s
         sim.emulator.faults.add(Fault("unplug", 2, t, duration_s=0.02))
@@ -89,7 +86,7 @@ def test_unplug_then_replug_stays_disabled_until_explicit_enable() -> None:
 
 def test_replugged_module_with_wrong_identity_is_refused() -> None:
     sink = RecordingSink(5000, 2)
-    with _sim(sink=sink) as sim:
+    with lockstep_sim(sink=sink) as sim:
         _enabled(sim)
         t = sim.emulator.now_s
         sim.emulator.faults.add(Fault("unplug", 2, t, duration_s=0.02))
@@ -105,7 +102,7 @@ def test_replugged_module_with_wrong_identity_is_refused() -> None:
 
 def _cycles_with_delayed_feedback(cycles: int, **fault: float) -> tuple[int, int, RobotState]:
     """(missing replies, stale FEEDBACK, final state) over `cycles` with node 2's FEEDBACK delayed."""
-    with _sim() as sim:
+    with lockstep_sim() as sim:
         _enabled(sim)
         sim.emulator.faults.add(Fault("delay_feedback", 2, sim.emulator.now_s, **fault))  # type: ignore[arg-type]
         for _ in range(cycles):
@@ -164,7 +161,7 @@ def test_a_short_delay_burst_is_tolerated() -> None:
 
 def test_faults_from_config_and_cli_reach_the_emulator() -> None:
     text = "unplug:node=2,at=0.35,duration=0.5"
-    with _sim(f'emulator.faults=["{text}"]') as sim:
+    with lockstep_sim(f'emulator.faults=["{text}"]') as sim:
         # `at` counts from boot: the arm has settled 0.3 s on its brakes before
         assert sim.emulator.faults.faults == [Fault("unplug", 2, 0.3 + 0.35, duration_s=0.5)]
         sim.loop.request_enable()
@@ -186,7 +183,7 @@ def test_faults_from_config_and_cli_reach_the_emulator() -> None:
 
 
 def test_encoder_jump_faults_in_one_cycle() -> None:
-    with _sim() as sim:
+    with lockstep_sim() as sim:
         _enabled(sim)
         sim.emulator.faults.add(Fault("encoder_jump", 1, sim.emulator.now_s, counts=5000))
         assert _until(sim, lambda: sim.loop.state is RobotState.FAULT, 5) == 1
@@ -215,7 +212,7 @@ def test_encoder_jump_limit_scales_with_the_time_since_the_previous_sample() -> 
 
 
 def test_the_loop_judges_encoder_jumps_over_the_whole_feedback_gap() -> None:
-    with _sim() as sim:
+    with lockstep_sim() as sim:
         _enabled(sim)
         seen: list[float] = []
         judge = sim.loop.safety.encoders
@@ -234,7 +231,7 @@ def test_the_loop_judges_encoder_jumps_over_the_whole_feedback_gap() -> None:
 
 
 def test_stuck_encoder_while_moving_faults() -> None:
-    with _sim() as sim:
+    with lockstep_sim() as sim:
         _enabled(sim, 500)  # moving along the sine
         sim.emulator.faults.add(Fault("encoder_stuck", 1, sim.emulator.now_s))
         # The link drifts away from the frozen motor count at the trajectory's pace (≈ 0.06 rad/s),
@@ -245,7 +242,7 @@ def test_stuck_encoder_while_moving_faults() -> None:
 
 
 def _flaky_sim(*overrides: str) -> tuple[Sim, FlakyBus]:
-    sim = _sim(*overrides)
+    sim = lockstep_sim(*overrides)
     flaky = FlakyBus(sim.loop.bus.bus)
     sim.loop.bus.bus = flaky
     sim.loop.reopen_bus = lambda: _reopen(flaky)
@@ -312,7 +309,7 @@ def test_random_frame_storm_is_counted_and_ignored() -> None:
     traces = []
     for storm in (False, True):
         sink = RecordingSink(2000, 2)
-        with _sim(sink=sink, controller="rbf_robust") as sim:
+        with lockstep_sim(sink=sink, controller="rbf_robust") as sim:
             noise = open_bus(BusConfig(sim.interface, sim.channel))
             try:
                 assert sim.loop.request_enable() is None

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from support import lockstep_sim
 
 from drivers.protocol import FaultFlag, ModuleState
-from service.cli.sim import Sim
 from service.config import load_config
+from service.harness.lockstep import Sim
 from service.loop import RobotState
 from service.recording import RecordingSink
 from virtual_bus.faults import KINDS, Fault, parse_fault
@@ -21,16 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 CFG = ROOT / "config" / "mrm2.toml"
 
 
-def _sim(*overrides: str, controller: str = "pd", sink: RecordingSink | None = None) -> Sim:
-    return Sim(load_config(CFG, ["emulator.settle_s=0.3", *overrides]), controller=controller, sink=sink)
-
-
 def _states(sim: Sim) -> list[ModuleState]:
     return [t.state for t in sim.emulator.twins]
 
 
 def test_never_enables_without_a_request() -> None:
-    with _sim() as sim:
+    with lockstep_sim() as sim:
         for _ in range(200):
             sample = sim.loop.run_once()
         assert not sample.enabled
@@ -39,7 +36,7 @@ def test_never_enables_without_a_request() -> None:
 
 
 def test_enable_then_shutdown_disables_on_the_wire() -> None:
-    with _sim() as sim:
+    with lockstep_sim() as sim:
         sim.loop.request_enable()
         for _ in range(100):
             sim.loop.run_once()
@@ -52,7 +49,7 @@ def test_enable_then_shutdown_disables_on_the_wire() -> None:
 
 @pytest.mark.parametrize("missing", [1, 2])
 def test_short_feedback_gaps_are_tolerated(missing: int) -> None:
-    with _sim() as sim:
+    with lockstep_sim() as sim:
         sim.loop.request_enable()
         for _ in range(50):
             sim.loop.run_once()
@@ -66,7 +63,7 @@ def test_short_feedback_gaps_are_tolerated(missing: int) -> None:
 
 def test_three_missing_feedbacks_fault_everything_in_exactly_three_cycles() -> None:
     sink = RecordingSink(1000, 2)
-    with _sim(sink=sink) as sim:
+    with lockstep_sim(sink=sink) as sim:
         sim.loop.request_enable()
         for _ in range(50):
             sim.loop.run_once()
@@ -87,7 +84,7 @@ def test_three_missing_feedbacks_fault_everything_in_exactly_three_cycles() -> N
 
 
 def test_position_limit_faults() -> None:
-    with _sim("modules.0.q_max_deg=5.0", "modules.0.q_min_deg=-5.0") as sim:
+    with lockstep_sim("modules.0.q_max_deg=5.0", "modules.0.q_min_deg=-5.0") as sim:
         sim.loop.request_enable()
         for _ in range(3000):
             sim.loop.run_once()
@@ -99,7 +96,7 @@ def test_position_limit_faults() -> None:
 
 
 def test_module_fault_reaches_the_daemon() -> None:
-    with _sim() as sim:
+    with lockstep_sim() as sim:
         sim.loop.request_enable()
         for _ in range(20):
             sim.loop.run_once()
@@ -112,7 +109,7 @@ def test_module_fault_reaches_the_daemon() -> None:
 
 
 def test_estop_and_clear() -> None:
-    with _sim() as sim:
+    with lockstep_sim() as sim:
         sim.loop.request_enable()
         for _ in range(20):
             sim.loop.run_once()
@@ -130,7 +127,7 @@ def test_lockstep_runs_are_bit_reproducible() -> None:
     traces = []
     for _ in range(2):
         sink = RecordingSink(2000, 2)
-        with _sim(controller="rbf_robust", sink=sink) as sim:
+        with lockstep_sim(controller="rbf_robust", sink=sink) as sim:
             sim.run(1.0)
         traces.append(sink.trace())
     for key in ("q_rad", "tau_cmd_nm", "tau_est_nm", "w_z", "w_d"):
@@ -178,7 +175,7 @@ def test_parse_fault_refuses_non_finite_and_negative_times(bad: str) -> None:
 
 def _reenable_mid_stroke(*overrides: str) -> tuple[Sim, float]:
     """Track 4 s (joint 2 near 15°), estop, clear, enable again: returns the sim and peak |q̇| after."""
-    sim = _sim(*overrides, controller="rbf_robust")
+    sim = lockstep_sim(*overrides, controller="rbf_robust")
     sim.loop.request_enable()
     for _ in range(4000):
         sim.loop.run_once()
@@ -220,7 +217,7 @@ def test_without_the_blend_the_same_re_enable_is_a_step() -> None:
 def test_velocity_after_a_feedback_gap_spans_the_whole_gap() -> None:
     """Counts after a 6-cycle gap hold 7 periods of motion: the estimate is their mean velocity,
     not 7× it (with the nominal period this case read 1.47 rad/s for a joint moving at 0.29)."""
-    with _sim("loop.missing_cycles_limit=20", controller="rbf_robust") as sim:
+    with lockstep_sim("loop.missing_cycles_limit=20", controller="rbf_robust") as sim:
         sim.loop.request_enable()
         recent = []
         for k in range(3000):
@@ -250,6 +247,6 @@ def test_real_time_loop_shortens_the_gil_switch_interval_only_while_it_runs() ->
         sim.loop.run(0.02, on_cycle=lambda _: seen.append(sys.getswitchinterval()))
     assert seen and all(x == pytest.approx(2e-4) for x in seen)
     assert sys.getswitchinterval() == before
-    with _sim() as lockstep:  # lockstep runs are not real time: nothing to change
+    with lockstep_sim() as lockstep:  # lockstep runs are not real time: nothing to change
         lockstep.loop.run(0.01, on_cycle=lambda _: seen.append(sys.getswitchinterval()))
     assert seen[-1] == before

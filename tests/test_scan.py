@@ -14,8 +14,8 @@ import pytest
 from drivers.bus import BusConfig, open_bus
 from drivers.protocol import ModuleState, TimeSource
 from drivers.scan import modules_toml, scan
-from service.cli.sim import make_emulator
 from service.config import load_config
+from service.harness.lockstep import make_emulator
 from virtual_bus.emulator import Emulator
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from drivers.tomlconf import ConfigError
-from service.sweep import RunSpec, Sweep, dask_cluster, local_pool, parse_axis
+from service.harness.sweep import RunSpec, Sweep, dask_cluster, local_pool, parse_axis
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPERLIKE = ROOT / "config" / "mrm2-paperlike.toml"

@@ -134,7 +134,6 @@ class Emulator:
             )
             for m in self.modules
         ]
-        self._tick_hooks: list[Callable[[Emulator], None]] = []
         self._states = [t.state for t in self.twins]
         self._frame_age = FrameAge()
 
@@ -181,8 +180,6 @@ class Emulator:
             self._send_all(twin.tick(now), twin.node)
         self._flush()
         self._note_transitions()
-        for hook in self._tick_hooks:
-            hook(self)
 
     # -- wire --------------------------------------------------------------------------------
     def _module_faults(self, twin: FirmwareTwin, now: float) -> None:
@@ -372,10 +369,6 @@ class Emulator:
     def truth(self) -> ArmState:
         """True arm state: for tests and the dashboard only, never on the wire."""
         return self.arm.truth()
-
-    def add_tick_hook(self, hook: Callable[[Emulator], None]) -> None:
-        """Run after every physics advance (fault injection uses it)."""
-        self._tick_hooks.append(hook)
 
 
 def _is_sync(msg: can.Message) -> bool:

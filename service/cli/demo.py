@@ -20,9 +20,10 @@ from pathlib import Path
 
 from rich.console import Console
 
-from service.cli.experiment import print_table, run_experiment
+from service.cli.experiment import print_table
 from service.config import load_config
 from service.controllers import NAMES
+from service.harness.experiment import run_experiment
 
 PAPERLIKE = Path("config/mrm2-paperlike.toml")
 

@@ -14,8 +14,8 @@ import can
 from drivers.bus import BusOpenError, open_bus
 from drivers.console import console
 from service.cli import enter_realtime
-from service.cli.sim import configured_faults, make_emulator
 from service.config import load_config
+from service.harness.lockstep import configured_faults, make_emulator
 from service.rtsched import quiet_gc
 from virtual_bus.arm import load_truth
 from virtual_bus.emulator import Emulator

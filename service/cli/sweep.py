@@ -20,7 +20,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from service.sweep import Sweep, dask_cluster, local_pool, parse_axis
+from service.harness.sweep import Sweep, dask_cluster, local_pool, parse_axis
 
 
 def main(args: argparse.Namespace) -> int:

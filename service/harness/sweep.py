@@ -85,7 +85,7 @@ class RunSpec:
 
 def run_metrics(spec: RunSpec) -> dict[str, Any]:
     """The experiment's per-joint figures of one run, plus time at the current limit and faults."""
-    from service.cli.experiment import run_one
+    from service.harness.experiment import run_one
     from service.recording import joint_metrics
 
     sink = run_one(spec.cfg, spec.controller, spec.duration_s)
