@@ -277,6 +277,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--toml", action="store_true", help="also print [[modules]] blocks for a config")
     p.set_defaults(handler=_lazy("service.cli.scan", "main"))
 
+    p = sub.add_parser(
+        "check-module",
+        help="the protocol as a test suite against one module on the bus (PASS/FAIL per clause)",
+    )
+    _add_config(p)
+    p.add_argument("--node", type=int, required=True, metavar="N", help="the module's node ID (1..127)")
+    p.add_argument(
+        "--allow-motion",
+        action="store_true",
+        help="also the checks that enable the module, with currents of 2%% of its limit (the joint may "
+        "still move under gravity: support the link or use a test bench); it is always left DISABLED",
+    )
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the results as JSON")
+    p.add_argument(
+        "--fast",
+        action="store_true",
+        help="send each SYNC as soon as the last one was answered (an emulator in sync time only; "
+        "a real module needs SYNCs paced in real time, the default)",
+    )
+    p.set_defaults(handler=_lazy("service.cli.check_module", "main"))
+
     p = sub.add_parser("sweep", help="the experiment over a grid of config values: table, plots, resumable")
     _add_config(p)
     p.add_argument(
