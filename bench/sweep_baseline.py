@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from service.config import MrmConfig, load_config
+from service.controllers.params import RobustParams
 from service.harness.experiment import default_duration_s
 from service.harness.sweep import Axis, RunSpec, Sweep, local_pool
 
@@ -57,7 +58,7 @@ def stored_run(store: Path, spec: RunSpec) -> Run:
 
 def switching_total_nm(cfg: MrmConfig) -> float:
     """The baseline's hard-switching amplitude on sgn r, link side [N·m] (ρ_F|Y| excluded)."""
-    p = cfg.controller.robust
+    p: RobustParams = cfg.controller.robust
     return p.rho_f_nm + p.bound_gain * (p.rho_u_nm + p.rho_v_nm + p.rho_dh_nm + p.rho_ds_nm)
 
 

@@ -9,9 +9,17 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from drivers.bus import BusConfig
 from drivers.busload import cycle_time_s
@@ -20,12 +28,9 @@ from drivers.joint_bus import ModuleSpec
 from drivers.protocol import CURRENT_SCALE_A, MAX_NODE_ID, TimeSource
 from drivers.socketcand import DEFAULT_PORT
 from drivers.tomlconf import ConfigError, apply_overrides, format_validation_error, load_toml
-from service.controllers import NAMES
+from service.controllers import NAMES, PARAMS
 from service.controllers.params import (
     EstimatorParams,
-    PdParams,
-    RbfRobustParams,
-    RobustParams,
     TrajectoryParams,
 )
 
@@ -154,18 +159,65 @@ class RealtimeSection(Strict):
 
 
 class ControllerSection(Strict):
-    """The law that runs (`name`, one of service.controllers.NAMES) and one table per registered law."""
+    """The law that runs (`name`) and one `[controller.<law>]` table per registered law.
+
+    The tables are not fields written here: they come from the registry (service.controllers),
+    each validated by its law's parameter model, so a law registered later has its table too.
+    A table for no registered law is an error, as any unknown key is.
+    """
+
+    model_config = ConfigDict(extra="allow", frozen=True, allow_inf_nan=False, strict=False)
 
     name: str = NAMES[0]
-    rbf_robust: RbfRobustParams = Field(default_factory=RbfRobustParams)
-    robust: RobustParams = Field(default_factory=RobustParams)
-    pd: PdParams = Field(default_factory=PdParams)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _tables(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        errors: list[Any] = [
+            {"type": "extra_forbidden", "loc": (k,), "input": data[k]}
+            for k in data
+            if k != "name" and k not in PARAMS
+        ]
+        tables: dict[str, BaseModel] = {}
+        for law, params in PARAMS.items():
+            try:
+                tables[law] = params.model_validate(data.get(law, {}))
+            except ValidationError as exc:  # reported under the table's own path
+                errors += [
+                    {"type": e["type"], "loc": (law, *e["loc"]), "input": e["input"], "ctx": e.get("ctx", {})}
+                    for e in exc.errors()
+                ]
+        if errors:
+            raise ValidationError.from_exception_data(cls.__name__, errors)
+        return {**data, **tables}
+
+    @field_validator("name")
+    @classmethod
+    def _registered_name(cls, name: str) -> str:
+        if name not in NAMES:
+            raise ValueError(f"choose one of {', '.join(NAMES)}")
+        return name
 
     @model_validator(mode="after")
     def _registered(self) -> ControllerSection:
-        if self.name not in NAMES:
-            raise ValueError(f"controller.name {self.name!r}: choose one of {', '.join(NAMES)}")
+        for law, params in PARAMS.items():  # a default-built section has every table too
+            if not isinstance((self.__pydantic_extra__ or {}).get(law), params):
+                (self.__pydantic_extra__ or {})[law] = params()
         return self
+
+    def params(self, law: str) -> BaseModel:
+        """The `[controller.<law>]` table of a registered law."""
+        extra = self.__pydantic_extra__ or {}
+        if law not in extra:
+            raise KeyError(f"no registered law {law!r}; registered: {', '.join(NAMES)}")
+        table: BaseModel = extra[law]
+        return table
+
+    if TYPE_CHECKING:  # `cfg.controller.rbf_robust`: a registered law's table
+
+        def __getattr__(self, law: str) -> Any: ...
 
 
 class TelemetrySection(Strict):

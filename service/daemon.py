@@ -39,7 +39,7 @@ def plant_model(cfg: MrmConfig) -> PlantModel:
 
 def make_configured_controller(cfg: MrmConfig, name: str | None = None) -> Controller:
     name = name or cfg.controller.name
-    params = getattr(cfg.controller, name)
+    params = cfg.controller.params(name)
     return make_controller(name, params, plant_model(cfg))
 
 

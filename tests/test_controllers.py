@@ -361,9 +361,10 @@ def test_non_positive_period_does_not_adapt(name: str) -> None:
 def test_every_registered_law_has_its_config_section_and_nothing_else() -> None:
     from service.config import ControllerSection
 
-    assert set(ControllerSection.model_fields) - {"name"} == set(NAMES)
+    section = ControllerSection()
+    assert set(section.model_dump()) - {"name"} == set(NAMES)
     for name in NAMES:
-        assert ControllerSection.model_fields[name].annotation is PARAMS[name]
+        assert type(section.params(name)) is PARAMS[name]
 
 
 def test_an_unregistered_controller_name_is_a_config_error() -> None:

@@ -1,14 +1,16 @@
 """Controller registry: one spec per law, the single source of its name, parameters and factory.
 
-Everything that lists the laws derives from `REGISTRY`: the CLI's `--controller` choices, the
-config's `controller.name` check, the experiment, the demo, the telemetry's command validation.
-Adding a law is its module, one `ControllerSpec` line here, its section in the config model
-(`service/config.py: ControllerSection`, a test checks they agree) and its tests (docs/guide.md).
+Everything that lists the laws derives from the registry: the CLI's `--controller` choices, the
+config's `[controller.<name>]` tables and `controller.name` check, the experiment, the demo, the
+telemetry's command validation. `NAMES` and `PARAMS` are live views, so a law registered later
+(`register`, e.g. from a plug-in or a test) appears everywhere without touching another file.
+Adding a law to the project is its module, one `ControllerSpec` line here and its tests
+(docs/guide.md).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,6 +41,7 @@ __all__ = [
     "PlantModel",
     "Reference",
     "make_controller",
+    "register",
 ]
 
 
@@ -50,7 +53,7 @@ class ControllerSpec:
     summary: str  # one line for --help and the guide
 
 
-REGISTRY: tuple[ControllerSpec, ...] = (
+REGISTRY: list[ControllerSpec] = [
     ControllerSpec(
         "rbf_robust",
         RbfRobustParams,
@@ -63,10 +66,48 @@ REGISTRY: tuple[ControllerSpec, ...] = (
     ControllerSpec(
         "pd", PdParams, PdController, "sliding-variable PD with model compensation, no robust terms"
     ),
-)
+]
 SPECS: dict[str, ControllerSpec] = {spec.name: spec for spec in REGISTRY}
-NAMES: tuple[str, ...] = tuple(SPECS)
-PARAMS: dict[str, type[BaseModel]] = {spec.name: spec.params for spec in REGISTRY}
+
+
+def register(spec: ControllerSpec) -> None:
+    """Add a law; ValueError if its name is taken. Configs loaded from now on accept its table."""
+    if spec.name in SPECS:
+        raise ValueError(f"controller {spec.name!r} is already registered")
+    if not spec.name.isidentifier():
+        raise ValueError(f"controller name {spec.name!r}: a Python identifier (it names a config table)")
+    REGISTRY.append(spec)
+    SPECS[spec.name] = spec
+
+
+class _Names(Sequence[str]):
+    """The registered names, in registration order, as they are now."""
+
+    def __getitem__(self, i: int) -> str:  # type: ignore[override]
+        return REGISTRY[i].name
+
+    def __len__(self) -> int:
+        return len(REGISTRY)
+
+    def __repr__(self) -> str:
+        return repr(tuple(self))
+
+
+class _Params(Mapping[str, type[BaseModel]]):
+    """name → parameter model of every registered law, as they are now."""
+
+    def __getitem__(self, name: str) -> type[BaseModel]:
+        return SPECS[name].params
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(SPECS)
+
+    def __len__(self) -> int:
+        return len(SPECS)
+
+
+NAMES: Sequence[str] = _Names()
+PARAMS: Mapping[str, type[BaseModel]] = _Params()
 
 
 def make_controller(name: str, params: BaseModel | None, plant: PlantModel) -> Controller:
