@@ -93,9 +93,9 @@ def hil_run(config: Path, out: Path, seconds: float, console: Console) -> int:
         if faults:
             console.print(
                 f"[yellow]the HIL run ended in a fault[/yellow]: {faults[0].removeprefix('[fault] ')}. "
-                "The daemon did what its safety rules say (zero current, DISABLE). On a loaded "
-                "2-vCPU machine, three Python processes miss the 3-cycle FEEDBACK rule now and then: "
-                "see the README's Benchmarks section."
+                "The daemon did what its safety rules say (zero current, DISABLE). On a shared "
+                "2-vCPU machine a module process can still go silent for 3 periods or answer late for "
+                "10 (a vCPU taken away, or the chain's own stalls): measured in docs/realtime.md."
             )
         return run.returncode
     finally:
