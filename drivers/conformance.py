@@ -358,12 +358,23 @@ def _clear(p: Prober) -> None:
     p.syncs(2)
 
 
+@contextlib.contextmanager
+def _enabled(p: Prober, *, clear_after: bool = False) -> Iterator[Status]:
+    """The module ENABLED for a motion check, DISABLED again however the check ends (cleared
+    first when the check latches a fault on purpose)."""
+    try:
+        yield _enable(p)
+    finally:
+        if clear_after:
+            _clear(p)
+        _disable(p)
+
+
 def check_enable(p: Prober) -> str:
     """ENABLE: DISABLED → ENABLED, STATUS at once on the change."""
     t0 = p.periods
-    _enable(p)
-    n = p.periods - t0
-    _disable(p)
+    with _enabled(p):
+        n = p.periods - t0
     return f"ENABLED reported {n} period(s) after ENABLE"
 
 
@@ -373,8 +384,7 @@ def _applied_seq_after(p: Prober, periods: int = 12) -> int:
 
 def check_command_at_next_sync(p: Prober, tiny_a: float) -> str:
     """Cycle 4: an accepted command is applied at the next SYNC (STATUS names its seq)."""
-    _enable(p)
-    try:
+    with _enabled(p):
         p.sync()
         seq = p.seq
         p.command(tiny_a)
@@ -382,15 +392,12 @@ def check_command_at_next_sync(p: Prober, tiny_a: float) -> str:
         if applied != seq:
             raise CheckFailed(f"commanded with seq {seq}; STATUS says last applied {applied}")
         return f"{tiny_a:.3f} A with seq {seq}: applied (STATUS seq {applied})"
-    finally:
-        _disable(p)
 
 
 def check_stale_command(p: Prober, tiny_a: float) -> str:
     """Cycle 4: a command whose seq is neither the latest SYNC's nor the one before is ignored,
     STALE_COMMAND in the next STATUS."""
-    _enable(p)
-    try:
+    with _enabled(p):
         p.sync()
         p.command(tiny_a)
         good = _applied_seq_after(p)
@@ -399,14 +406,11 @@ def check_stale_command(p: Prober, tiny_a: float) -> str:
         if not ok or st is None or st.seq != good:
             raise CheckFailed(f"seq 3 behind: within 12 periods {st} (applied seq was {good})")
         return f"seq 3 behind: ignored, STALE_COMMAND flagged, applied seq stays {good}"
-    finally:
-        _disable(p)
 
 
 def check_one_cycle_slack(p: Prober, tiny_a: float) -> str:
     """Cycle 4: a command for the SYNC before the latest is still accepted (one cycle of slack)."""
-    _enable(p)
-    try:
+    with _enabled(p):
         p.sync()
         late = p.seq
         p.sync()
@@ -417,14 +421,11 @@ def check_one_cycle_slack(p: Prober, tiny_a: float) -> str:
                 f"command for seq {late} after SYNC {(late + 1) % SEQ_MODULO}: applied {applied}"
             )
         return f"seq {late} one SYNC late: applied"
-    finally:
-        _disable(p)
 
 
 def check_seq_wrap(p: Prober, tiny_a: float) -> str:
     """Cycle 1: the sequence wraps at 65536 (a command for 65535 after SYNC 0 is one cycle late)."""
-    _enable(p)
-    try:
+    with _enabled(p):
         p.sync(SEQ_MODULO - 2)
         p.command(tiny_a)
         p.sync(SEQ_MODULO - 1)
@@ -434,15 +435,12 @@ def check_seq_wrap(p: Prober, tiny_a: float) -> str:
         if applied != SEQ_MODULO - 1:
             raise CheckFailed(f"command for 65535 after SYNC 0: STATUS says last applied {applied}")
         return "65534 → 65535 → 0: a command for 65535 after SYNC 0 applied"
-    finally:
-        _disable(p)
 
 
 def check_current_limit(p: Prober, limit_a: float) -> str:
     """Current limit: a command beyond it is clamped and flagged OVERCURRENT, not a fault (one
     period only)."""
-    _enable(p)
-    try:
+    with _enabled(p):
         p.sync()
         p.command(min(limit_a * 1.2, 3.2))
         p.sync()
@@ -451,14 +449,11 @@ def check_current_limit(p: Prober, limit_a: float) -> str:
         if not ok or st is None or st.state is not ModuleState.ENABLED:
             raise CheckFailed(f"{limit_a * 1.2:.3f} A: within 12 periods {st}")
         return f"{limit_a * 1.2:.3f} A for one period: OVERCURRENT, still ENABLED"
-    finally:
-        _disable(p)
 
 
 def check_watchdog(p: Prober, tiny_a: float) -> str:
     """Watchdog: in ENABLED, 20 ms without an applied command → FAULT with WATCHDOG (EMCY)."""
-    _enable(p)
-    try:
+    with _enabled(p, clear_after=True):
         p.sync()
         p.command(tiny_a)
         p.sync()  # applied at this SYNC: the watchdog counts from here
@@ -475,15 +470,11 @@ def check_watchdog(p: Prober, tiny_a: float) -> str:
                     )
                 return f"EMCY WATCHDOG {ms:.0f} ms after the last applied command (± {tol:.0f} ms)"
         raise CheckFailed(f"no WATCHDOG EMCY within {limit} ms without a command")
-    finally:
-        _clear(p)
-        _disable(p)
 
 
 def check_estop_latch(p: Prober) -> str:
     """ESTOP: → FAULT with ESTOP, latched: ENABLE refused until CLEAR_FAULT, then DISABLED."""
-    _enable(p)
-    try:
+    with _enabled(p, clear_after=True):
         p.nmt(NmtCommand.ESTOP)
         ok, st = _await_status(p, lambda s: s.state is ModuleState.FAULT and bool(s.faults & FaultFlag.ESTOP))
         if not ok:
@@ -497,9 +488,6 @@ def check_estop_latch(p: Prober) -> str:
         if not ok:
             raise CheckFailed(f"5 periods after CLEAR_FAULT: {st}")
         return "ESTOP → FAULT(ESTOP); ENABLE refused; CLEAR_FAULT → DISABLED"
-    finally:
-        _clear(p)
-        _disable(p)
 
 
 # -- the suite --------------------------------------------------------------------------------
