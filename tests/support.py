@@ -3,21 +3,48 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from dashboards.sinks import free_port
+from dashboards.sinks import free_port, wait_port
 from service.config import load_config
 from service.harness.lockstep import Sim
 from service.recording import RecordingSink
 from service.sample import CycleSample
 
-__all__ = ["CONFIG", "free_port", "lockstep_sim", "make_sample", "wait_until"]
+__all__ = ["CLI", "CONFIG", "ROOT", "free_port", "lockstep_sim", "make_sample", "user_chain", "wait_until"]
 
-CONFIG = Path(__file__).resolve().parents[1] / "config" / "mrm2.toml"
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "config" / "mrm2.toml"
+CLI = [sys.executable, "-m", "service.cli"]
+
+
+@contextmanager
+def user_chain(logs: Path, *emulate_args: str, rt_priority: int | None = None) -> Iterator[int]:
+    """`mrm-hil bus` and `mrm-hil emulate` as a user starts them, logs in `logs`; yields the port."""
+    port = free_port()
+    sets: Sequence[str] = ["--set", f"bus.port={port}"]
+    if rt_priority is not None:
+        sets = [*sets, "--rt-priority", str(rt_priority)]
+    files = [(logs / f"{name}.log").open("w") for name in ("bus", "emulate")]
+    procs = [subprocess.Popen([*CLI, "bus", *sets], stdout=files[0], stderr=subprocess.STDOUT, cwd=ROOT)]
+    try:
+        wait_port(port, 20.0)
+        emulate = [*CLI, "emulate", *sets, *emulate_args]
+        procs.append(subprocess.Popen(emulate, stdout=files[1], stderr=subprocess.STDOUT, cwd=ROOT))
+        yield port
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            p.wait(20)
+        for f in files:
+            f.close()
 
 
 def lockstep_sim(*overrides: str, controller: str = "pd", sink: RecordingSink | None = None) -> Sim:

@@ -13,16 +13,14 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from support import CONFIG, wait_until
+from support import CLI, CONFIG, ROOT, user_chain, wait_until
 
-from dashboards.sinks import free_port, wait_port
 from drivers.bus import BusConfig, open_bus
 from drivers.codec import CurrentCmd
 from drivers.conformance import CheckResult, Prober, Suite, Verdict
@@ -33,7 +31,6 @@ from service.harness.lockstep import make_emulator
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.emulator import Emulator
 
-ROOT = Path(__file__).resolve().parents[1]
 _chan = itertools.count()
 MOTION = {
     "ENABLE reported at once",
@@ -185,17 +182,8 @@ def test_encoder_faults_are_the_hosts_to_find_not_the_modules() -> None:
 
 
 def test_cli_through_the_hub_passes_writes_json_and_ctrl_c_leaves_the_module_disabled(tmp_path: Path) -> None:
-    port = free_port()
-    sets = ["--set", f"bus.port={port}", "--rt-priority", "0"]
-    py = [sys.executable, "-m", "service.cli"]
-    logs = [(tmp_path / f"{n}.log").open("w") for n in ("bus", "emulate")]
-    procs = [subprocess.Popen([*py, "bus", *sets], stdout=logs[0], stderr=subprocess.STDOUT, cwd=ROOT)]
-    try:
-        wait_port(port, 20.0)
-        procs.append(
-            subprocess.Popen([*py, "emulate", *sets], stdout=logs[1], stderr=subprocess.STDOUT, cwd=ROOT)
-        )
-        check = [*py, "check-module", "--node", "1", "--allow-motion", "--set", f"bus.port={port}"]
+    with user_chain(tmp_path, rt_priority=0) as port:
+        check = [*CLI, "check-module", "--node", "1", "--allow-motion", "--set", f"bus.port={port}"]
         out = tmp_path / "checks.json"
         r = subprocess.run(
             [*check, "--json", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=120
@@ -213,7 +201,7 @@ def test_cli_through_the_hub_passes_writes_json_and_ctrl_c_leaves_the_module_dis
         p.send_signal(signal.SIGINT)
         assert p.wait(30) != 0  # interrupted, not finished
         assert sum("PASS" in line or "FAIL" in line for line in p.stdout) == 0  # nothing ran after it
-        scan = [*py, "scan", "--set", f"bus.port={port}"]
+        scan = [*CLI, "scan", "--set", f"bus.port={port}"]
         wide = {**os.environ, "COLUMNS": "200"}  # the table's state column in full
         seen: list[str] = []
 
@@ -227,9 +215,3 @@ def test_cli_through_the_hub_passes_writes_json_and_ctrl_c_leaves_the_module_dis
             wait_until(node_1_disabled, 30, "module 1 to report DISABLED after Ctrl-C")
         except AssertionError as exc:
             raise AssertionError(f"{exc}; scan said:\n{seen[-1]}") from None
-    finally:
-        for proc in reversed(procs):
-            proc.terminate()
-            proc.wait(20)
-        for f in logs:
-            f.close()

@@ -10,15 +10,13 @@ log's reading could differ.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+from support import CONFIG, user_chain
 
-from dashboards.sinks import free_port, wait_port
 from drivers.traffic_log import open_logged_bus
 from service.config import load_config
 from service.daemon import build_loop, check_modules
@@ -26,9 +24,6 @@ from service.loop import ControlLoop, RobotState
 from service.replay import replay
 from service.rtsched import enter_realtime, leave_realtime
 
-ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "config" / "mrm2.toml"
-PY = [sys.executable, "-m", "service.cli"]
 WIRE_LSB_A = 1e-4
 # Tolerant timing: this test is about replay, not the machine. The chain takes real-time
 # priority where it may (as a user starts it): unprioritised on a loaded machine, SYNCs sent
@@ -38,26 +33,13 @@ TOLERANT = ["loop.missing_cycles_limit=100", "loop.late_cycles_limit=100", "loop
 
 @pytest.fixture
 def chain(tmp_path: Path) -> Iterator[int]:
-    """`mrm-hil bus` and `mrm-hil emulate --time wall` as a user starts them; yields the port."""
-    port = free_port()
-    sets = ["--set", f"bus.port={port}"]
-    logs = [(tmp_path / f"{name}.log").open("w") for name in ("bus", "emulate")]
-    procs = [subprocess.Popen([*PY, "bus", *sets], stdout=logs[0], stderr=subprocess.STDOUT, cwd=ROOT)]
-    try:
-        wait_port(port, 20.0)
-        faults = [
-            "drop_feedback:node=1,at=1.5,duration=0.002",
-            "delay_feedback:node=2,at=2.0,duration=0.01,delay=0.0012",
-        ]
-        emulate = [*PY, "emulate", "--time", "wall", *sets, *(a for f in faults for a in ("--fault", f))]
-        procs.append(subprocess.Popen(emulate, stdout=logs[1], stderr=subprocess.STDOUT, cwd=ROOT))
+    """The bus and a wall-time emulator that drops node 1's FEEDBACK for 2 ms and delays node 2's."""
+    faults = [
+        "drop_feedback:node=1,at=1.5,duration=0.002",
+        "delay_feedback:node=2,at=2.0,duration=0.01,delay=0.0012",
+    ]
+    with user_chain(tmp_path, "--time", "wall", *(a for f in faults for a in ("--fault", f))) as port:
         yield port
-    finally:
-        for p in reversed(procs):
-            p.terminate()
-            p.wait(20)
-        for f in logs:
-            f.close()
 
 
 def _schedule(loop: ControlLoop) -> None:
