@@ -114,6 +114,7 @@ class LoggingBus(can.BusABC):
         else:
             self._writer = can.Logger(self.log_path, **writer_kwargs)
         self._scratch = can.Message(channel=channel)
+        self._sent = can.Message(is_extended_id=False)  # send_frames' frames, one at a time
         self._next_flush_s = time.monotonic() + flush_period_s
         self._is_shutdown = False
 
@@ -175,11 +176,10 @@ class LoggingBus(can.BusABC):
         batch = getattr(self._inner, "send_frames", None)
         if batch is not None:
             batch(frames)
-            now = time.time()
-            for arbitration_id, data in frames:
-                self._log(
-                    can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False), False, now
-                )
+            now, sent = time.time(), self._sent  # one message object, refilled per frame
+            for sent.arbitration_id, data in frames:
+                sent.data, sent.dlc = bytearray(data), len(data)
+                self._log(sent, False, now)
             return
         for arbitration_id, data in frames:
             self.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))

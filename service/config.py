@@ -200,13 +200,6 @@ class ControllerSection(Strict):
             raise ValueError(f"choose one of {', '.join(NAMES)}")
         return name
 
-    @model_validator(mode="after")
-    def _registered(self) -> ControllerSection:
-        for law, params in PARAMS.items():  # a default-built section has every table too
-            if not isinstance((self.__pydantic_extra__ or {}).get(law), params):
-                (self.__pydantic_extra__ or {})[law] = params()
-        return self
-
     def params(self, law: str) -> BaseModel:
         """The `[controller.<law>]` table of a registered law."""
         extra = self.__pydantic_extra__ or {}

@@ -84,7 +84,7 @@ class _Names(Sequence[str]):
     """The registered names, in registration order, as they are now."""
 
     def __getitem__(self, i: int) -> str:  # type: ignore[override]
-        return REGISTRY[i].name
+        return tuple(spec.name for spec in REGISTRY)[i]
 
     def __len__(self) -> int:
         return len(REGISTRY)
