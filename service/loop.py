@@ -111,7 +111,6 @@ class ControlLoop:
         self.cycle = 0
         self._enable_requested = False
         self._stop = threading.Event()
-        self._zero = np.zeros(self.n)
         self._commands_sent_s = 0.0  # perf_counter time the last command of this cycle left
         self.commands = commands  # drains remote commands at each cycle boundary
         self.reopen_bus = reopen_bus
@@ -202,7 +201,7 @@ class ControlLoop:
         self.sink.status(state=self.state.value, controller=self.controller.name, fault=self.fault_cause)
 
     def _write_zero(self) -> None:
-        self.bus.write_currents(self._zero)
+        self.bus.write_currents(self.core.zero)
         self.core.hold_zero()
 
     def fault(self, violations: Sequence[Violation]) -> None:
@@ -435,7 +434,7 @@ class ControlLoop:
         core = self.core
         ref = core.trajectory.sample(core.t_enabled_s)
         enabled = self.state is RobotState.ENABLED
-        sample = core.sample(self.cycle, readout, core.last_est, ref, self._zero, self._zero, enabled)
+        sample = core.sample(self.cycle, readout, core.last_est, ref, core.zero, core.zero, enabled)
         self.cycle += 1
         self.sink.offer(sample)
         return sample

@@ -5,7 +5,8 @@ stream can be fed again through the same estimator and the same (or another) con
 with no robot. Replaying the recorded law and config reproduces the recorded CURRENT_CMD
 to the wire's 1e-4 A; another law answers "what would it have commanded here".
 
-How a log becomes cycles (the daemon's own rules, service/loop.py):
+How a log becomes cycles (the daemon's own rules; each one then runs the loop's step,
+service/cycle.py):
 - each SYNC starts a cycle; the first FEEDBACK of each configured node carrying its seq, and
   logged before the cycle's first CURRENT_CMD, belongs to it (later ones arrived after the
   daemon's deadline, others answer an earlier SYNC; duplicates are ignored) — counts are
@@ -38,7 +39,7 @@ from drivers.traffic_log import read_frames
 from drivers.unwrap import Unwrapper
 from service.config import MrmConfig
 from service.controllers.base import Controller
-from service.daemon import build_core, make_configured_controller
+from service.daemon import build_core
 from service.safety import Cause, Violation
 
 __all__ = ["ReplayResult", "ReplaySummary", "replay"]
@@ -130,10 +131,10 @@ class _Cycle:
 
 
 class _Replayer:
-    def __init__(self, cfg: MrmConfig, controller: Controller) -> None:
+    def __init__(self, cfg: MrmConfig, controller: str | Controller | None) -> None:
         self.cfg = cfg
         self.core = build_core(cfg, controller)
-        self.controller = controller
+        self.controller = self.core.controller
         self.nodes = [m.node for m in cfg.modules]
         self.index = {node: i for i, node in enumerate(self.nodes)}
         self.n = len(self.nodes)
@@ -320,13 +321,8 @@ def replay(
     `cfg.controller.name`. Time comes from the SYNC sequences (the host's period index), so a
     real-time log and a lockstep log replay alike. Nothing touches a bus.
     """
-    law = (
-        make_configured_controller(cfg, controller)
-        if controller is None or isinstance(controller, str)
-        else controller
-    )
     paths = [log_path] if isinstance(log_path, str | Path) else list(log_path)
-    r = _Replayer(cfg, law)
+    r = _Replayer(cfg, controller)
     cycle: _Cycle | None = None
     for msg in read_frames(paths):
         r.frames += 1
