@@ -43,8 +43,8 @@ def samples(seq0: int, n: int) -> list[CycleSample]:
             CycleSample(
                 seq=seq, t_s=t, q_d_rad=q_d, q_rad=q_d + e, e_rad=e, r_rad_s=10 * e,
                 tau_cmd_nm=0.1 * np.cos(q_d), tau_est_nm=10 * np.cos(q_d), current_cmd_a=0.3 * np.cos(q_d),
-                w_z=w, w_d=-w, u_robust_nm=0.01 * e, u_adaptive_nm=0.02 * e, period_s=1e-3,
-                compute_latency_s=1e-4, deadline_missed=False, enabled=True,
+                signals={"u_robust_nm": 0.01 * e, "u_adaptive_nm": 0.02 * e, "w_z": w, "w_d": -w},
+                period_s=1e-3, compute_latency_s=1e-4, deadline_missed=False, enabled=True,
             )
         )  # fmt: skip
     return out

@@ -37,7 +37,8 @@ PERIOD_S = 1e-3
 def sample(seq: int, t_s: float) -> CycleSample:
     q = np.full(len(JOINTS), math.sin(t_s))
     w = np.full((len(JOINTS), NODES), 0.1)
-    return CycleSample(seq, t_s, q, q, q, q, q, q, q, w, w, q, q, PERIOD_S, 1e-4, False, enabled=True)
+    signals = {"u_robust_nm": q, "u_adaptive_nm": q, "u_nn_nm": q, "w_z": w, "w_d": w}
+    return CycleSample(seq, t_s, q, q, q, q, q, q, q, PERIOD_S, 1e-4, False, signals, enabled=True)
 
 
 def run_loop(sink: TelemetrySink, seconds: float, seq0: int) -> tuple[array[float], array[float]]:

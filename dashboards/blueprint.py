@@ -3,7 +3,10 @@
 WHY in code: the layout is part of the product ("see what the paper's figures show at a glance")
 and must be reproducible for every user and for the browser test, not hand-arranged per session.
 Layout per robot: one column per joint (angle desired vs actual, tracking error, torques, current,
-Ŵ_z, Ŵ_d) and a side column with the 3D arm, loop statistics and the events log.
+then a panel per network of the running law: Ŵ_z, Ŵ_d for rbf_robust) and a side column with the
+3D arm, loop statistics and the events log. The law's per-joint signals (robust, adaptive, NN
+terms) are drawn with the motor-side torque command; what they are comes from the telemetry
+(`TelemetryBatch.signal_layout`), so a new law's signals appear without an edit here.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ ADAPTIVE: RGB = (60, 200, 90)
 CURRENT: RGB = (60, 200, 90)
 LINK: RGB = (150, 160, 175)  # arm links (grey-blue)
 NODE_COLORS: tuple[RGB, ...] = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189))
+SIGNAL_COLORS: tuple[RGB, ...] = (ROBUST, ADAPTIVE, (230, 190, 30), (120, 120, 240), (240, 120, 170))
+SignalLayout = tuple[tuple[str, str, int], ...]  # (name, label, nodes; 0 = one value per joint)
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,23 +44,28 @@ class Series:
     colors: tuple[RGB, ...]
 
 
-def joint_series(nodes: int) -> dict[str, Series]:
-    """Per-joint entities keyed by role; `nodes` sets the weight series count."""
-    node_names = tuple(f"node {k + 1}" for k in range(nodes))
-    node_colors = tuple(NODE_COLORS[k % len(NODE_COLORS)] for k in range(nodes))
-    return {
+def joint_series(signals: SignalLayout) -> dict[str, Series]:
+    """Per-joint entities keyed by role; a network signal's role is its name."""
+    per_joint = [(name, label) for name, label, nodes in signals if nodes == 0]
+    series = {
         "angle": Series("angle_deg", ("q_d desired (deg)", "q actual (deg)"), (DESIRED, ACTUAL)),
         "error": Series("error_deg", ("e tracking error (deg)",), (ERROR,)),
         "torque_motor": Series(
             "torque_motor_nm",
-            ("τ command (N·m)", "robust term (N·m)", "adaptive term (N·m)"),
-            (ACTUAL, ROBUST, ADAPTIVE),
+            ("τ command (N·m)", *(label for _, label in per_joint)),
+            (ACTUAL, *(SIGNAL_COLORS[k % len(SIGNAL_COLORS)] for k in range(len(per_joint)))),
         ),
         "torque_link": Series("torque_link_nm", ("τ̂ estimated, link side (N·m)",), (DESIRED,)),
         "current": Series("current_a", ("current command (A)",), (CURRENT,)),
-        "w_z": Series("w_z", tuple(f"Ŵ_z {n}" for n in node_names), node_colors),
-        "w_d": Series("w_d", tuple(f"Ŵ_d {n}" for n in node_names), node_colors),
     }
+    for name, _label, nodes in signals:
+        if nodes:
+            series[name] = Series(
+                name,
+                tuple(f"{name} node {k + 1}" for k in range(nodes)),
+                tuple(NODE_COLORS[k % len(NODE_COLORS)] for k in range(nodes)),
+            )
+    return series
 
 
 LOOP_SERIES: dict[str, Series] = {
@@ -106,24 +116,26 @@ def _plot(origin: str, name: str, live: bool) -> rrb.TimeSeriesView:
     )
 
 
-def joint_column(robot: str, joint: str, nodes: int, *, live: bool = True) -> rrb.Vertical:
+def joint_column(robot: str, joint: str, signals: SignalLayout, *, live: bool = True) -> rrb.Vertical:
     """The per-joint panel stack, top to bottom in the order an operator reads it."""
     base = joint_path(robot, joint)
-    s = joint_series(nodes)
+    s = joint_series(signals)
     titles = {
         "angle": f"{joint}: angle desired vs actual",
         "error": f"{joint}: tracking error",
         "torque_motor": f"{joint}: torque command (motor side)",
         "torque_link": f"{joint}: estimated joint torque",
         "current": f"{joint}: current command",
-        "w_z": f"{joint}: NN weights Ŵ_z",
-        "w_d": f"{joint}: NN weights Ŵ_d",
     }
+    titles.update({name: f"{joint}: {label}" for name, label, nodes in signals if nodes})
     views = [_plot(f"{base}/{s[k].suffix}", titles[k], live) for k in titles]
-    return rrb.Vertical(*views, row_shares=[2, 1.5, 1.5, 1, 1, 1, 1], name=joint)
+    shares = [2, 1.5, 1.5, 1, 1] + [1] * (len(titles) - 5)
+    return rrb.Vertical(*views, row_shares=shares, name=joint)
 
 
-def robot_layout(robot: str, joint_names: Sequence[str], nodes: int, *, live: bool = True) -> rrb.Horizontal:
+def robot_layout(
+    robot: str, joint_names: Sequence[str], signals: SignalLayout, *, live: bool = True
+) -> rrb.Horizontal:
     """One robot: a column per joint plus the side column (3D arm, loop stats, events)."""
     loop = loop_path(robot)
     side = rrb.Vertical(
@@ -153,12 +165,14 @@ def robot_layout(robot: str, joint_names: Sequence[str], nodes: int, *, live: bo
         row_shares=[2, 1, 1, 1, 1.5],
         name=f"{robot}: overview",
     )
-    cols = [joint_column(robot, j, nodes, live=live) for j in joint_names]
+    cols = [joint_column(robot, j, signals, live=live) for j in joint_names]
     return rrb.Horizontal(*cols, side, column_shares=[3] * len(cols) + [2], name=robot)
 
 
-def build_blueprint(robots: Mapping[str, tuple[Sequence[str], int]], *, live: bool = True) -> rrb.Blueprint:
-    """robots: name -> (joint names, NN nodes). Several robots become tabs."""
+def build_blueprint(
+    robots: Mapping[str, tuple[Sequence[str], SignalLayout]], *, live: bool = True
+) -> rrb.Blueprint:
+    """robots: name -> (joint names, the law's signals). Several robots become tabs."""
     layouts = [robot_layout(r, j, n, live=live) for r, (j, n) in sorted(robots.items())]
     if not layouts:
         body: rrb.Container | rrb.View = rrb.TextLogView(origin="/", name="waiting for telemetry")

@@ -49,7 +49,6 @@ class _Run:
     """Per-robot state of the current daemon run as seen by the subscriber."""
 
     joint_names: tuple[str, ...]
-    nodes: int
     last_seq: int
     anchor_unix_s: float  # wall time of seq = 0 for this run
     period_s: float  # the loop's period: seq × period is the run's clock (t_s pauses while disabled)
@@ -116,7 +115,7 @@ class Bridge:
         self.stats = BridgeStats()
         self._runs: dict[str, _Run] = {}
         self._pending: dict[str, _Pending] = {}
-        self._layout: dict[str, tuple[tuple[str, ...], int]] = {}
+        self._layout: dict[str, tuple[tuple[str, ...], bp.SignalLayout]] = {}
         self._styled: set[str] = set()
         self._arms: dict[tuple[str, ...], ArmModel | None] = {}
         self._last_wall: dict[str, float] = {}
@@ -128,8 +127,8 @@ class Bridge:
         self._styled.clear()
         if self._layout:
             rec.send_blueprint(bp.build_blueprint(self._layout, live=self.live))
-            for robot, (joint_names, nodes) in self._layout.items():
-                self._log_styles(robot, joint_names, nodes)
+            for robot, (joint_names, signals) in self._layout.items():
+                self._log_styles(robot, joint_names, signals)
 
     # ------------------------------------------------------------------ input
 
@@ -188,10 +187,8 @@ class Bridge:
         run = self._runs.get(robot)
         # Only seq says "new daemon": t_s is controller time and restarts at 0 on every enable.
         restart = run is not None and (
-            batch.seq_first <= run.last_seq
-            or batch.joint_names != run.joint_names
-            or batch.nodes != run.nodes
-        )
+            batch.seq_first <= run.last_seq or batch.joint_names != run.joint_names
+        )  # a change of law (other signals) is the same run: the blueprint follows it
         if run is None or restart:
             if run is not None:
                 self.stats.restarts += 1
@@ -220,7 +217,6 @@ class Bridge:
             stride = max(1, round(1.0 / (self.arm_hz * period))) if self.arm_hz > 0 and period > 0 else 0
             run = _Run(
                 joint_names=batch.joint_names,
-                nodes=batch.nodes,
                 last_seq=batch.seq_first - 1,
                 anchor_unix_s=anchor,
                 period_s=period,
@@ -277,21 +273,21 @@ class Bridge:
         return self._arms[joint_names]
 
     def _ensure_layout(self, robot: str, batch: TelemetryBatch) -> None:
-        layout = (batch.joint_names, batch.nodes)
-        if self._layout.get(robot) != layout:
+        layout = (batch.joint_names, batch.signal_layout)
+        if self._layout.get(robot) != layout:  # new robot, or the law changed: its panels change
             self._layout[robot] = layout
             self.rec.send_blueprint(bp.build_blueprint(self._layout, live=self.live))
-        self._log_styles(robot, batch.joint_names, batch.nodes)
+        self._log_styles(robot, batch.joint_names, batch.signal_layout)
 
-    def _log_styles(self, robot: str, joint_names: tuple[str, ...], nodes: int) -> None:
-        """Series colours and names (static), once per recording and robot."""
+    def _log_styles(self, robot: str, joint_names: tuple[str, ...], signals: bp.SignalLayout) -> None:
+        """Series colours and names (static), once per recording, robot and signal layout."""
         for j in joint_names:
             base = bp.joint_path(robot, j)
-            key = f"{base}#{nodes}"
+            key = f"{base}#{signals}"
             if key in self._styled:
                 continue
             self._styled.add(key)
-            for s in bp.joint_series(nodes).values():
+            for s in bp.joint_series(signals).values():
                 self.rec.log(f"{base}/{s.suffix}", bp.series_style(s), static=True)
         if robot not in self._styled:
             self._styled.add(robot)
@@ -325,21 +321,18 @@ class Bridge:
             return np.concatenate([get(s.batch) for s in segs], axis=-1)
 
         jf = {name: cat(lambda b, name=name: b.joints[name]) for name in b0.joints}  # type: ignore[misc]
-        w_z, w_d = cat(lambda b: b.w_z), cat(lambda b: b.w_d)
-        sers = bp.joint_series(b0.nodes)
+        nets = {name: cat(lambda b, name=name: b.weights[name]) for name in b0.weights}  # type: ignore[misc]
+        sers = bp.joint_series(b0.signal_layout)
         send = self.rec.send_columns
         for j, name in enumerate(b0.joint_names):
             base = bp.joint_path(robot, name)
             cols: dict[str, F64] = {
                 "angle": np.column_stack([_deg(jf["q_d_rad"][j]), _deg(jf["q_rad"][j])]),
                 "error": _deg(jf["e_rad"][j]),
-                "torque_motor": np.column_stack(
-                    [jf["tau_cmd_nm"][j], jf["u_robust_nm"][j], jf["u_adaptive_nm"][j]]
-                ),
+                "torque_motor": np.column_stack([jf["tau_cmd_nm"][j], *(jf[n][j] for n in b0.signals)]),
                 "torque_link": jf["tau_est_nm"][j],
                 "current": jf["current_cmd_a"][j],
-                "w_z": w_z[j].T,
-                "w_d": w_d[j].T,
+                **{name: w[j].T for name, w in nets.items()},
             }
             for role, values in cols.items():
                 send(f"{base}/{sers[role].suffix}", indexes=idx, columns=rr.Scalars.columns(scalars=values))
@@ -414,7 +407,7 @@ class Bridge:
 
 
 def _group_segments(segs: list[_Segment]) -> list[list[_Segment]]:
-    """Consecutive segments with the same joint set and node count can share one send_columns."""
+    """Consecutive segments with the same joints and law signals can share one send_columns."""
     groups: list[list[_Segment]] = []
     for s in segs:
         b = s.batch
@@ -422,7 +415,7 @@ def _group_segments(segs: list[_Segment]) -> list[list[_Segment]]:
             g0 = groups[-1][0]
             if (
                 g0.batch.joint_names == b.joint_names
-                and g0.batch.nodes == b.nodes
+                and g0.batch.signal_layout == b.signal_layout
                 and g0.arm_stride == s.arm_stride
             ):
                 groups[-1].append(s)

@@ -1,9 +1,10 @@
 """Paper figures 2-9 as PNG plus summary.md, from an experiment directory.
 
 Input (written by the experiment runner): DIR/results.json and DIR/traces/<controller>.npz with
-t_s (N,), q_d_rad, q_rad, e_rad, tau_cmd_nm (motor side), tau_est_nm, current_cmd_a (N, J),
-w_z, w_d (N, J, nodes). WHY matplotlib Agg: headless, deterministic files a reviewer can diff
-by eye against the paper; degrees on angle axes because the paper's discussion uses them.
+t_s (N,), q_d_rad, q_rad, e_rad, tau_cmd_nm (motor side), tau_est_nm, current_cmd_a (N, J), and
+the law's signals by name; its network weights (N, J, nodes: rbf_robust's w_z, w_d) are Fig. 8-9.
+WHY matplotlib Agg: headless, deterministic files a reviewer can diff by eye against the paper;
+degrees on angle axes because the paper's discussion uses them.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ STYLE = {
     PROPOSED: {"color": "tab:blue", "linewidth": 1.1},
     CONVENTIONAL: {"color": "tab:red", "linewidth": 0.9, "alpha": 0.85},
 }
-TRACE_KEYS = ("t_s", "q_d_rad", "q_rad", "e_rad", "tau_cmd_nm", "tau_est_nm", "current_cmd_a", "w_z", "w_d")
+TRACE_KEYS = ("t_s", "q_d_rad", "q_rad", "e_rad", "tau_cmd_nm", "tau_est_nm", "current_cmd_a")
+WEIGHT_LABELS = {"w_z": "$\\hat W_z$ (coupling NN)", "w_d": "$\\hat W_d$ (disturbance NN)"}
 
 
 class ReportError(ValueError):
@@ -58,7 +60,7 @@ def load_trace(path: Path) -> Trace:
         missing = [k for k in TRACE_KEYS if k not in npz.files]
         if missing:
             raise ReportError(f"{path}: missing arrays {missing}")
-        arrays = {k: np.asarray(npz[k], dtype=np.float64) for k in TRACE_KEYS}
+        arrays = {k: np.asarray(npz[k], dtype=np.float64) for k in npz.files}
     n = arrays["t_s"].shape[0]
     for k, a in arrays.items():
         if a.shape[0] != n:
@@ -122,17 +124,21 @@ def fig_torque(traces: Mapping[str, Trace], j: int, out: Path, number: int) -> P
 
 
 def fig_weights(trace: Trace, j: int, out: Path, number: int) -> Path:
-    w_z, w_d = trace.arrays["w_z"][:, j, :], trace.arrays["w_d"][:, j, :]
-    fig, (az, ad) = plt.subplots(2, 1, figsize=(8.0, 6.0), dpi=120, sharex=True)
+    """Every network of the law (its per-node signals), one axis each, one line per node."""
+    nets = {k: a[:, j, :] for k, a in trace.arrays.items() if a.ndim == 3}
+    if not nets:
+        raise ReportError(f"{trace.controller}: the trace has no network weights to plot")
+    fig, axes = plt.subplots(
+        len(nets), 1, figsize=(8.0, 3.0 * len(nets)), dpi=120, sharex=True, squeeze=False
+    )
     fig.suptitle(f"Figure {number}. Joint {j + 1} weight: NN weights per node, proposed controller")
     colors = plt.get_cmap("tab10")
-    for k in range(w_z.shape[1]):
-        az.plot(trace.t_s, w_z[:, k], color=colors(k), linewidth=1.0, label=f"node {k + 1}")
-        ad.plot(trace.t_s, w_d[:, k], color=colors(k), linewidth=1.0, label=f"node {k + 1}")
-    az.set_ylabel("$\\hat W_z$ (coupling NN)")
-    ad.set_ylabel("$\\hat W_d$ (disturbance NN)")
-    ad.set_xlabel("time (s)")
-    for a in (az, ad):
+    for a, (name, w) in zip(axes[:, 0], nets.items(), strict=True):
+        for k in range(w.shape[1]):
+            a.plot(trace.t_s, w[:, k], color=colors(k), linewidth=1.0, label=f"node {k + 1}")
+        a.set_ylabel(WEIGHT_LABELS.get(name, name))
+    axes[-1, 0].set_xlabel("time (s)")
+    for a in axes[:, 0]:
         a.grid(True, alpha=0.3)
         # Outside the axes: never hides a curve, and loc="best" is slow on 36 k-point traces.
         a.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, framealpha=0.85)

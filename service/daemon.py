@@ -20,7 +20,7 @@ import numpy as np
 from drivers.joint_bus import JointBus
 from service.clock import Clock, LockstepClock, RealtimeClock
 from service.config import MrmConfig
-from service.controllers import make_controller
+from service.controllers import NAMES, make_controller
 from service.controllers.base import Controller, PlantModel
 from service.cycle import CycleCore
 from service.estimator import Estimator
@@ -41,6 +41,27 @@ def make_configured_controller(cfg: MrmConfig, name: str | None = None) -> Contr
     name = name or cfg.controller.name
     params = cfg.controller.params(name)
     return make_controller(name, params, plant_model(cfg))
+
+
+def signal_shapes(cfg: MrmConfig) -> dict[str, list[int]]:
+    """name → shape of every signal any registered law reports with this config.
+
+    WHY every law: the law can change while the loop runs (cmd/controller), and the telemetry
+    ring's rows are laid out once. Shapes come from the laws as configured (a network's node
+    count is a parameter); ValueError when two laws report one name with different shapes.
+    """
+    shapes: dict[str, list[int]] = {}
+    owner: dict[str, str] = {}
+    for name in NAMES:
+        for key, values in make_configured_controller(cfg, name).internals.signals.items():
+            shape = list(np.shape(values))
+            if shapes.setdefault(key, shape) != shape:
+                raise ValueError(
+                    f"signal {key!r}: law {name!r} reports shape {shape}, "
+                    f"law {owner[key]!r} {shapes[key]}: one name, one shape"
+                )
+            owner.setdefault(key, name)
+    return shapes
 
 
 def joint_limits(cfg: MrmConfig) -> list[JointLimits]:

@@ -1,7 +1,8 @@
 """A telemetry sink that keeps every cycle in preallocated arrays (experiments, tests).
 
 Also computes the experiment metrics, so results.json and the report agree on
-one definition of "tracking RMS", "torque RMS" and "chattering".
+one definition of "tracking RMS", "torque RMS" and "chattering". The law's signals are kept by
+name, as the law reports them (rbf_robust: w_z, w_d, ...; pd: none).
 """
 
 from __future__ import annotations
@@ -18,14 +19,13 @@ TRACE_FIELDS_2D = ("q_d_rad", "q_rad", "e_rad", "tau_cmd_nm", "tau_est_nm", "cur
 
 
 class RecordingSink(TelemetrySink):
-    def __init__(self, capacity: int, joints: int, nodes: int = 5) -> None:
+    def __init__(self, capacity: int, joints: int) -> None:
         self.capacity = capacity
         self.n = 0
         self.t_s = np.zeros(capacity)
         self.enabled = np.zeros(capacity, dtype=bool)
         self.arrays = {name: np.zeros((capacity, joints)) for name in TRACE_FIELDS_2D}
-        self.w_z = np.zeros((capacity, joints, nodes))
-        self.w_d = np.zeros((capacity, joints, nodes))
+        self.signals: dict[str, np.ndarray] = {}  # allocated at a signal's first sample; NaN before
         self.events: list[tuple[str, str, dict[str, object]]] = []
         self.overflow = 0
 
@@ -38,8 +38,11 @@ class RecordingSink(TelemetrySink):
         self.enabled[i] = sample.enabled
         for name, arr in self.arrays.items():
             arr[i] = getattr(sample, name)
-        self.w_z[i] = sample.w_z
-        self.w_d[i] = sample.w_d
+        for name, values in sample.signals.items():
+            kept = self.signals.get(name)
+            if kept is None:
+                kept = self.signals[name] = np.full((self.capacity, *np.shape(values)), np.nan)
+            kept[i] = values
         self.n = i + 1
 
     def event(self, kind: str, message: str, **fields: object) -> None:
@@ -50,8 +53,8 @@ class RecordingSink(TelemetrySink):
         out = {"t_s": self.t_s[: self.n][sel]}
         for name, arr in self.arrays.items():
             out[name] = arr[: self.n][sel]
-        out["w_z"] = self.w_z[: self.n][sel]
-        out["w_d"] = self.w_d[: self.n][sel]
+        for name, arr in self.signals.items():
+            out[name] = arr[: self.n][sel]
         return out
 
     def save(self, path: Path) -> None:
@@ -64,8 +67,9 @@ def joint_metrics(trace: dict[str, np.ndarray], names: list[str]) -> list[dict[s
     out = []
     e_deg = np.degrees(trace["e_rad"])
     tau = trace["tau_cmd_nm"]
+    per_node = [a for a in trace.values() if a.ndim == 3]  # network weights (N, J, nodes), if any
     for j, name in enumerate(names):
-        w = np.concatenate([trace["w_z"][:, j, :].ravel(), trace["w_d"][:, j, :].ravel()])
+        w = np.concatenate([a[:, j, :].ravel() for a in per_node]) if per_node else np.zeros(0)
         out.append(
             {
                 "name": name,
@@ -73,7 +77,7 @@ def joint_metrics(trace: dict[str, np.ndarray], names: list[str]) -> list[dict[s
                 "tracking_max_deg": float(np.max(np.abs(e_deg[:, j]))) if len(e_deg) else math.nan,
                 "torque_rms_nm": _rms(tau[:, j]),
                 "chattering_nm": float(np.mean(np.abs(np.diff(tau[:, j])))) if len(tau) > 1 else math.nan,
-                "weight_max_abs": float(np.max(np.abs(w))) if w.size else 0.0,
+                "weight_max_abs": float(np.nanmax(np.abs(w))) if np.isfinite(w).any() else 0.0,
             }
         )
     return out

@@ -1,12 +1,13 @@
 """What one control cycle hands to telemetry: plain arrays, SI units, copied once.
 
 The loop builds one `CycleSample` per cycle and offers it to a sink that must
-never block. Every array has one entry per joint (weights: joints x nodes).
+never block. Every array has one entry per joint; the law's own signals (`signals`, named by the
+law's `SIGNALS`) are per joint or, for network weights, joints x nodes.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,13 +26,10 @@ class CycleSample:
     tau_cmd_nm: F64  # motor-shaft torque command (after safety)
     tau_est_nm: F64  # link-side joint torque estimated from torsion (eq 17)
     current_cmd_a: F64
-    w_z: F64  # (joints, nodes) coupling-network weights
-    w_d: F64  # (joints, nodes) disturbance-network weights
-    u_robust_nm: F64  # u_u + Y u_pv (robust terms), motor side
-    u_adaptive_nm: F64  # Y u_pc (adaptive friction term), motor side
     period_s: float
     compute_latency_s: float
     deadline_missed: bool
+    signals: dict[str, F64] = field(default_factory=dict)  # the law's internals by name, motor side
     missing_nodes: tuple[int, ...] = ()
     enabled: bool = False
     wake_late_s: float = 0.0  # how late the cycle started after its deadline

@@ -101,8 +101,7 @@ def test_pd_by_hand() -> None:
     i = c.internals
     assert i.e_rad.tolist() == pytest.approx([E, -E])
     assert i.r_rad_s.tolist() == pytest.approx([R, -R])
-    assert i.w_z.shape == (2, 5) and not i.w_z.any()
-    assert not (i.u_robust_nm.any() or i.u_adaptive_nm.any() or i.u_nn_nm.any())
+    assert i.signals == {}  # no robust, adaptive or network terms to report
 
 
 def test_measured_velocity_in_friction_terms() -> None:
@@ -137,8 +136,8 @@ def test_rbf_first_step_by_hand() -> None:
     u_u, y_upv = _rbf_terms_first_step()
     assert _mirrored(c.step(0.0, 1e-3, STATE, REF)) == pytest.approx(PD_TORQUE + u_u + y_upv, rel=1e-12)
     i = c.internals
-    assert i.u_robust_nm[0] == pytest.approx(u_u + y_upv, rel=1e-12)
-    assert i.u_adaptive_nm[0] == 0.0 and i.u_nn_nm[0] == 0.0
+    assert i.signals["u_robust_nm"][0] == pytest.approx(u_u + y_upv, rel=1e-12)
+    assert i.signals["u_adaptive_nm"][0] == 0.0 and i.signals["u_nn_nm"][0] == 0.0
 
 
 def test_rbf_second_step_adds_adaptation_and_networks_by_hand() -> None:
@@ -159,12 +158,12 @@ def test_rbf_second_step_adds_adaptation_and_networks_by_hand() -> None:
     u_u, y_upv = _rbf_terms_first_step()
     assert tau2 == pytest.approx(PD_TORQUE + u_u + y_upv + y_upc + nn, rel=1e-12)
     i = c.internals
-    assert i.u_adaptive_nm[0] == pytest.approx(y_upc, rel=1e-12)
-    assert i.u_nn_nm[0] == pytest.approx(nn, rel=1e-12)
+    assert i.signals["u_adaptive_nm"][0] == pytest.approx(y_upc, rel=1e-12)
+    assert i.signals["u_nn_nm"][0] == pytest.approx(nn, rel=1e-12)
     # Internals show the weights after this step's update: one more Euler step with leakage.
     w_z3 = [w * (1 - 0.05 * dt) - 0.05 * p * R * dt for w, p in zip(w_z, phi_z, strict=True)]
-    assert i.w_z[0].tolist() == pytest.approx(w_z3, rel=1e-12)
-    assert i.w_z[1].tolist() == pytest.approx([-w for w in w_z3], rel=1e-12)
+    assert i.signals["w_z"][0].tolist() == pytest.approx(w_z3, rel=1e-12)
+    assert i.signals["w_z"][1].tolist() == pytest.approx([-w for w in w_z3], rel=1e-12)
     assert c.u_pc[0].tolist() == pytest.approx([2 * u for u in u_pc], rel=1e-12)
 
 
@@ -185,7 +184,7 @@ def test_rbf_reset_forgets_everything() -> None:
         c.step(k * 1e-3, 1e-3, STATE, REF)
     c.reset()
     assert c.step(0.0, 1e-3, STATE, REF).tolist() == first.tolist()
-    assert not c.internals.u_nn_nm.any() and not c.internals.u_adaptive_nm.any()
+    assert not c.internals.signals["u_nn_nm"].any() and not c.internals.signals["u_adaptive_nm"].any()
 
 
 def test_projection_keeps_friction_admissible() -> None:
@@ -218,14 +217,14 @@ def test_leakage_bounds_weights_and_pure_law_drifts() -> None:
     for k in range(steps):
         leaky.step(k * dt, dt, STATE, REF)
         pure.step(k * dt, dt, STATE, REF)
-    w_leaky = np.concatenate([leaky.internals.w_z, leaky.internals.w_d])
+    w_leaky = np.concatenate([leaky.internals.signals["w_z"], leaky.internals.signals["w_d"]])
     assert np.abs(w_leaky).max() <= bound
     # Euler steady state w* = −ηΦr/σ, reached to e^{−σT} = e^{−10}.
     phi_z = np.exp(-((R - np.linspace(0.0, 0.4, 5)) ** 2) / (2 * 0.1**2))
-    assert leaky.internals.w_z[0] == pytest.approx(-0.05 * phi_z * R / 0.05, rel=1e-4)
+    assert leaky.internals.signals["w_z"][0] == pytest.approx(-0.05 * phi_z * R / 0.05, rel=1e-4)
     # Without leakage the weights integrate for ever: −ηΦr·T, past the leaky bound.
-    assert pure.internals.w_z[0] == pytest.approx(-0.05 * phi_z * R * steps * dt, rel=1e-9)
-    assert np.abs(pure.internals.w_z).max() > bound
+    assert pure.internals.signals["w_z"][0] == pytest.approx(-0.05 * phi_z * R * steps * dt, rel=1e-9)
+    assert np.abs(pure.internals.signals["w_z"]).max() > bound
 
 
 # ---------------------------------------------------------------- robust
@@ -259,7 +258,7 @@ def test_robust_switching_is_hard_and_zero_at_zero_r() -> None:
     exact = _state(QD, DQD, 0.0)  # r = 0: sgn 0 = 0, nothing switches
     c.reset()
     assert c.step(0.0, 1e-3, exact, REF)[0] == pytest.approx(pd.step(0.0, 1e-3, exact, REF)[0], rel=1e-12)
-    assert c.internals.u_robust_nm[0] == 0.0
+    assert c.internals.signals["u_robust_nm"][0] == 0.0
 
 
 def test_robust_adapts_u_pc_like_eq_36() -> None:
@@ -269,7 +268,7 @@ def test_robust_adapts_u_pc_like_eq_36() -> None:
     assert c.u_pc[0].tolist() == pytest.approx([-100.0 * y * R * dt for y in Y], rel=1e-12)
     c.step(dt, dt, STATE, REF)
     y_upc = sum(y * -100.0 * y * R * dt for y in Y) / G
-    assert c.internals.u_adaptive_nm[0] == pytest.approx(y_upc, rel=1e-12)
+    assert c.internals.signals["u_adaptive_nm"][0] == pytest.approx(y_upc, rel=1e-12)
 
 
 # ---------------------------------------------------------------- all laws
@@ -292,9 +291,9 @@ def test_learning_pushes_torque_down_when_ahead(name: str) -> None:
     for k in range(200):
         c.step(k * 1e-3, 1e-3, ahead, REF)
     i = c.internals
-    assert i.u_adaptive_nm[0] < 0.0
+    assert i.signals["u_adaptive_nm"][0] < 0.0
     if name == "rbf_robust":
-        assert i.u_nn_nm[0] < 0.0
+        assert i.signals["u_nn_nm"][0] < 0.0
 
 
 def test_registry_and_factory() -> None:
@@ -355,7 +354,9 @@ def test_non_positive_period_does_not_adapt(name: str) -> None:
     c = make_controller(name, None, PLANT)
     first = c.step(0.0, 0.0, STATE, REF).tolist()
     assert c.step(0.0, -1e-3, STATE, REF).tolist() == first
-    assert not c.internals.u_adaptive_nm.any() and not c.internals.u_nn_nm.any()
+    assert not any(
+        c.internals.signals[k].any() for k in ("u_adaptive_nm", "u_nn_nm") if k in c.internals.signals
+    )
 
 
 def test_every_registered_law_has_its_config_section_and_nothing_else() -> None:

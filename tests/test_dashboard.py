@@ -1,6 +1,6 @@
 """The dashboard: URDF kinematics, the Zenoh -> Rerun bridge in a real process, sinks on loopback.
 
-The end-to-end test publishes schema-v1 batches from a real Zenoh session on a free loopback port,
+The end-to-end test publishes schema-v2 batches from a real Zenoh session on a free loopback port,
 restarts that "daemon" (new session, sequence back to 0), leaves a gap, sends a second robot and
 a malformed payload, then SIGTERMs the dashboard and reads its .rrd back with Rerun's own reader.
 """
@@ -70,10 +70,12 @@ def make_samples(seq_first: int, n: int, joints: int = 2, period_s: float = 1e-3
                 tau_cmd_nm=0.1 * np.cos(np.arange(joints) + t),
                 tau_est_nm=10 * np.cos(np.arange(joints) + t),
                 current_cmd_a=0.3 * np.cos(np.arange(joints) + t),
-                w_z=w,
-                w_d=-w,
-                u_robust_nm=0.01 * np.ones(joints),
-                u_adaptive_nm=0.02 * np.ones(joints),
+                signals={
+                    "u_robust_nm": 0.01 * np.ones(joints),
+                    "u_adaptive_nm": 0.02 * np.ones(joints),
+                    "w_z": w,
+                    "w_d": -w,
+                },
                 period_s=period_s,
                 compute_latency_s=1e-4,
                 deadline_missed=seq % 500 == 0,

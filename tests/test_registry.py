@@ -1,5 +1,6 @@
 """A law registered from outside the project (here, this test module) appears in the CLI's
-choices, the config model and the loop's telemetry samples without touching any other file."""
+choices, the config model, the loop's telemetry samples and its signals' telemetry rows, wire
+batches, recordings and dashboard panels without touching any other file."""
 
 from __future__ import annotations
 
@@ -10,13 +11,19 @@ import pytest
 from pydantic import BaseModel, ConfigDict, Field
 from support import CONFIG, lockstep_sim
 
+from dashboards import blueprint
 from drivers.tomlconf import ConfigError
 from service.cli import build_parser
 from service.cli.telemetry_wiring import worker_spec
 from service.config import load_config
 from service.controllers import NAMES, REGISTRY, SPECS, ControllerSpec, register
-from service.controllers.base import ControllerInternals, JointStates, PlantModel, Reference
+from service.controllers.base import ControllerInternals, JointStates, PlantModel, Reference, Signal
 from service.recording import RecordingSink
+from service.telemetry import schema
+from service.telemetry.rows import SampleWriter, sample_layout, samples_from_rows
+
+HOLD = Signal("hold_nm", "held torque (N·m)")
+BANK = Signal("bank", "a bank of three", per_node=True)
 
 
 class ToyParams(BaseModel):
@@ -28,6 +35,7 @@ class ToyController:
     """Holds a constant motor torque: enough to see where its output goes."""
 
     name = "toy"
+    SIGNALS = (HOLD, BANK)
 
     def __init__(self, params: ToyParams, plant: PlantModel) -> None:
         self.torque_nm = params.torque_nm
@@ -41,13 +49,14 @@ class ToyController:
 
     @property
     def internals(self) -> ControllerInternals:
-        z, w = np.zeros(self.n), np.zeros((self.n, 5))
-        return ControllerInternals(z, z, w, w, z, z, z)
+        z = np.zeros(self.n)
+        bank = np.arange(3.0 * self.n).reshape(self.n, 3)
+        return ControllerInternals(z, z, {"hold_nm": np.full(self.n, self.torque_nm), "bank": bank})
 
 
 @pytest.fixture
 def toy() -> Iterator[ControllerSpec]:
-    spec = ControllerSpec("toy", ToyParams, ToyController, "a constant torque")
+    spec = ControllerSpec("toy", ToyParams, ToyController, "a constant torque", ToyController.SIGNALS)
     register(spec)
     try:
         yield spec
@@ -89,3 +98,44 @@ def test_a_registered_law_drives_the_loop_and_its_output_reaches_the_samples(toy
 def test_a_name_is_registered_once(toy: ControllerSpec) -> None:
     with pytest.raises(ValueError, match="already registered"):
         register(ControllerSpec("toy", ToyParams, ToyController, "again"))
+
+
+def test_a_registered_laws_signals_reach_rows_wire_recording_and_panels(toy: ControllerSpec) -> None:
+    cfg = load_config(CONFIG, ['controller.name="toy"', "controller.toy.torque_nm=0.02"])
+    spec = worker_spec(cfg)
+    assert spec.signals["hold_nm"] == [2] and spec.signals["bank"] == [2, 3]
+    assert spec.signals["w_z"] == [2, cfg.controller.rbf_robust.nodes]  # the other laws' too
+    assert spec.signal_labels["hold_nm"] == "held torque (N·m)"
+    sink = RecordingSink(1000, 2)
+    with lockstep_sim(
+        'controller.name="toy"', "controller.toy.torque_nm=0.02", controller="toy", sink=sink
+    ) as sim:
+        assert sim.loop.request_enable() is None
+        samples = [sim.loop.run_once() for _ in range(5)]
+    assert set(samples[-1].signals) == {"hold_nm", "bank"}
+    np.testing.assert_array_equal(sink.trace(enabled_only=False)["bank"][0], np.arange(6.0).reshape(2, 3))
+    assert "w_z" not in sink.trace()  # nothing recorded for a law that was not running
+
+    layout = sample_layout(2, spec.signals)
+    rows = np.zeros((len(samples), layout.width))
+    writer = SampleWriter(layout, [1, 2])
+    for row, sample in zip(rows, samples, strict=True):
+        writer.fill(row, sample)
+    back = samples_from_rows(layout, rows, [1, 2])
+    assert set(back[-1].signals) == {"hold_nm", "bank"}  # not rbf_robust's, though the row has room
+
+    batch = schema.decode_batch(
+        schema.encode_batch(
+            back, robot="r", joint_names=["a", "b"], dropped_total=0, labels=spec.signal_labels
+        )
+    )
+    assert batch.signal_layout == (("hold_nm", "held torque (N·m)", 0), ("bank", "a bank of three", 3))
+    series = blueprint.joint_series(batch.signal_layout)
+    assert series["torque_motor"].names == ("τ command (N·m)", "held torque (N·m)")
+    assert series["bank"].names == ("bank node 1", "bank node 2", "bank node 3")
+
+
+def test_a_signal_name_means_one_thing(toy: ControllerSpec) -> None:
+    twisted = ControllerSpec("twisted", ToyParams, ToyController, "w_z per joint", (Signal("w_z", "?"),))
+    with pytest.raises(ValueError, match=r"'w_z'.*per node"):
+        register(twisted)

@@ -107,13 +107,15 @@ def test_layout_spec_round_trip_and_duplicates_refused() -> None:
 def _sample(seq: int, n: int = 2, nodes: int = 5) -> CycleSample:
     v = np.arange(n, dtype=float) + seq
     w = np.full((n, nodes), float(seq))
-    return CycleSample(seq, seq * 1e-3, v, v, v, v, v, v, v, w, w, v, v, 1e-3, 2e-4, seq % 7 == 0,
+    # a law switch every 4 cycles: rows carry one law's signals, then the other's
+    signals = {"u_robust_nm": v, "w_z": w} if seq % 8 < 4 else {"u_robust_nm": -v}
+    return CycleSample(seq, seq * 1e-3, v, v, v, v, v, v, v, 1e-3, 2e-4, seq % 7 == 0, signals,
                        missing_nodes=(2,) if seq % 5 == 0 else (), enabled=True, wake_late_s=1e-5,
                        compute_s=3e-5)  # fmt: skip
 
 
 def test_samples_survive_the_row_layout_exactly() -> None:
-    layout = sample_layout(2, 5)
+    layout = sample_layout(2, {"u_robust_nm": (2,), "w_z": (2, 5), "w_d": (2, 5)})
     w = RingWriter(layout, capacity=64)
     writer = SampleWriter(layout, [1, 2])
     sent = [_sample(k) for k in range(10)]
@@ -131,7 +133,9 @@ def test_samples_survive_the_row_layout_exactly() -> None:
             b.missing_nodes,
             b.enabled,
         )
-        np.testing.assert_array_equal(a.w_z, b.w_z)
+        assert a.signals.keys() == b.signals.keys()  # w_d has room in the row, no law reported it
+        for name in a.signals:
+            np.testing.assert_array_equal(a.signals[name], b.signals[name])
         np.testing.assert_array_equal(a.q_rad, b.q_rad)
     w.release()
     r.release()

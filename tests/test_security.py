@@ -193,9 +193,9 @@ class LoopStandIn:
                 self.sink.offer(
                     CycleSample(
                         seq=self.cycle, t_s=t_s, q_d_rad=q, q_rad=q, e_rad=zeros, r_rad_s=zeros,
-                        tau_cmd_nm=zeros, tau_est_nm=zeros, current_cmd_a=zeros, w_z=weights,
-                        w_d=weights, u_robust_nm=zeros, u_adaptive_nm=zeros, period_s=0.001,
+                        tau_cmd_nm=zeros, tau_est_nm=zeros, current_cmd_a=zeros, period_s=0.001,
                         compute_latency_s=1e-4, deadline_missed=False,
+                        signals={"w_z": weights, "w_d": weights, "u_robust_nm": zeros},
                     )
                 )  # fmt: skip
             self.cycle += 1

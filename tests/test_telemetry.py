@@ -96,11 +96,21 @@ def test_batch_roundtrip(
         n,
         3,
     )
-    assert b.joint_names == tuple(names) and b.nodes == nodes
+    assert b.joint_names == tuple(names)
+    assert b.signal_layout == (
+        ("u_robust_nm", "u_robust_nm", 0),
+        ("u_adaptive_nm", "u_adaptive_nm", 0),
+        ("w_z", "w_z", nodes),
+        ("w_d", "w_d", nodes),
+    )
     for name in schema.JOINT_FIELDS:
         expect = np.array([getattr(s, name) for s in samples]).T
         np.testing.assert_array_equal(b.joints[name], expect)
-    np.testing.assert_array_equal(b.w_z, np.transpose(np.array([s.w_z for s in samples]), (1, 2, 0)))
+    for name in ("u_robust_nm", "u_adaptive_nm"):
+        np.testing.assert_array_equal(b.joints[name], np.array([s.signals[name] for s in samples]).T)
+    for name in ("w_z", "w_d"):
+        expect = np.transpose(np.array([s.signals[name] for s in samples]), (1, 2, 0))
+        np.testing.assert_array_equal(b.weights[name], expect)
     np.testing.assert_array_equal(b.t_s, [s.t_s for s in samples])
     assert b.deadline_missed.tolist() == [s.deadline_missed for s in samples]
     assert b.enabled.tolist() == [s.enabled for s in samples]
@@ -131,10 +141,14 @@ def test_decode_refuses_other_version_and_bad_shapes() -> None:
     )
     mutate: Callable[[dict[str, Any]], object]
     for mutate in (
-        lambda m: m.update(schema=2),
+        lambda m: m.update(schema=1),  # v1: the paper's fixed signals
         lambda m: m.update(seq_last=m["seq_last"] + 1),  # claims 2 samples, carries 1
         lambda m: m["joints"].pop("q_rad"),
-        lambda m: m.update(w_z=[[1.0]]),
+        lambda m: m["weights"].update(w_z=[[1.0]]),
+        lambda m: m["weights"].update(w_z=[[[1.0]], [[1.0], [2.0]]]),  # ragged nodes
+        lambda m: m["joints"].update(u_robust_nm=[1.0, 2.0]),  # a signal must be (joints, N)
+        lambda m: m.pop("weights"),
+        lambda m: m.update(labels={"w_z": 3}),
         lambda m: m.update(enabled=[2]),
         lambda m: m.update(seq_first=True),
     ):

@@ -9,13 +9,11 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from service.config import MrmConfig
-from service.controllers import NAMES
-from service.daemon import make_configured_controller
+from service.controllers import NAMES, signal_labels
+from service.daemon import make_configured_controller, signal_shapes
 from service.loop import ControlLoop
 from service.remote import RemoteCommands
 from service.telemetry.link import TelemetryLink, WorkerSpec
-
-NETWORK_NODES = 5  # RBF nodes per network in the telemetry rows (the paper's 5)
 
 
 def worker_spec(cfg: MrmConfig) -> WorkerSpec:
@@ -24,7 +22,8 @@ def worker_spec(cfg: MrmConfig) -> WorkerSpec:
         robot=cfg.robot,
         joint_names=[m.name for m in cfg.modules],
         nodes=[m.node for m in cfg.modules],
-        network_nodes=NETWORK_NODES,
+        signals=signal_shapes(cfg),
+        signal_labels=signal_labels(),
         zenoh_config=str(cfg.path(tel.zenoh_config).resolve()),
         batch_samples=tel.batch_samples,
         batch_period_s=tel.batch_period_s,

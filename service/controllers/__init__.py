@@ -23,6 +23,7 @@ from service.controllers.base import (
     JointStates,
     PlantModel,
     Reference,
+    Signal,
 )
 from service.controllers.params import PdParams, RbfRobustParams, RobustParams
 from service.controllers.pd import PdController
@@ -40,8 +41,10 @@ __all__ = [
     "JointStates",
     "PlantModel",
     "Reference",
+    "Signal",
     "make_controller",
     "register",
+    "signal_labels",
 ]
 
 
@@ -51,6 +54,7 @@ class ControllerSpec:
     params: type[BaseModel]  # its `[controller.<name>]` table
     factory: Callable[[Any, PlantModel], Controller]  # (params of `params`' type, plant) → law
     summary: str  # one line for --help and the guide
+    signals: tuple[Signal, ...] = ()  # what its `internals.signals` holds: telemetry, recordings, dashboard
 
 
 REGISTRY: list[ControllerSpec] = [
@@ -59,9 +63,14 @@ REGISTRY: list[ControllerSpec] = [
         RbfRobustParams,
         RbfRobustController,
         "the paper's law: model + robust + two RBF networks",
+        RbfRobustController.SIGNALS,
     ),
     ControllerSpec(
-        "robust", RobustParams, RobustController, "the conventional robust baseline (switching bound)"
+        "robust",
+        RobustParams,
+        RobustController,
+        "the conventional robust baseline (switching bound)",
+        RobustController.SIGNALS,
     ),
     ControllerSpec(
         "pd", PdParams, PdController, "sliding-variable PD with model compensation, no robust terms"
@@ -76,6 +85,12 @@ def register(spec: ControllerSpec) -> None:
         raise ValueError(f"controller {spec.name!r} is already registered")
     if not spec.name.isidentifier():
         raise ValueError(f"controller name {spec.name!r}: a Python identifier (it names a config table)")
+    known = {s.name: s for other in REGISTRY for s in other.signals}
+    for signal in spec.signals:
+        if signal.name in known and known[signal.name].per_node != signal.per_node:
+            raise ValueError(
+                f"signal {signal.name!r}: another law reports it per {'joint' if signal.per_node else 'node'}"
+            )
     REGISTRY.append(spec)
     SPECS[spec.name] = spec
 
@@ -108,6 +123,15 @@ class _Params(Mapping[str, type[BaseModel]]):
 
 NAMES: Sequence[str] = _Names()
 PARAMS: Mapping[str, type[BaseModel]] = _Params()
+
+
+def signal_labels() -> dict[str, str]:
+    """Legend text of every registered law's signals, by name (the first law's, if two share one)."""
+    labels: dict[str, str] = {}
+    for spec in REGISTRY:
+        for signal in spec.signals:
+            labels.setdefault(signal.name, signal.label)
+    return labels
 
 
 def make_controller(name: str, params: BaseModel | None, plant: PlantModel) -> Controller:

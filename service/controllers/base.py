@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,8 +17,6 @@ from numpy.typing import NDArray
 from service.controllers.params import CommonParams, FrictionNominal
 
 F64 = NDArray[np.float64]
-
-NN_NODES_DEFAULT = 5  # width of the weight arrays that laws without networks report
 
 
 @dataclass(slots=True)
@@ -49,17 +47,30 @@ class PlantModel:
         return len(self.gear_ratio)
 
 
+@dataclass(frozen=True, slots=True)
+class Signal:
+    """One internal signal a law reports, by name.
+
+    WHY by name: telemetry, recordings and the dashboard carry whatever the law declares, so a
+    new law reports its own terms without a field anywhere else (and pd reports no weights).
+    """
+
+    name: str  # its key on the wire and in recordings, unit-suffixed where it has a unit
+    label: str  # legend text, with the unit
+    per_node: bool = False  # (joints, nodes): network weights; else one value per joint
+
+
+U_ROBUST = Signal("u_robust_nm", "robust term (N·m)")  # u_u + Y u_pv/γ (+ switching for `robust`)
+U_ADAPTIVE = Signal("u_adaptive_nm", "adaptive term (N·m)")  # Y u_pc/γ
+
+
 @dataclass(slots=True)
 class ControllerInternals:
     """Per-joint internal state for telemetry; arrays are fresh copies, safe to keep."""
 
     e_rad: F64
     r_rad_s: F64
-    w_z: F64  # (joints, nodes) coupling-network weights [motor N·m]
-    w_d: F64  # (joints, nodes) disturbance-network weights [motor N·m]
-    u_robust_nm: F64  # u_u + Y u_pv/γ (+ bound switching for `robust`) [motor N·m]
-    u_adaptive_nm: F64  # Y u_pc/γ [motor N·m]
-    u_nn_nm: F64  # Ŵ_zᵀΦ_z + Ŵ_dᵀΦ_d [motor N·m]
+    signals: dict[str, F64]  # the law's SIGNALS by name: (joints,) or (joints, nodes), motor side
 
 
 class Controller(Protocol):
@@ -177,6 +188,7 @@ class LawBase:
     """Per-joint bookkeeping the three laws share: plant constants as floats, internals cache."""
 
     name = "base"
+    SIGNALS: ClassVar[tuple[Signal, ...]] = ()  # what `internals.signals` holds, in this order
 
     def __init__(self, params: CommonParams, plant: PlantModel) -> None:
         self.joints = check_joint_count(plant)
@@ -186,17 +198,11 @@ class LawBase:
         self._lam = params.lambda_
         self._fric = params.friction
         self._desired_v = params.friction_velocity == "desired"
-        n = self.joints
-        self._e = [0.0] * n
-        self._r = [0.0] * n
-        self._u_rob = [0.0] * n
-        self._u_ad = [0.0] * n
-        self._u_nn = [0.0] * n
-        self._cache: ControllerInternals | None = None
+        self._clear_outputs()
 
-    def _weights(self) -> tuple[F64, F64]:
-        z = np.zeros((self.joints, NN_NODES_DEFAULT))
-        return z, z.copy()
+    def _signal_values(self) -> dict[str, F64]:
+        """The current values of SIGNALS (fresh arrays)."""
+        return {}
 
     def _clear_outputs(self) -> None:
         n = self.joints
@@ -205,20 +211,13 @@ class LawBase:
         self._u_rob = [0.0] * n
         self._u_ad = [0.0] * n
         self._u_nn = [0.0] * n
-        self._cache = None
+        self._cache: ControllerInternals | None = None
 
     @property
     def internals(self) -> ControllerInternals:
         """Built on first access after a step, so a loop that skips telemetry pays nothing."""
         if self._cache is None:
-            w_z, w_d = self._weights()
             self._cache = ControllerInternals(
-                e_rad=np.array(self._e),
-                r_rad_s=np.array(self._r),
-                w_z=w_z,
-                w_d=w_d,
-                u_robust_nm=np.array(self._u_rob),
-                u_adaptive_nm=np.array(self._u_ad),
-                u_nn_nm=np.array(self._u_nn),
+                e_rad=np.array(self._e), r_rad_s=np.array(self._r), signals=self._signal_values()
             )
         return self._cache

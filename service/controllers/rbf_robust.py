@@ -19,10 +19,13 @@ import numpy as np
 
 from service.controllers.base import (
     F64,
+    U_ADAPTIVE,
+    U_ROBUST,
     JointStates,
     LawBase,
     PlantModel,
     Reference,
+    Signal,
     friction_regressor,
     gaussian_features,
     integrate_u_pc,
@@ -36,6 +39,13 @@ from service.controllers.params import RbfRobustParams
 
 class RbfRobustController(LawBase):
     name = "rbf_robust"
+    SIGNALS = (
+        U_ROBUST,
+        U_ADAPTIVE,
+        Signal("u_nn_nm", "NN term Ŵ_zᵀΦ_z + Ŵ_dᵀΦ_d (N·m)"),
+        Signal("w_z", "Ŵ_z coupling NN (N·m)", per_node=True),
+        Signal("w_d", "Ŵ_d disturbance NN (N·m)", per_node=True),
+    )
 
     def __init__(self, params: RbfRobustParams, plant: PlantModel) -> None:
         super().__init__(params, plant)
@@ -62,8 +72,14 @@ class RbfRobustController(LawBase):
         """(joints, 4) adaptive friction correction, link-side units of F̂ (eq 36)."""
         return np.array(self._u_pc)
 
-    def _weights(self) -> tuple[F64, F64]:
-        return np.array(self._w_z), np.array(self._w_d)
+    def _signal_values(self) -> dict[str, F64]:
+        return {
+            "u_robust_nm": np.array(self._u_rob),
+            "u_adaptive_nm": np.array(self._u_ad),
+            "u_nn_nm": np.array(self._u_nn),
+            "w_z": np.array(self._w_z),
+            "w_d": np.array(self._w_d),
+        }
 
     def step(self, t_s: float, dt_s: float, state: JointStates, ref: Reference) -> F64:
         q, dq, tau = state.q_rad.tolist(), state.dq_rad_s.tolist(), state.tau_fc_nm.tolist()

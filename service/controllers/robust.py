@@ -13,6 +13,8 @@ import numpy as np
 
 from service.controllers.base import (
     F64,
+    U_ADAPTIVE,
+    U_ROBUST,
     JointStates,
     LawBase,
     PlantModel,
@@ -28,6 +30,7 @@ from service.controllers.params import RobustParams
 
 class RobustController(LawBase):
     name = "robust"
+    SIGNALS = (U_ROBUST, U_ADAPTIVE)
 
     def __init__(self, params: RobustParams, plant: PlantModel) -> None:
         super().__init__(params, plant)
@@ -48,6 +51,9 @@ class RobustController(LawBase):
     def u_pc(self) -> F64:
         """(joints, 4) adaptive friction correction, link-side units of F̂ (eq 36)."""
         return np.array(self._u_pc)
+
+    def _signal_values(self) -> dict[str, F64]:
+        return {"u_robust_nm": np.array(self._u_rob), "u_adaptive_nm": np.array(self._u_ad)}
 
     def step(self, t_s: float, dt_s: float, state: JointStates, ref: Reference) -> F64:
         q, dq, tau = state.q_rad.tolist(), state.dq_rad_s.tolist(), state.tau_fc_nm.tolist()

@@ -51,7 +51,8 @@ class WorkerSpec:
     robot: str
     joint_names: list[str]
     nodes: list[int]
-    network_nodes: int
+    signals: dict[str, list[int]]  # every law signal a row can carry → its shape (signal_shapes)
+    signal_labels: dict[str, str]  # → its legend text with unit
     zenoh_config: str
     batch_samples: int
     batch_period_s: float
@@ -115,7 +116,7 @@ class TelemetryLink(TelemetrySink):
     def __init__(self, spec: WorkerSpec, *, ring_capacity: int = 1 << 16, lockstep: bool = False) -> None:
         self.spec = spec
         self.lockstep = lockstep
-        layout = sample_layout(len(spec.joint_names), spec.network_nodes)
+        layout = sample_layout(len(spec.joint_names), spec.signals)
         self.ring = RingWriter(layout, ring_capacity)
         self._writer = SampleWriter(layout, spec.nodes)
         self.stats = LinkStats()

@@ -57,7 +57,7 @@ def _default_status() -> Mapping[str, Any]:
 
 
 class ZenohTelemetry(TelemetrySink):
-    """A `TelemetrySink` (offer/event/close) publishing schema-v1 telemetry on Zenoh.
+    """A `TelemetrySink` (offer/event/close) publishing schema-v2 telemetry on Zenoh.
 
     Also serves `mrm/<robot>/status` (from `status_provider`, called on a Zenoh thread: it must be
     cheap and thread-safe, e.g. return a snapshot) and holds the `mrm/<robot>/alive` token.
@@ -70,6 +70,7 @@ class ZenohTelemetry(TelemetrySink):
         *,
         robot: str,
         joint_names: Sequence[str],
+        signal_labels: Mapping[str, str] | None = None,
         status_provider: StatusProvider | None = None,
         batch_samples: int = 50,
         batch_period_s: float = 0.05,
@@ -85,6 +86,7 @@ class ZenohTelemetry(TelemetrySink):
             raise ValueError("robot must be a concrete name")
         self.robot = robot
         self.joint_names = tuple(joint_names)
+        self.signal_labels = dict(signal_labels or {})  # legend text per law signal, sent with each batch
         self._status_provider = status_provider or _default_status
         self._batch = batch_samples
         self._period_s = batch_period_s
@@ -259,7 +261,11 @@ class ZenohTelemetry(TelemetrySink):
         st = self.stats_counters
         try:
             payload = schema.encode_batch(
-                chunk, robot=self.robot, joint_names=self.joint_names, dropped_total=st.dropped
+                chunk,
+                robot=self.robot,
+                joint_names=self.joint_names,
+                dropped_total=st.dropped,
+                labels=self.signal_labels,
             )
             self._pub.put(payload)
         except (ValueError, zenoh.ZError) as exc:

@@ -1,4 +1,4 @@
-"""Telemetry wire schema v1: the one place that owns key expressions and payload encoding.
+"""Telemetry wire schema v2: the one place that owns key expressions and payload encoding.
 
 WHY one module: the daemon, the dashboard and any non-Python reader must agree byte for byte, and
 a schema version lets a reader refuse data it does not understand instead of misplotting it.
@@ -10,31 +10,35 @@ e.g. "mrm2"):
 - ``mrm/<robot>/telemetry`` — one message per BATCH of consecutive cycle samples (batch every 50
   samples or 50 ms, whichever first; configurable). Columnar::
 
-    {"schema": 1, "robot": "mrm2", "seq_first": 1000, "seq_last": 1049,
-     "joint_names": ["joint1", "joint2"], "nodes": 5,
+    {"schema": 2, "robot": "mrm2", "seq_first": 1000, "seq_last": 1049,
+     "joint_names": ["joint1", "joint2"],
      "dropped_total": 0,            # samples the publisher dropped so far (queue full)
      "t_s": [...], "period_s": [...], "compute_latency_s": [...],
      "deadline_missed": [0, 1, ...], "enabled": [0, 1, ...],
      "joints": {"q_d_rad": [[...j1...], [...j2...]], "q_rad": ..., "e_rad": ..., "r_rad_s": ...,
-                "tau_cmd_nm": ..., "tau_est_nm": ..., "current_cmd_a": ..., "u_robust_nm": ...,
-                "u_adaptive_nm": ...},
-     "w_z": [[[node0 values...], ... 5 nodes], ... per joint],
-     "w_d": same shape (joint, node, sample)}
+                "tau_cmd_nm": ..., "tau_est_nm": ..., "current_cmd_a": ...,
+                "u_robust_nm": ..., ...},       # + the law's per-joint signals, by name
+     "weights": {"w_z": [[[node0 values...], ... nodes], ... per joint], ...},  # per-node signals
+     "labels": {"u_robust_nm": "robust term (N·m)", ...}}  # legend text per signal (optional)
 
+  The law's signals are whatever the running law declares (`Controller.SIGNALS`): rbf_robust
+  sends u_robust_nm, u_adaptive_nm, u_nn_nm in "joints" and w_z, w_d in "weights"; pd sends
+  none. A batch that spans a change of law carries every signal of either, null where absent.
   seq_first..seq_last are contiguous cycle counters (CycleSample.seq); a subscriber detects a gap
   when seq_first != previous seq_last + 1. Non-finite floats (NaN, ±inf) are encoded as JSON
   ``null`` (strict JSON has no NaN) and decode back to NaN.
-- ``mrm/<robot>/events`` — {"schema": 1, "robot": ..., "t_wall_unix_s": float, "t_s": float,
+- ``mrm/<robot>/events`` — {"schema": 2, "robot": ..., "t_wall_unix_s": float, "t_s": float,
   "kind": "fault"|"state"|"warning"|"info", "message": str, "fields": {...}}
-- ``mrm/<robot>/status`` (queryable) — reply JSON {"schema": 1, "robot": ...,
+- ``mrm/<robot>/status`` (queryable) — reply JSON {"schema": 2, "robot": ...,
   "state": "disabled"|"enabled"|"fault", "controller": str, "cycles": int, "stats": {...}}
 - ``mrm/<robot>/alive`` — liveliness token.
 - ``mrm/<robot>/cmd/<verb>`` (queryables), verbs enable, disable, estop, clear, trajectory,
   controller; request payload JSON (may be empty for the first four), reply JSON
   {"ok": bool, "error": str (only when not ok)}.
 
-Readers ignore unknown top-level keys (additions within v1 stay compatible); a different
-``schema`` number is refused with `SchemaError`.
+Readers ignore unknown top-level keys (additions within v2 stay compatible); a different
+``schema`` number is refused with `SchemaError`. v1 had the paper's fixed set instead of named
+signals (`u_robust_nm`, `u_adaptive_nm` always, `w_z`, `w_d` top level, zeros for pd).
 """
 
 from __future__ import annotations
@@ -51,10 +55,11 @@ from numpy.typing import NDArray
 
 from service.sample import CycleSample
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
 KEY_PREFIX: Final = "mrm"
 
-# Per-joint time series carried in "joints", in wire order (names = CycleSample attributes).
+# Per-joint time series every batch carries in "joints", in wire order (names = CycleSample
+# attributes); the law's per-joint signals follow them there.
 JOINT_FIELDS: Final[tuple[str, ...]] = (
     "q_d_rad",
     "q_rad",
@@ -63,10 +68,7 @@ JOINT_FIELDS: Final[tuple[str, ...]] = (
     "tau_cmd_nm",
     "tau_est_nm",
     "current_cmd_a",
-    "u_robust_nm",
-    "u_adaptive_nm",
 )
-WEIGHT_FIELDS: Final[tuple[str, ...]] = ("w_z", "w_d")
 EVENT_KINDS: Final[frozenset[str]] = frozenset({"fault", "state", "warning", "info"})
 STATES: Final[frozenset[str]] = frozenset({"disabled", "enabled", "fault"})
 CMD_VERBS: Final[tuple[str, ...]] = ("enable", "disable", "estop", "clear", "trajectory", "controller")
@@ -75,7 +77,7 @@ F64 = NDArray[np.float64]
 
 
 class SchemaError(ValueError):
-    """A payload is not valid schema-v1 telemetry (malformed, wrong shape or other version)."""
+    """A payload is not valid schema-v2 telemetry (malformed, wrong shape or other version)."""
 
 
 # --------------------------------------------------------------------------- key expressions
@@ -230,21 +232,49 @@ class TelemetryBatch:
     compute_latency_s: F64  # (N,)
     deadline_missed: NDArray[np.bool_]  # (N,)
     enabled: NDArray[np.bool_]  # (N,)
-    joints: dict[str, F64]  # JOINT_FIELDS -> (J, N)
-    w_z: F64  # (J, nodes, N)
-    w_d: F64  # (J, nodes, N)
+    joints: dict[str, F64]  # JOINT_FIELDS, then the law's per-joint signals -> (J, N)
+    weights: dict[str, F64]  # the law's per-node signals -> (J, nodes, N)
+    labels: dict[str, str]  # signal name -> legend text with unit (may lack some names)
 
     @property
     def n_samples(self) -> int:
         return self.seq_last - self.seq_first + 1
 
     @property
-    def nodes(self) -> int:
-        return int(self.w_z.shape[1])
+    def signals(self) -> tuple[str, ...]:
+        """The law's per-joint signals, in wire order."""
+        return tuple(name for name in self.joints if name not in JOINT_FIELDS)
+
+    @property
+    def signal_layout(self) -> tuple[tuple[str, str, int], ...]:
+        """(name, label, nodes) per law signal, nodes 0 for per-joint ones: what the dashboard lays out."""
+        per_joint = ((n, self.labels.get(n, n), 0) for n in self.signals)
+        per_node = ((n, self.labels.get(n, n), int(w.shape[1])) for n, w in self.weights.items())
+        return (*per_joint, *per_node)
+
+
+def _signal_names(samples: Sequence[CycleSample]) -> list[str]:
+    """Every signal any sample of the batch carries, in order of first appearance."""
+    names: dict[str, None] = {}
+    for s in samples:
+        names.update(dict.fromkeys(s.signals))
+    return list(names)
+
+
+def _signal_column(samples: Sequence[CycleSample], name: str) -> F64:
+    """(N, *shape) of one law signal; NaN in the samples of a law that does not report it."""
+    shape = next(np.shape(s.signals[name]) for s in samples if name in s.signals)
+    nan = np.full(shape, math.nan)
+    return np.array([s.signals.get(name, nan) for s in samples], dtype=np.float64)
 
 
 def encode_batch(
-    samples: Sequence[CycleSample], *, robot: str, joint_names: Sequence[str], dropped_total: int
+    samples: Sequence[CycleSample],
+    *,
+    robot: str,
+    joint_names: Sequence[str],
+    dropped_total: int,
+    labels: Mapping[str, str] | None = None,
 ) -> bytes:
     """Columnar JSON for consecutive samples; raises ValueError if empty, non-contiguous or misshaped.
 
@@ -263,22 +293,28 @@ def encode_batch(
         raise ValueError(f"samples are not contiguous: seq {seq_first}..{seq_last} with {n} samples")
     n_joints = len(joint_names)
     joints: dict[str, Any] = {}
+    weights: dict[str, Any] = {}
     for name in JOINT_FIELDS:
         # (N, J) -> (J, N): one row per joint on the wire.
         arr = np.array([getattr(s, name) for s in samples], dtype=np.float64)
         if arr.shape != (n, n_joints):
             raise ValueError(f"{name}: shape {arr.shape[1:]} per sample, expected ({n_joints},)")
         joints[name] = _nan_to_null(arr.T)
-    weights: dict[str, Any] = {}
-    nodes = -1
-    for name in WEIGHT_FIELDS:
-        arr = np.array([getattr(s, name) for s in samples], dtype=np.float64)  # (N, J, nodes)
-        if arr.ndim != 3 or arr.shape[1] != n_joints:
-            raise ValueError(f"{name}: shape {arr.shape[1:]} per sample, expected ({n_joints}, nodes)")
-        if nodes not in (-1, arr.shape[2]):
-            raise ValueError("w_z and w_d have different node counts")
-        nodes = arr.shape[2]
-        weights[name] = _nan_to_null(np.transpose(arr, (1, 2, 0)))
+    for name in _signal_names(samples):
+        if name in JOINT_FIELDS:
+            raise ValueError(f"law signal {name!r} reuses the name of a cycle field")
+        try:
+            arr = _signal_column(samples, name)
+        except ValueError as exc:  # ragged: the shape changed within the batch
+            raise ValueError(f"{name}: shapes differ between samples") from exc
+        if arr.ndim == 2 and arr.shape[1] == n_joints:
+            joints[name] = _nan_to_null(arr.T)
+        elif arr.ndim == 3 and arr.shape[1] == n_joints:
+            weights[name] = _nan_to_null(np.transpose(arr, (1, 2, 0)))  # (J, nodes, N)
+        else:
+            raise ValueError(
+                f"{name}: shape {arr.shape[1:]} per sample, expected ({n_joints},) or ({n_joints}, nodes)"
+            )
     scalars = np.array([(s.t_s, s.period_s, s.compute_latency_s) for s in samples], dtype=np.float64)
     msg = {
         "schema": SCHEMA_VERSION,
@@ -286,7 +322,6 @@ def encode_batch(
         "seq_first": seq_first,
         "seq_last": seq_last,
         "joint_names": list(joint_names),
-        "nodes": nodes,
         "dropped_total": int(dropped_total),
         "t_s": _nan_to_null(scalars[:, 0]),
         "period_s": _nan_to_null(scalars[:, 1]),
@@ -294,8 +329,8 @@ def encode_batch(
         "deadline_missed": [1 if s.deadline_missed else 0 for s in samples],
         "enabled": [1 if s.enabled else 0 for s in samples],
         "joints": joints,
-        "w_z": weights["w_z"],
-        "w_d": weights["w_d"],
+        "weights": weights,
+        "labels": {k: v for k, v in (labels or {}).items() if k in joints or k in weights},
     }
     return dumps(msg)
 
@@ -313,14 +348,18 @@ def decode_batch(payload: bytes | bytearray | memoryview | str) -> TelemetryBatc
     if not all(isinstance(x, str) for x in names):
         raise SchemaError("joint_names must be strings")
     n_joints = len(names)
-    nodes = _get(obj, "nodes", int)
-    if nodes < 0:
-        raise SchemaError(f"bad node count {nodes}")
     dropped_total = _get(obj, "dropped_total", int)
     if dropped_total < 0:
         raise SchemaError("dropped_total must be >= 0")
     joints_obj = _get(obj, "joints", dict)
     joints = {name: _float_array(_get(joints_obj, name, list), (n_joints, n), name) for name in JOINT_FIELDS}
+    for name, value in joints_obj.items():
+        if name not in joints:
+            joints[name] = _float_array(value, (n_joints, n), f"joints.{name}")
+    weights = {}
+    for name, value in _get(obj, "weights", dict).items():
+        nodes = len(value[0]) if isinstance(value, list) and value and isinstance(value[0], list) else 0
+        weights[name] = _float_array(value, (n_joints, nodes, n), f"weights.{name}")
     return TelemetryBatch(
         robot=robot,
         seq_first=seq_first,
@@ -333,9 +372,15 @@ def decode_batch(payload: bytes | bytearray | memoryview | str) -> TelemetryBatc
         deadline_missed=_flag_array(obj.get("deadline_missed"), n, "deadline_missed"),
         enabled=_flag_array(obj.get("enabled"), n, "enabled"),
         joints=joints,
-        w_z=_float_array(_get(obj, "w_z", list), (n_joints, nodes, n), "w_z"),
-        w_d=_float_array(_get(obj, "w_d", list), (n_joints, nodes, n), "w_d"),
+        weights=weights,
+        labels=_labels(obj.get("labels", {})),
     )
+
+
+def _labels(value: Any) -> dict[str, str]:
+    if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
+        raise SchemaError("labels must map signal names to strings")
+    return dict(value)
 
 
 # --------------------------------------------------------------------------- events

@@ -166,6 +166,7 @@ def serve(spec: WorkerSpec, layout: RowLayout, ring_fd: int, msg_fd: int, cmd_fd
             spec.zenoh_config,
             robot=spec.robot,
             joint_names=spec.joint_names,
+            signal_labels=spec.signal_labels,
             status_provider=stats.snapshot,
             batch_samples=spec.batch_samples,
             batch_period_s=spec.batch_period_s,
