@@ -23,6 +23,7 @@ from typing import Any
 
 import can
 from chain import ROOT, Chain, daemon_stats, wait_dashboard
+from procstat import StealWatch
 
 OUT = ROOT / "out" / "bench_realtime"
 
@@ -35,6 +36,7 @@ class Run:
     dash: dict[str, int]
     storm_sent: int
     status_queries: int
+    steal_ms: float = 0.0  # hypervisor steal over all vCPUs while the daemon ran
 
 
 def storm(port: int, rate_hz: float, seconds: float) -> None:
@@ -105,14 +107,15 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
                     text=True,
                 )
             )
-        daemon.popen.wait(args.seconds + 120)
+        with StealWatch() as steal:
+            daemon.popen.wait(args.seconds + 120)
         for h in helpers:
             h.wait(60)
         stats = daemon_stats(daemon.log) or {}
         published = int(stats.get("telemetry", {}).get("offered", 0))
         prog = wait_dashboard(dash.log, published, 30.0)
         faults = [ln for ln in daemon.log.read_text().splitlines() if ln.startswith("[fault]")]
-        return Run(floor, stats, faults, prog, 0, 0)
+        return Run(floor, stats, faults, prog, 0, 0, steal.total_ms)
     finally:
         for h in helpers:
             if h.poll() is None:
@@ -165,7 +168,7 @@ def main() -> None:
             f"{us(s['jitter_p99_s'])} µs, wake p99 {us(s['wake_late_p99_s'])} µs | SYNC→last command p50 "
             f"{us(s['latency_p50_s'])} p99 {us(s['latency_p99_s'])} max {us(s['latency_max_s'])} µs | misses "
             f"{s['deadline_misses']} ({s['deadline_miss_fraction']:.3%}) | missing {s['missing_replies']}, "
-            f"streak max {s['missing_streak_max']} | faults {len(r.faults)} | "
+            f"streak max {s['missing_streak_max']} | faults {len(r.faults)} | steal {r.steal_ms:.0f} ms | "
             f"tracking {s['tracking_rms_deg']} ° | "
             f"telemetry {tel.get('offered')} offered, dashboard {r.dash.get('samples')} samples, "
             f"{r.dash.get('gaps')} gaps"
