@@ -19,13 +19,13 @@ ROOT = Path(__file__).resolve().parents[1]
 GRID = [
     "controller.rbf_robust.rho_f_nm=4,8,12",
     "controller.rbf_robust.epsilon_rad_s=0.1,0.3,1",
-    "controller.rbf_robust.eta_nm_rad=0.5,2",
+    "controller.rbf_robust.eta_nm_per_rad=0.5,2",
     "controller.robust.bound_gain=0.05,0.1455",
 ]
 K = (
     "controller.rbf_robust.rho_f_nm",
     "controller.rbf_robust.epsilon_rad_s",
-    "controller.rbf_robust.eta_nm_rad",
+    "controller.rbf_robust.eta_nm_per_rad",
 )
 GAIN = "controller.robust.bound_gain"
 

@@ -91,13 +91,18 @@ def _list_item(items: list[Any], part: str, where: str) -> Any:
     return items[int(part)]
 
 
-def format_validation_error(exc: ValidationError, source: str) -> str:
-    """One line per problem: `key: what is wrong (got value)`."""
+def format_validation_error(
+    exc: ValidationError, source: str, renamed: Mapping[str, str] | None = None
+) -> str:
+    """One line per problem: `key: what is wrong (got value)`; `renamed`: old key name → new."""
     lines = [f"invalid configuration ({source}):"]
     for err in exc.errors():
         key = ".".join(str(p) for p in err["loc"]) or "<root>"
         msg = err["msg"]
-        if err["type"] == "extra_forbidden":
+        last = str(err["loc"][-1]) if err["loc"] else ""
+        if err["type"] == "extra_forbidden" and renamed and last in renamed:
+            msg = f"renamed to {renamed[last]!r}"
+        elif err["type"] == "extra_forbidden":
             msg = "unknown key (check the spelling; see config/mrm2.toml for the allowed keys)"
         got = err.get("input")
         got_txt = "" if err["type"] in ("extra_forbidden", "missing") else f" (got {got!r})"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Final, Literal
 
 from pydantic import (
     BaseModel,
@@ -278,6 +278,21 @@ class MrmConfig(Strict):
         return cycle * self.loop.rate_hz
 
 
+# Keys renamed to the one unit-suffix style (a quotient is `_per_`: `k_f0_nm_per_rad`, N·m/rad),
+# so an older config gets the new name in its error instead of "unknown key".
+RENAMED_KEYS: Final = {
+    "b_f_nms_rad": "b_f_nms_per_rad",
+    "f_tau_s2_rad2": "f_tau_s2_per_rad2",
+    "f_tau_min_s2_rad2": "f_tau_min_s2_per_rad2",
+    "eta_nm_rad": "eta_nm_per_rad",
+    "k_f0_nm_rad": "k_f0_nm_per_rad",
+    "k_w0_nm_rad": "k_w0_nm_per_rad",
+    "c_f_1_nm": "c_f_per_nm",
+    "c_w_1_nm": "c_w_per_nm",
+    "sigma_1_s": "sigma_per_s",
+}
+
+
 def load_config(path: Path, overrides: Iterable[str] = ()) -> MrmConfig:
     """Load, layer and validate; raise ConfigError with one readable message."""
     data = load_toml(path)
@@ -286,7 +301,7 @@ def load_config(path: Path, overrides: Iterable[str] = ()) -> MrmConfig:
     try:
         cfg = MrmConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, str(path))) from None
+        raise ConfigError(format_validation_error(exc, str(path), RENAMED_KEYS)) from None
     check_bus_capacity(cfg)
     return cfg
 

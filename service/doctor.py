@@ -245,12 +245,13 @@ def probe_fifo(priority: int) -> tuple[bool, str]:
 
 
 def probe_memlock() -> tuple[bool, str]:
-    err = lock_memory()
-    if err is None:
-        unlock_memory()
-        return True, ""
-    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
-    return False, f"{err}, memlock limit {soft} bytes"
+    try:
+        lock_memory()
+    except OSError as exc:
+        soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+        return False, f"{exc.strerror}, memlock limit {soft} bytes"
+    unlock_memory()
+    return True, ""
 
 
 def probe_bus(host: str, port: int, interface: str) -> str:

@@ -53,11 +53,11 @@ class Estimator:
         self._motor_rad = [2.0 * math.pi / c / g for c, g in zip(motor_counts_per_rev, gamma, strict=True)]
         self._link_rad = [2.0 * math.pi / (1 << b) for b in link_bits]
         p = params
-        self._cfk = p.c_f_1_nm * p.k_f0_nm_rad
-        self._inv_cf = 1.0 / p.c_f_1_nm
-        self._cw = p.c_w_1_nm
-        self._wg_rad = [1.0 / (g * p.c_w_1_nm * p.k_w0_nm_rad) for g in gamma]  # max Δθ_w/γ [link rad]
-        self._arg_max = math.atan(p.c_f_1_nm * p.tau_fc_max_nm)
+        self._cfk = p.c_f_per_nm * p.k_f0_nm_per_rad
+        self._inv_cf = 1.0 / p.c_f_per_nm
+        self._cw = p.c_w_per_nm
+        self._wg_rad = [1.0 / (g * p.c_w_per_nm * p.k_w0_nm_per_rad) for g in gamma]  # max Δθ_w/γ [link rad]
+        self._arg_max = math.atan(p.c_f_per_nm * p.tau_fc_max_nm)
         zero = list(p.torsion_zero_rad) or [0.0] * n
         if len(zero) != n:
             raise ValueError(f"{n} joints but {len(zero)} torsion_zero_rad entries")
@@ -131,7 +131,7 @@ class Estimator:
         """
         out = []
         for j, t in enumerate(np.abs(tau_nm).tolist()):
-            x0 = math.atan(self.params.c_f_1_nm * t) / self._cfk
+            x0 = math.atan(self.params.c_f_per_nm * t) / self._cfk
             dx = self._motor_rad[j] + self._link_rad[j] + extra_torsion_rad
             arg = min(self._cfk * (x0 + dx), self._arg_max)
             out.append(math.tan(arg) * self._inv_cf - t)

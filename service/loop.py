@@ -70,6 +70,10 @@ class LoopSettings:
     gil_switch_interval_s: float | None = None  # real time: hand the GIL back this fast
 
 
+class EnableRefused(RuntimeError):
+    """The robot may not be enabled now (FAULT, or a module that is not the configured one)."""
+
+
 class ControlLoop:
     """The supervisor around the cycle core: the robot state machine (enable, disable, fault,
     clear), module reports and identity, another master, bus recovery with backoff, timing."""
@@ -130,14 +134,13 @@ class ControlLoop:
         return self.core.t_enabled_s
 
     # -- requests (from the CLI or the command API; applied at a cycle boundary) ------------
-    def request_enable(self) -> str | None:
-        """Enable at the next cycle; returns an error if the robot is in FAULT."""
+    def request_enable(self) -> None:
+        """Enable at the next cycle; EnableRefused if the robot is in FAULT or a module is not ours."""
         if self.state is RobotState.FAULT:
-            return f"in FAULT ({self.fault_cause}): clear it first"
+            raise EnableRefused(f"in FAULT ({self.fault_cause}): clear it first")
         if self.identity_errors:
-            return "; ".join(self.identity_errors.values())
+            raise EnableRefused("; ".join(self.identity_errors.values()))
         self._enable_requested = True
-        return None
 
     def disable(self, reason: str = "requested") -> None:
         self._enable_requested = False
@@ -156,18 +159,17 @@ class ControlLoop:
             self.fault_cause = reason
         self._set_state(RobotState.FAULT, reason)
 
-    def clear(self) -> str | None:
+    def clear(self) -> None:
         """CLEAR_FAULT to each configured module (also when the robot is not in FAULT: a module may
         have latched one we have not heard of yet, e.g. its watchdog while the bus was gone)."""
         for module in self.bus.modules:  # only our modules: another one's fault is not ours to clear
             self.bus.nmt(NmtCommand.CLEAR_FAULT, module.node)
         self._reports_in_flight()
         if self.state is not RobotState.FAULT:
-            return None
+            return
         self.fault_cause = ""
         self.safety.reset()
         self._set_state(RobotState.DISABLED, "fault cleared")
-        return None
 
     def stop(self) -> None:
         self._stop.set()

@@ -14,7 +14,7 @@ from typing import Protocol
 
 from service.controllers.base import Controller
 from service.controllers.params import TrajectoryParams
-from service.loop import ControlLoop, RobotState
+from service.loop import ControlLoop, EnableRefused, RobotState
 from service.telemetry.commands import Command, ControllerArgs, Verb
 from service.trajectory import SineTrajectory
 
@@ -55,8 +55,11 @@ class RemoteCommands:
             loop.disable("disable (remote command)")
             return True, None
         if cmd.verb is Verb.ENABLE:
-            err = loop.request_enable()
-            return err is None, err
+            try:
+                loop.request_enable()
+            except EnableRefused as exc:  # the wire's {"ok": false, "error": ...}
+                return False, str(exc)
+            return True, None
         if cmd.verb is Verb.CLEAR:
             loop.clear()
             return True, None

@@ -71,12 +71,12 @@ def apply_realtime(priority: int) -> str:
     return f"SCHED_FIFO priority {priority}"
 
 
-def lock_memory() -> str | None:
-    """mlockall(current and future pages); None if done, else why not."""
+def lock_memory() -> None:
+    """mlockall(current and future pages); OSError (EPERM, ENOMEM) when the kernel refuses."""
     libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
-        return None
-    return os.strerror(ctypes.get_errno())
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+        errno = ctypes.get_errno()
+        raise OSError(errno, os.strerror(errno))
 
 
 def disable_transparent_huge_pages() -> bool:
@@ -119,7 +119,13 @@ def enter_realtime(priority: int, *, lock: bool) -> RealtimeState:
         return RealtimeState(False, 0, False, "normal scheduler (--rt-priority 0)")
     # Lock first, still under the normal scheduler: mlockall faults in every page in kernel mode
     # (10 ms here) and at SCHED_FIFO that would hold a CPU against the rest of the chain.
-    lock_err = lock_memory() if lock else "not asked"
+    lock_err: str | None = "not asked"
+    if lock:
+        try:
+            lock_memory()
+            lock_err = None
+        except OSError as exc:
+            lock_err = exc.strerror
     # Likewise the first full collection: it walks every live object (16 ms in the daemon), so
     # it runs now and what exists is frozen; later collections at FIFO see only new objects.
     gc.collect()

@@ -17,7 +17,7 @@ from drivers.codec import encode_current_cmd, encode_nmt, encode_status, encode_
 from drivers.protocol import FaultFlag, ModuleState, NmtCommand
 from service.clock import LockstepClock
 from service.harness.lockstep import Sim
-from service.loop import RobotState
+from service.loop import EnableRefused, RobotState
 from service.recording import RecordingSink
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.ports import SyntheticPort
@@ -70,7 +70,8 @@ def test_another_masters_frame_while_disabled_stops_the_robot(
     for _ in range(3):
         sim.loop.run_once()
     assert all(t.state is ModuleState.FAULT for t in sim.emulator.twins)  # ESTOP went out on the wire
-    assert sim.loop.request_enable() is not None  # latched until a person clears it
+    with pytest.raises(EnableRefused):  # latched until a person clears it
+        sim.loop.request_enable()
 
 
 @pytest.mark.parametrize(
@@ -162,7 +163,7 @@ def test_a_module_that_ignores_enable_faults_the_robot_in_bounded_time() -> None
             return handle(arbitration_id, data, now_s)
 
         twin.handle = deaf_to_enable  # type: ignore[method-assign]
-        assert sim.loop.request_enable() is None
+        sim.loop.request_enable()
         k = _until(sim, lambda: sim.loop.state is RobotState.FAULT, 200)
         assert 50 <= k <= 52, k  # 50 cycles = enable_confirm_s, then one cycle to act
         assert "node 1: module_not_enabled" in sim.loop.fault_cause
@@ -208,11 +209,12 @@ def test_a_restarted_daemon_reports_latched_modules_and_refuses_to_enable() -> N
             check_modules(fresh, timeout_s=0.5)
             assert fresh.state is RobotState.FAULT
             assert "node 1: module_fault (module reports FAULT" in fresh.fault_cause
-            assert fresh.request_enable() is not None
+            with pytest.raises(EnableRefused):
+                fresh.request_enable()
             fresh.clear()
             for _ in range(5):
                 fresh.run_once()
-            assert fresh.request_enable() is None  # cleared: DISABLED, ready
+            fresh.request_enable()  # cleared: DISABLED, ready
             for _ in range(5):
                 fresh.run_once()
             assert fresh.module_state == {1: ModuleState.ENABLED, 2: ModuleState.ENABLED}

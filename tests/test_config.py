@@ -20,7 +20,7 @@ def test_shipped_configs_load() -> None:
     paper = load_config(ROOT / "config" / "mrm2-paperlike.toml")
     assert [m.node for m in base.modules] == [1, 2]
     assert base.controller.rbf_robust.lambda_ == 100.0
-    assert paper.controller.rbf_robust.rho_f_nm == 12.0 and paper.controller.rbf_robust.eta_nm_rad == 0.5
+    assert paper.controller.rbf_robust.rho_f_nm == 12.0 and paper.controller.rbf_robust.eta_nm_per_rad == 0.5
     # the paper-like baseline switches ≈ 16 link-N·m in total
     r = paper.controller.robust
     total = r.rho_f_nm + r.bound_gain * (r.rho_u_nm + r.rho_v_nm + r.rho_dh_nm + r.rho_ds_nm)
@@ -45,6 +45,8 @@ def test_parse_value_types() -> None:
     [
         ("controller.rbf_robust.lambda_=-1", "controller.rbf_robust.lambda_"),
         ("controller.rbf_robust.lamda=1", "unknown key"),
+        ("controller.rbf_robust.eta_nm_rad=1", "eta_nm_rad: renamed to 'eta_nm_per_rad'"),  # older spelling
+        ("estimator.k_f0_nm_rad=1", "renamed to 'k_f0_nm_per_rad'"),
         ("modules.0.gear_ratio=0", "modules.0.gear_ratio"),
         ("modules.0.node=200", "modules.0.node"),
         ('loop.rate_hz="fast"', "loop.rate_hz"),

@@ -168,7 +168,7 @@ def test_rbf_second_step_adds_adaptation_and_networks_by_hand() -> None:
 
 
 def test_rbf_outside_boundary_layer_switches_at_rho_f() -> None:
-    c = RbfRobustController(RbfRobustParams(nodes=5, eta_nm_rad=0.0), PLANT)
+    c = RbfRobustController(RbfRobustParams(nodes=5, eta_nm_per_rad=0.0), PLANT)
     ahead = _state(0.05, DQD, 0.0)  # r = 5 rad/s ≫ ε, and |ζ_4| = 5·|Y_4| = 0.041 > φ
     base = PdController(PdParams(), PLANT).step(0.0, 1e-3, ahead, REF)
     tau = c.step(0.0, 1e-3, ahead, REF)
@@ -191,9 +191,9 @@ def test_projection_keeps_friction_admissible() -> None:
     """Drive u_pc hard both ways: F̂ + u_pc never leaves b_f, f_c, f_s ≥ 0, f_τ ≥ floor > 0."""
     fn = FrictionNominal()
     floor_tau = 1.0
-    nominal = np.array([fn.b_f_nms_rad, fn.f_c_nm, fn.f_s_nm, fn.f_tau_s2_rad2])
+    nominal = np.array([fn.b_f_nms_per_rad, fn.f_c_nm, fn.f_s_nm, fn.f_tau_s2_per_rad2])
     for sign in (1.0, -1.0):
-        c = RbfRobustController(RbfRobustParams(f_tau_min_s2_rad2=floor_tau), PLANT)
+        c = RbfRobustController(RbfRobustParams(f_tau_min_s2_per_rad2=floor_tau), PLANT)
         # Moving forward (Y_0..2 > 0, Y_3 < 0) with a large error of either sign.
         state = _state(sign * 0.1, DQD, 0.0)
         for k in range(2000):
@@ -212,8 +212,8 @@ def test_leakage_bounds_weights_and_pure_law_drifts() -> None:
     dt, steps = 1e-2, 20000  # 200 s at constant r
     phi_max = 1.0
     bound = 0.05 * phi_max * abs(R) / 0.05
-    leaky = RbfRobustController(RbfRobustParams(sigma_1_s=0.05), PLANT)
-    pure = RbfRobustController(RbfRobustParams(sigma_1_s=0.0, k_adapt=0.0), PLANT)
+    leaky = RbfRobustController(RbfRobustParams(sigma_per_s=0.05), PLANT)
+    pure = RbfRobustController(RbfRobustParams(sigma_per_s=0.0, k_adapt=0.0), PLANT)
     for k in range(steps):
         leaky.step(k * dt, dt, STATE, REF)
         pure.step(k * dt, dt, STATE, REF)
@@ -315,15 +315,20 @@ def test_registry_and_factory() -> None:
 def test_param_defaults_are_table_1_as_resolved() -> None:
     p = RbfRobustParams()
     assert p.lambda_ == 100.0 and p.friction_velocity == "desired"
-    assert (p.friction.b_f_nms_rad, p.friction.f_c_nm, p.friction.f_s_nm, p.friction.f_tau_s2_rad2) == (
+    assert (
+        p.friction.b_f_nms_per_rad,
+        p.friction.f_c_nm,
+        p.friction.f_s_nm,
+        p.friction.f_tau_s2_per_rad2,
+    ) == (
         1.2,
         3.0,
         4.0,
         80.0,
     )
     rf = p.rho_friction
-    assert (rf.b_f_nms_rad, rf.f_c_nm, rf.f_s_nm, rf.f_tau_s2_rad2) == (0.045, 0.072, 0.085, 55.0)
-    assert (p.k_adapt, p.eta_nm_rad, p.phi_zeta, p.epsilon_rad_s, p.sigma_1_s, p.rho_f_nm) == (
+    assert (rf.b_f_nms_per_rad, rf.f_c_nm, rf.f_s_nm, rf.f_tau_s2_per_rad2) == (0.045, 0.072, 0.085, 55.0)
+    assert (p.k_adapt, p.eta_nm_per_rad, p.phi_zeta, p.epsilon_rad_s, p.sigma_per_s, p.rho_f_nm) == (
         100.0,
         0.05,
         0.01,
@@ -336,13 +341,13 @@ def test_param_defaults_are_table_1_as_resolved() -> None:
 
 
 def test_params_reject_unknown_and_out_of_range() -> None:
-    assert RbfRobustParams.model_validate({"lambda_": 305, "sigma_1_s": 0}).lambda_ == 305.0
+    assert RbfRobustParams.model_validate({"lambda_": 305, "sigma_per_s": 0}).lambda_ == 305.0
     with pytest.raises(ValidationError, match="lamda"):
         RbfRobustParams.model_validate({"lamda": 305})
     with pytest.raises(ValidationError, match="epsilon_rad_s"):
         RbfRobustParams.model_validate({"epsilon_rad_s": 0.0})
-    with pytest.raises(ValidationError, match="f_tau_s2_rad2"):
-        PdParams.model_validate({"friction": {"f_tau_s2_rad2": 0.0}})
+    with pytest.raises(ValidationError, match="f_tau_s2_per_rad2"):
+        PdParams.model_validate({"friction": {"f_tau_s2_per_rad2": 0.0}})
     with pytest.raises(ValidationError, match="friction_velocity"):
         PdParams.model_validate({"friction_velocity": "estimated"})
     with pytest.raises(ValidationError, match="bound_gain"):

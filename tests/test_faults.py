@@ -24,7 +24,7 @@ from drivers.bus import BusConfig, open_bus
 from drivers.protocol import FaultFlag, ModuleState
 from service.config import load_config
 from service.harness.lockstep import Sim, make_emulator
-from service.loop import RobotState
+from service.loop import EnableRefused, RobotState
 from service.recording import RecordingSink
 from service.safety import Cause, JointLimits, Safety, Violation
 from virtual_bus.faults import Fault, FlakyBus, storm_frame
@@ -35,7 +35,7 @@ CFG = ROOT / "config" / "mrm2.toml"
 
 
 def _enabled(sim: Sim, cycles: int = 50) -> None:
-    assert sim.loop.request_enable() is None
+    sim.loop.request_enable()
     for _ in range(cycles):
         sim.loop.run_once()
     assert sim.loop.state is RobotState.ENABLED
@@ -79,7 +79,7 @@ def test_unplug_then_replug_stays_disabled_until_explicit_enable() -> None:
             sim.loop.run_once()
         assert _state(sim) is RobotState.DISABLED  # no silent re-enable
         assert [t.state for t in sim.emulator.twins] == [ModuleState.DISABLED] * 2
-        assert sim.loop.request_enable() is None
+        sim.loop.request_enable()
         sim.loop.run_once()
         assert _state(sim) is RobotState.ENABLED
 
@@ -95,8 +95,8 @@ def test_replugged_module_with_wrong_identity_is_refused() -> None:
             sim.loop.run_once()
         assert 2 in sim.loop.identity_errors and "gear_ratio" in sim.loop.identity_errors[2]
         sim.loop.clear()
-        err = sim.loop.request_enable()
-        assert err is not None and "node 2" in err and "gear_ratio" in err
+        with pytest.raises(EnableRefused, match=r"node 2.*gear_ratio"):
+            sim.loop.request_enable()
         assert any(f.get("cause") == "identity" for k, _, f in sink.events if k == "fault")
 
 
@@ -300,7 +300,7 @@ def test_bus_off_is_reported_reopened_with_backoff_and_resumes_disabled() -> Non
         sim.loop.clear()
         for _ in range(5):
             sim.loop.run_once()
-        assert sim.loop.request_enable() is None
+        sim.loop.request_enable()
 
 
 def test_random_frame_storm_is_counted_and_ignored() -> None:
@@ -312,7 +312,7 @@ def test_random_frame_storm_is_counted_and_ignored() -> None:
         with lockstep_sim(sink=sink, controller="rbf_robust") as sim:
             noise = open_bus(BusConfig(sim.interface, sim.channel))
             try:
-                assert sim.loop.request_enable() is None
+                sim.loop.request_enable()
                 for _ in range(1500):
                     if storm:
                         for _ in range(10):

@@ -14,7 +14,7 @@ from support import lockstep_sim
 from drivers.protocol import FaultFlag, ModuleState
 from service.config import load_config
 from service.harness.lockstep import Sim
-from service.loop import RobotState
+from service.loop import EnableRefused, RobotState
 from service.recording import RecordingSink
 from virtual_bus.faults import KINDS, Fault, parse_fault
 
@@ -80,7 +80,8 @@ def test_three_missing_feedbacks_fault_everything_in_exactly_three_cycles() -> N
         faults = [(k, f) for k, _, f in sink.events if k == "fault"]
         assert faults == [("fault", {"node": 2, "cause": "feedback_missing"})]
         # stays faulted, no silent retry: enabling is refused until clear
-        assert sim.loop.request_enable() is not None
+        with pytest.raises(EnableRefused):
+            sim.loop.request_enable()
 
 
 def test_position_limit_faults() -> None:
@@ -116,11 +117,12 @@ def test_estop_and_clear() -> None:
         sim.loop.estop()
         assert _states(sim) == [ModuleState.FAULT] * 2
         assert all(t.faults & FaultFlag.ESTOP for t in sim.emulator.twins)
-        assert sim.loop.request_enable() is not None
+        with pytest.raises(EnableRefused):
+            sim.loop.request_enable()
         sim.loop.clear()
         sim.loop.run_once()
         assert _states(sim) == [ModuleState.DISABLED] * 2
-        assert sim.loop.request_enable() is None
+        sim.loop.request_enable()
 
 
 def test_lockstep_runs_are_bit_reproducible() -> None:
@@ -186,7 +188,7 @@ def _reenable_mid_stroke(*overrides: str) -> tuple[Sim, float]:
     sim.loop.clear()
     sim.loop.run_once()
     assert abs(np.degrees(sim.emulator.truth().q_rad[1])) > 5.0  # far from where the trajectory starts
-    assert sim.loop.request_enable() is None
+    sim.loop.request_enable()
     peak = 0.0
     for _ in range(3000):
         sim.loop.run_once()

@@ -110,7 +110,7 @@ def test_a_registered_laws_signals_reach_rows_wire_recording_and_panels(toy: Con
     with lockstep_sim(
         'controller.name="toy"', "controller.toy.torque_nm=0.02", controller="toy", sink=sink
     ) as sim:
-        assert sim.loop.request_enable() is None
+        sim.loop.request_enable()
         samples = [sim.loop.run_once() for _ in range(5)]
     assert set(samples[-1].signals) == {"hold_nm", "bank"}
     np.testing.assert_array_equal(sink.trace(enabled_only=False)["bank"][0], np.arange(6.0).reshape(2, 3))

@@ -119,14 +119,14 @@ def _record(tmp: Path) -> Recorded:
         check_modules(loop, timeout_s=1.0)
         for _ in range(20):  # disabled: the estimator runs, the controller does not
             loop.run_once()
-        assert loop.request_enable() is None
+        loop.request_enable()
         for k in range(300):
             silent = {2} if k in (100, 200, 201, 202) else set()  # one miss, then a 3-cycle outage
             loop.run_once()
         assert loop.state is RobotState.FAULT
         silent = set()
         loop.clear()
-        assert loop.request_enable() is None
+        loop.request_enable()
         for k in range(150):
             if k == 120:  # over-temperature in module 1: EMCY + STATUS(FAULT) → the daemon faults
                 for fid, data in twins[0].inject_fault(FaultFlag.OVERTEMPERATURE, now[0]):

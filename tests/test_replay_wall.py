@@ -46,8 +46,7 @@ def _schedule(loop: ControlLoop) -> None:
     """Enable at once (it acts after the 0.5 s real-time warm-up), disable at 1.3 s, enable again
     at 1.7 s: commands act at cycle boundaries."""
     if loop.cycle in (100, 1700):
-        refused = loop.request_enable()
-        assert refused is None, refused
+        loop.request_enable()
     elif loop.cycle == 1300:
         loop.disable("test")
 

@@ -23,7 +23,7 @@ SHORT = ["emulator.settle_s=0.3"]
 def _sweep(**kw: Any) -> Sweep:
     axes = [
         parse_axis("controller.robust.bound_gain=0,0.1455"),
-        parse_axis("controller.rbf_robust.eta_nm_rad=0.5,1"),
+        parse_axis("controller.rbf_robust.eta_nm_per_rad=0.5,1"),
     ]
     return Sweep(PAPERLIKE, axes, overrides=SHORT, duration_s=0.3, **kw)
 
@@ -86,7 +86,7 @@ def test_the_cli_writes_table_and_plot(tmp_path: Path) -> None:
         [sys.executable, "-m", "service.cli", "sweep", "--config", str(PAPERLIKE), "--out", str(tmp_path),
          "--set", SHORT[0], "--duration", "0.2", "--jobs", "1",
          "--grid", "controller.robust.bound_gain=0,0.1455",
-         "--grid", "controller.rbf_robust.eta_nm_rad=0.5,1"],
+         "--grid", "controller.rbf_robust.eta_nm_per_rad=0.5,1"],
         capture_output=True, text=True, cwd=ROOT, timeout=300,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
@@ -94,5 +94,5 @@ def test_the_cli_writes_table_and_plot(tmp_path: Path) -> None:
     assert len(rows) == 4
     header = (tmp_path / "sweep.csv").read_text().splitlines()[0]
     assert "controller.robust.bound_gain" in header and "reduction.joint1" in header
-    png = tmp_path / "sweep-controller_robust_bound_gain-controller_rbf_robust_eta_nm_rad.png"
+    png = tmp_path / "sweep-controller_robust_bound_gain-controller_rbf_robust_eta_nm_per_rad.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

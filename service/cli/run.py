@@ -21,7 +21,7 @@ from drivers.traffic_log import open_logged_bus
 from service.cli import enter_realtime
 from service.config import load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
-from service.loop import LoopEvent
+from service.loop import EnableRefused, LoopEvent
 from service.sample import TelemetrySink
 
 
@@ -93,9 +93,10 @@ def _run(args: argparse.Namespace) -> int:
         if telemetry is not None:
             loop.publish_status()  # a viewer's status query has an answer before the first cycle
         if args.enable:
-            refused = loop.request_enable()
-            if refused:
-                err.print(f"mrm-hil run: {refused}")
+            try:
+                loop.request_enable()
+            except EnableRefused as exc:
+                err.print(f"mrm-hil run: {exc}")
                 return 1
         # Real time only now that start-up (imports, allocations, discovery) is done: at FIFO 80
         # that work held a CPU for 30 ms and starved the emulator (traced with perf sched).

@@ -106,7 +106,7 @@ def sat(x: float) -> float:
 
 
 def friction_regressor(
-    v_rad_s: float, f_s_nm: float, f_tau_s2_rad2: float
+    v_rad_s: float, f_s_nm: float, f_tau_s2_per_rad2: float
 ) -> tuple[float, float, float, float]:
     """Eq (22): Y(v) = [v, sgn v, e^{−f̂_τ v²} sgn v, −f̂_s v² e^{−f̂_τ v²} sgn v].
 
@@ -114,14 +114,14 @@ def friction_regressor(
     """
     s = sgn(v_rad_s)
     v2 = v_rad_s * v_rad_s
-    ex = math.exp(-f_tau_s2_rad2 * v2)
+    ex = math.exp(-f_tau_s2_per_rad2 * v2)
     return (v_rad_s, s, ex * s, -f_s_nm * v2 * ex * s)
 
 
 def nominal_friction_nm(v_rad_s: float, f: FrictionNominal) -> float:
     """Link-side nominal friction b̂_f v + (f̂_c + f̂_s e^{−f̂_τ v²}) sgn v (eq 19 without f_q)."""
-    return f.b_f_nms_rad * v_rad_s + (
-        f.f_c_nm + f.f_s_nm * math.exp(-f.f_tau_s2_rad2 * v_rad_s * v_rad_s)
+    return f.b_f_nms_per_rad * v_rad_s + (
+        f.f_c_nm + f.f_s_nm * math.exp(-f.f_tau_s2_per_rad2 * v_rad_s * v_rad_s)
     ) * sgn(v_rad_s)
 
 
@@ -160,9 +160,9 @@ def check_joint_count(plant: PlantModel) -> int:
     return n
 
 
-def u_pc_floors(f: FrictionNominal, f_tau_min_s2_rad2: float) -> tuple[float, float, float, float]:
+def u_pc_floors(f: FrictionNominal, f_tau_min_s2_per_rad2: float) -> tuple[float, float, float, float]:
     """Lowest u_pc keeping F̂ + u_pc admissible: b_f, f_c, f_s ≥ 0 and f_τ ≥ the floor > 0."""
-    return (-f.b_f_nms_rad, -f.f_c_nm, -f.f_s_nm, f_tau_min_s2_rad2 - f.f_tau_s2_rad2)
+    return (-f.b_f_nms_per_rad, -f.f_c_nm, -f.f_s_nm, f_tau_min_s2_per_rad2 - f.f_tau_s2_per_rad2)
 
 
 def integrate_u_pc(

@@ -22,10 +22,10 @@ class _Strict(BaseModel):
 class FrictionNominal(_Strict):
     """Nominal friction f̂ = b̂_f v + (f̂_c + f̂_s e^{−f̂_τ v²}) sgn v, link side (eq 19)."""
 
-    b_f_nms_rad: float = Field(default=1.2, ge=0.0, le=1e3, description="viscous b̂_f [link N·m·s/rad]")
+    b_f_nms_per_rad: float = Field(default=1.2, ge=0.0, le=1e3, description="viscous b̂_f [link N·m·s/rad]")
     f_c_nm: float = Field(default=3.0, ge=0.0, le=1e3, description="Coulomb f̂_c [link N·m]")
     f_s_nm: float = Field(default=4.0, ge=0.0, le=1e3, description="Stribeck excess f̂_s [link N·m]")
-    f_tau_s2_rad2: float = Field(
+    f_tau_s2_per_rad2: float = Field(
         default=80.0, gt=0.0, le=1e6, description="Stribeck shape f̂_τ on link velocity [s²/rad²]"
     )
 
@@ -33,10 +33,10 @@ class FrictionNominal(_Strict):
 class FrictionBound(_Strict):
     """ρ_F: bound of the time-varying friction error F̃_v per regressor entry (eq 33), link side."""
 
-    b_f_nms_rad: float = Field(default=0.045, ge=0.0, le=1e3, description="ρ_F1 [link N·m·s/rad]")
+    b_f_nms_per_rad: float = Field(default=0.045, ge=0.0, le=1e3, description="ρ_F1 [link N·m·s/rad]")
     f_c_nm: float = Field(default=0.072, ge=0.0, le=1e3, description="ρ_F2 [link N·m]")
     f_s_nm: float = Field(default=0.085, ge=0.0, le=1e3, description="ρ_F3 [link N·m]")
-    f_tau_s2_rad2: float = Field(default=55.0, ge=0.0, le=1e6, description="ρ_F4 [s²/rad²]")
+    f_tau_s2_per_rad2: float = Field(default=55.0, ge=0.0, le=1e6, description="ρ_F4 [s²/rad²]")
 
 
 class CommonParams(_Strict):
@@ -73,7 +73,7 @@ class AdaptiveFrictionParams(CommonParams):
         le=1e6,
         description="k of u_pc = −k∫Yᵀr dt [link friction-parameter units per (Y·rad/s·s)]",
     )
-    f_tau_min_s2_rad2: float = Field(
+    f_tau_min_s2_per_rad2: float = Field(
         default=1.0,
         gt=0.0,
         le=1e6,
@@ -90,13 +90,13 @@ class RbfRobustParams(AdaptiveFrictionParams):
     phi_zeta: float = Field(
         default=0.01, gt=0.0, le=1e3, description="φ, boundary layer of u_pv on ζ_n = Y_n r [units of ζ_n]"
     )
-    eta_nm_rad: float = Field(
+    eta_nm_per_rad: float = Field(
         default=0.05,
         ge=0.0,
         le=1e3,
         description="η of Ŵ̇ = −ηΦr − σŴ; weights are motor-side N·m, so η is [motor N·m/rad]",
     )
-    sigma_1_s: float = Field(
+    sigma_per_s: float = Field(
         default=0.05, ge=0.0, le=1e3, description="σ, weight leakage [1/s]; 0 = pure law"
     )
     nodes: int = Field(default=5, ge=1, le=64, description="Gaussian nodes per network")
@@ -132,12 +132,14 @@ class PdParams(CommonParams):
 class EstimatorParams(_Strict):
     """Harmonic-drive compliance (eqs 11-17) and the motor-encoder velocity filter."""
 
-    k_f0_nm_rad: float = Field(default=8.3e3, gt=0.0, le=1e7, description="flexspline k_f0 [link N·m/rad]")
-    c_f_1_nm: float = Field(default=0.089, gt=0.0, le=1e3, description="flexspline c_f [1/(link N·m)]")
-    k_w0_nm_rad: float = Field(
+    k_f0_nm_per_rad: float = Field(
+        default=8.3e3, gt=0.0, le=1e7, description="flexspline k_f0 [link N·m/rad]"
+    )
+    c_f_per_nm: float = Field(default=0.089, gt=0.0, le=1e3, description="flexspline c_f [1/(link N·m)]")
+    k_w0_nm_per_rad: float = Field(
         default=1.33, gt=0.0, le=1e6, description="wave generator k_w0 [motor N·m/rad]"
     )
-    c_w_1_nm: float = Field(default=90.0, gt=0.0, le=1e4, description="wave generator c_w [1/(motor N·m)]")
+    c_w_per_nm: float = Field(default=90.0, gt=0.0, le=1e4, description="wave generator c_w [1/(motor N·m)]")
     tau_fc_max_nm: float = Field(
         default=100.0,
         gt=0.0,

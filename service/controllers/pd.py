@@ -39,8 +39,8 @@ class PdController(LawBase):
         for j in range(self.joints):
             e, r, a = tracking_errors(q[j], dq[j], qd[j], dqd[j], ddqd[j], lam)
             v = dqd[j] if self._desired_v else dq[j]
-            y0, y1, y2, _ = friction_regressor(v, f.f_s_nm, f.f_tau_s2_rad2)
-            f_nom = f.b_f_nms_rad * y0 + f.f_c_nm * y1 + f.f_s_nm * y2
+            y0, y1, y2, _ = friction_regressor(v, f.f_s_nm, f.f_tau_s2_per_rad2)
+            f_nom = f.b_f_nms_per_rad * y0 + f.f_c_nm * y1 + f.f_s_nm * y2
             out[j] = (tau[j] + f_nom) * self._inv_gamma[j] + self._m[j] * a
             self._e[j] = e
             self._r[j] = r

@@ -55,9 +55,9 @@ class RbfRobustController(LawBase):
         d_max = math.radians(p.d_centre_max_deg)
         self._d_centres = rbf_centres(-d_max, d_max, p.nodes)
         self._d_width = math.radians(p.d_width_deg)
-        self._floors = u_pc_floors(p.friction, p.f_tau_min_s2_rad2)
+        self._floors = u_pc_floors(p.friction, p.f_tau_min_s2_per_rad2)
         rf = p.rho_friction
-        self._rho_F = (rf.b_f_nms_rad, rf.f_c_nm, rf.f_s_nm, rf.f_tau_s2_rad2)
+        self._rho_F = (rf.b_f_nms_per_rad, rf.f_c_nm, rf.f_s_nm, rf.f_tau_s2_per_rad2)
         self.reset()
 
     def reset(self) -> None:
@@ -90,16 +90,16 @@ class RbfRobustController(LawBase):
         inv_eps = 1.0 / p.epsilon_rad_s
         inv_phi = 1.0 / p.phi_zeta
         rho0, rho1, rho2, rho3 = self._rho_F
-        eta, sigma, k = p.eta_nm_rad, p.sigma_1_s, p.k_adapt
+        eta, sigma, k = p.eta_nm_per_rad, p.sigma_per_s, p.k_adapt
         dt = dt_s if dt_s > 0.0 else 0.0  # a non-positive period never un-learns
         out = [0.0] * self.joints
         for j in range(self.joints):
             ig = self._inv_gamma[j]
             e, r, a = tracking_errors(q[j], dq[j], qd[j], dqd[j], ddqd[j], lam)
             v = dqd[j] if self._desired_v else dq[j]
-            y = friction_regressor(v, f.f_s_nm, f.f_tau_s2_rad2)
+            y = friction_regressor(v, f.f_s_nm, f.f_tau_s2_per_rad2)
             y0, y1, y2, y3 = y
-            f_nom = f.b_f_nms_rad * y0 + f.f_c_nm * y1 + f.f_s_nm * y2
+            f_nom = f.b_f_nms_per_rad * y0 + f.f_c_nm * y1 + f.f_s_nm * y2
             u_ic1 = self._m[j] * a + f_nom * ig
             u_u = -p.rho_f_nm * ig * sat(r * inv_eps)
             y_upv = -(

@@ -36,9 +36,9 @@ class RobustController(LawBase):
         super().__init__(params, plant)
         self.params = params
         p = params
-        self._floors = u_pc_floors(p.friction, p.f_tau_min_s2_rad2)
+        self._floors = u_pc_floors(p.friction, p.f_tau_min_s2_per_rad2)
         rf = p.rho_friction
-        self._rho_F = (rf.b_f_nms_rad, rf.f_c_nm, rf.f_s_nm, rf.f_tau_s2_rad2)
+        self._rho_F = (rf.b_f_nms_per_rad, rf.f_c_nm, rf.f_s_nm, rf.f_tau_s2_per_rad2)
         # Link-side switching gain on sgn r: ρ_f plus the scaled uncertainty bounds.
         self._switch_nm = p.rho_f_nm + p.bound_gain * (p.rho_u_nm + p.rho_v_nm + p.rho_dh_nm + p.rho_ds_nm)
         self.reset()
@@ -68,9 +68,9 @@ class RobustController(LawBase):
             ig = self._inv_gamma[j]
             e, r, a = tracking_errors(q[j], dq[j], qd[j], dqd[j], ddqd[j], lam)
             v = dqd[j] if self._desired_v else dq[j]
-            y = friction_regressor(v, f.f_s_nm, f.f_tau_s2_rad2)
+            y = friction_regressor(v, f.f_s_nm, f.f_tau_s2_per_rad2)
             y0, y1, y2, y3 = y
-            f_nom = f.b_f_nms_rad * y0 + f.f_c_nm * y1 + f.f_s_nm * y2
+            f_nom = f.b_f_nms_per_rad * y0 + f.f_c_nm * y1 + f.f_s_nm * y2
             u_ic1 = self._m[j] * a + f_nom * ig
             s = sgn(r)
             # sgn(ζ_n) = sgn(Y_n r) = sgn(Y_n) sgn(r), so Y_n u_pv,n = −ρ_F,n |Y_n| sgn r.

@@ -28,9 +28,7 @@ def run_one(cfg: MrmConfig, controller: str, duration_s: float, progress: Any = 
     n = round(duration_s / cfg.loop.period_s) + 10
     sink = RecordingSink(n, len(cfg.modules))
     with Sim(cfg, controller=controller, sink=sink) as sim:
-        err = sim.loop.request_enable()
-        if err:
-            raise RuntimeError(err)
+        sim.loop.request_enable()
         chunk = 1.0
         done = 0.0
         sim.loop.run(cfg.loop.period_s)  # the enabling cycle

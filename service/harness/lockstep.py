@@ -130,9 +130,7 @@ class Sim:
 
     def run(self, duration_s: float, *, enable: bool = True) -> None:
         if enable:
-            err = self.loop.request_enable()
-            if err:
-                raise RuntimeError(err)
+            self.loop.request_enable()
         # one cycle to enable, then duration_s of enabled cycles
         self.loop.run(duration_s + self.cfg.loop.period_s)
 
