@@ -13,15 +13,11 @@ stuffed; the rest may gain one stuff bit per 4 bits in the worst case.
 
 from __future__ import annotations
 
+from drivers.protocol import DLC, STATUS_EVERY_SYNCS
+
 MAX_DLC = 8
 _STUFFED_HEADER_BITS = {False: 34, True: 54}  # stuffable overhead bits: 11-bit / 29-bit ID
 _UNSTUFFED_TAIL_BITS = 13
-
-# Frames of one control cycle (protocol.md): SYNC, FEEDBACK, CURRENT_CMD, STATUS.
-SYNC_DLC = 2
-FEEDBACK_DLC = 8
-CURRENT_CMD_DLC = 4
-STATUS_DLC = 8
 
 
 def frame_bits(dlc: int, *, extended: bool = False) -> int:
@@ -39,7 +35,7 @@ def frame_time_s(dlc: int, bitrate_bps: float, *, extended: bool = False) -> flo
     return frame_bits(dlc, extended=extended) / bitrate_bps
 
 
-def cycle_bits(n_modules: int, status_every: int = 10) -> float:
+def cycle_bits(n_modules: int, status_every: int = STATUS_EVERY_SYNCS) -> float:
     """Average worst-case bits of one cycle: SYNC + N·FEEDBACK + N·CURRENT_CMD + N·STATUS/status_every.
 
     `status_every=0` means no periodic STATUS. Average, because STATUS comes every k-th cycle.
@@ -48,20 +44,22 @@ def cycle_bits(n_modules: int, status_every: int = 10) -> float:
         raise ValueError(f"n_modules must be >= 0, got {n_modules}")
     if status_every < 0:
         raise ValueError(f"status_every must be >= 0 (0 = never), got {status_every}")
-    per_module = float(frame_bits(FEEDBACK_DLC) + frame_bits(CURRENT_CMD_DLC))
+    per_module = float(frame_bits(DLC["FEEDBACK"]) + frame_bits(DLC["CURRENT_CMD"]))
     if status_every:
-        per_module += frame_bits(STATUS_DLC) / status_every
-    return frame_bits(SYNC_DLC) + n_modules * per_module
+        per_module += frame_bits(DLC["STATUS"]) / status_every
+    return frame_bits(DLC["SYNC"]) + n_modules * per_module
 
 
-def cycle_time_s(n_modules: int, bitrate_bps: float, status_every: int = 10) -> float:
+def cycle_time_s(n_modules: int, bitrate_bps: float, status_every: int = STATUS_EVERY_SYNCS) -> float:
     """Average worst-case bus time of one control cycle for `n_modules`, in seconds."""
     if bitrate_bps <= 0:
         raise ValueError(f"bitrate must be positive, got {bitrate_bps}")
     return cycle_bits(n_modules, status_every) / bitrate_bps
 
 
-def cycle_load_fraction(n_modules: int, rate_hz: float, bitrate_bps: float, status_every: int = 10) -> float:
+def cycle_load_fraction(
+    n_modules: int, rate_hz: float, bitrate_bps: float, status_every: int = STATUS_EVERY_SYNCS
+) -> float:
     """Bus load (0..1+, may exceed 1 = does not fit) of running the cycle at `rate_hz`."""
     return cycle_time_s(n_modules, bitrate_bps, status_every) * rate_hz
 

@@ -28,6 +28,7 @@ CURRENT_SCALE_A = 1e-4  # i16 current in 0.1 mA
 GEAR_RATIO_SCALE = 100  # u16 gear ratio x 100
 TORQUE_CONSTANT_SCALE_NM_PER_A = 1e-4  # u16 in 1e-4 Nm/A
 SEQ_MODULO = 1 << 16
+STATUS_EVERY_SYNCS = 10  # a module's STATUS cadence unless configured (`loop.status_every`)
 
 
 class TimeSource(enum.StrEnum):

@@ -25,7 +25,7 @@ from drivers.bus import BusConfig
 from drivers.busload import cycle_time_s
 from drivers.identity import ModuleIdentity
 from drivers.joint_bus import ModuleSpec
-from drivers.protocol import CURRENT_SCALE_A, MAX_NODE_ID, TimeSource
+from drivers.protocol import CURRENT_SCALE_A, MAX_NODE_ID, STATUS_EVERY_SYNCS, TimeSource
 from drivers.socketcand import DEFAULT_PORT
 from drivers.tomlconf import ConfigError, apply_overrides, format_validation_error, load_toml
 from service.controllers import NAMES, PARAMS
@@ -113,7 +113,7 @@ class LoopSection(Strict):
     )
     send_error_limit: int = Field(10, ge=1, le=10_000, description="consecutive send errors → fault")
     status_every: int = Field(
-        10,
+        STATUS_EVERY_SYNCS,
         ge=1,
         le=1000,
         description="modules send STATUS every N SYNCs: the emulated ones do, the bus load assumes it",

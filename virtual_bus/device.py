@@ -67,7 +67,7 @@ from drivers.codec import (
     wrap_count,
 )
 from drivers.identity import ModuleIdentity
-from drivers.protocol import MAX_NODE_ID, SEQ_MODULO, FaultFlag, ModuleState, NmtCommand
+from drivers.protocol import MAX_NODE_ID, SEQ_MODULO, STATUS_EVERY_SYNCS, FaultFlag, ModuleState, NmtCommand
 
 __all__ = ["WARNING_FLAGS", "FirmwareTwin", "Frame", "ModuleIdentity", "ModulePort", "TwinCounters"]
 
@@ -130,7 +130,7 @@ class FirmwareTwin:
         current_limit_a: float,
         watchdog_s: float = 0.020,
         announce_period_s: float = 1.0,
-        status_every: int = 10,
+        status_every: int = STATUS_EVERY_SYNCS,
     ) -> None:
         if not 1 <= node <= MAX_NODE_ID:
             raise ValueError(f"node ID {node} outside 1..{MAX_NODE_ID}")

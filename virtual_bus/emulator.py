@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import can
 
 from drivers.identity import ModuleIdentity
-from drivers.protocol import DLC, SYNC_ID, FaultFlag, ModuleState, TimeSource
+from drivers.protocol import DLC, STATUS_EVERY_SYNCS, SYNC_ID, FaultFlag, ModuleState, TimeSource
 from virtual_bus.arm import Arm, ArmState
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.faults import FaultInjector
@@ -109,7 +109,7 @@ class Emulator:
     period_s: float
     time_source: TimeSource = TimeSource.SYNC
     watchdog_s: float = 0.020
-    status_every: int = 10  # each twin's STATUS cadence, in SYNCs
+    status_every: int = STATUS_EVERY_SYNCS  # each twin's STATUS cadence, in SYNCs
     record_frames: bool = False
     stats: EmulatorStats = field(default_factory=EmulatorStats)
     frame_log: list[tuple[float, str, int, bytes]] = field(default_factory=list)
