@@ -7,6 +7,7 @@ allowed. `load_config` applies defaults < file (with `extends`) < --set override
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
@@ -156,6 +157,23 @@ class RealtimeSection(Strict):
     bus_priority: int = Field(75, ge=0, le=99, description="`mrm-hil bus`")
     emulator_priority: int = Field(70, ge=0, le=99, description="`mrm-hil emulate`")
     lock_memory: StrictBool = Field(True, description="mlockall: no page faults in the loop")
+    chain_cpu: int | Literal["auto", "off"] = Field(
+        "off",
+        description=(
+            "one CPU for every real-time process of the chain (bus, emulate, run), so a stall of "
+            "that CPU freezes the whole chain at once instead of silencing the modules while the "
+            "daemon runs; the daemon's telemetry publisher keeps off it. 'auto' = the last CPU when "
+            "there are two or more; 'off' = wherever the kernel puts them (docs/realtime.md)"
+        ),
+    )
+
+    @field_validator("chain_cpu")
+    @classmethod
+    def _cpu_exists(cls, v: int | str) -> int | str:
+        if isinstance(v, int) and v not in os.sched_getaffinity(0):
+            allowed = ",".join(map(str, sorted(os.sched_getaffinity(0))))
+            raise ValueError(f"CPU {v} is not one this process may run on ({allowed})")
+        return v
 
 
 class ControllerSection(Strict):

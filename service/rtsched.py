@@ -148,6 +148,38 @@ def enter_realtime(priority: int, *, lock: bool) -> RealtimeState:
     return RealtimeState(True, priority, locked, what)
 
 
+def chain_cpus(setting: int | str) -> set[int] | None:
+    """The CPU set `realtime.chain_cpu` names for this machine; None: do not pin."""
+    allowed = os.sched_getaffinity(0)
+    if setting == "off" or (setting == "auto" and len(allowed) < 2):
+        return None
+    return {max(allowed)} if setting == "auto" else {int(setting)}
+
+
+def pin_chain(cpus: set[int] | None) -> str:
+    """The calling thread onto the chain's CPU; returns what was done, for the log line.
+
+    WHY one CPU for the chain: on a VM the host can stall a vCPU for milliseconds. With the bus,
+    the emulator and the daemon on different vCPUs, a stall of one silences the modules while
+    the daemon runs on and counts the silence (a FEEDBACK fault); on one vCPU they freeze
+    together and the daemon's clock skips the frozen periods. The cost: their CPU time adds up
+    on one CPU (docs/realtime.md has both, measured).
+    """
+    if cpus is None:
+        return ""
+    os.sched_setaffinity(0, cpus)
+    return f", on CPU {','.join(map(str, sorted(cpus)))} with the rest of the chain"
+
+
+def keep_off(cpus: set[int] | None) -> None:
+    """A helper process (the telemetry publisher) off the chain's CPU, if another remains."""
+    if cpus is None:
+        return
+    rest = os.sched_getaffinity(0) - cpus
+    if rest:
+        os.sched_setaffinity(0, rest)
+
+
 def leave_realtime() -> None:
     """Back to the normal scheduler (benches measure both in one process)."""
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

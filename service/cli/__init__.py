@@ -106,19 +106,25 @@ def _rt_priority(text: str) -> int:
     return value
 
 
-def enter_realtime(prog: str, requested: int | None, configured: int, lock_memory: bool) -> bool:
+def enter_realtime(
+    prog: str, requested: int | None, configured: int, lock_memory: bool, chain_cpu: int | str = "off"
+) -> bool:
     """Real-time scheduling for this process's 1 kHz thread, as `--rt-priority` or the config asks.
 
+    Under SCHED_FIFO the thread also moves to the chain's CPU (`realtime.chain_cpu`); under the
+    normal scheduler it stays free (three normal processes on one CPU would queue behind anything).
     Prints once what it got (or what the normal scheduler costs and how to grant real time);
     returns whether SCHED_FIFO is on, so the caller's clock never busy-waits under it.
     """
     from drivers.console import console
+    from service.rtsched import chain_cpus, pin_chain
     from service.rtsched import enter_realtime as enter
 
     priority = configured if requested is None else requested
     state = enter(priority, lock=lock_memory)
+    pinned = pin_chain(chain_cpus(chain_cpu)) if state.fifo else ""
     if priority:
-        console(sys.stdout if state.fifo else sys.stderr).print(f"{prog}: {state.message}")
+        console(sys.stdout if state.fifo else sys.stderr).print(f"{prog}: {state.message}{pinned}")
     return state.fifo
 
 

@@ -46,7 +46,8 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as exc:  # a non-loopback host without --allow-remote (the message says so)
         console(sys.stderr).print(f"mrm-hil bus: {exc}")
         return 2
-    enter_realtime("mrm-hil bus", args.rt_priority, cfg.realtime.bus_priority, cfg.realtime.lock_memory)
+    rt = cfg.realtime
+    enter_realtime("mrm-hil bus", args.rt_priority, rt.bus_priority, rt.lock_memory, rt.chain_cpu)
     out = console()
     serve(
         config,

@@ -45,7 +45,7 @@ def main(args: argparse.Namespace) -> int:
     configured_faults(cfg)  # a bad --fault stops here, before the bus is opened
     load_truth(cfg.path(cfg.emulator.truth))  # and so does a truth file naming a missing URDF
     rt = cfg.realtime
-    enter_realtime("mrm-hil emulate", args.rt_priority, rt.emulator_priority, rt.lock_memory)
+    enter_realtime("mrm-hil emulate", args.rt_priority, rt.emulator_priority, rt.lock_memory, rt.chain_cpu)
     bus = open_bus(cfg.bus.to_bus_config())
     emu = make_emulator(cfg, bus)
     stop = threading.Event()

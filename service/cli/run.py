@@ -101,7 +101,7 @@ def _run(args: argparse.Namespace) -> int:
         # Real time only now that start-up (imports, allocations, discovery) is done: at FIFO 80
         # that work held a CPU for 30 ms and starved the emulator (traced with perf sched).
         rt = cfg.realtime
-        enter_realtime("mrm-hil run", args.rt_priority, rt.daemon_priority, rt.lock_memory)
+        enter_realtime("mrm-hil run", args.rt_priority, rt.daemon_priority, rt.lock_memory, rt.chain_cpu)
         with StopOnSignal(loop):
             loop.run(args.duration)
     finally:

@@ -13,6 +13,7 @@ from service.controllers import NAMES, signal_labels
 from service.daemon import make_configured_controller, signal_shapes
 from service.loop import ControlLoop
 from service.remote import RemoteCommands
+from service.rtsched import chain_cpus
 from service.telemetry.link import TelemetryLink, WorkerSpec
 
 
@@ -34,6 +35,7 @@ def worker_spec(cfg: MrmConfig) -> WorkerSpec:
         q_max_deg=[m.q_max_deg for m in cfg.modules],
         controllers=list(NAMES),
         period_s=cfg.loop.period_s,
+        avoid_cpus=sorted(cpus) if (cpus := chain_cpus(cfg.realtime.chain_cpu)) else None,
     )
 
 

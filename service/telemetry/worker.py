@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.console import Console
+from service.rtsched import keep_off
 from service.telemetry.commands import CommandInbox, CommandServer, PendingCommand, TrajectoryLimits
 from service.telemetry.link import WorkerSpec, command_message
 from service.telemetry.publisher import ZenohTelemetry
@@ -249,6 +250,7 @@ def main(argv: list[str]) -> int:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     with contextlib.suppress(OSError):
         os.nice(5)
+    keep_off(set(spec.avoid_cpus) if spec.avoid_cpus else None)
     layout = RowLayout.from_spec(json.loads(layout_json))
     return serve(spec, layout, int(ring_fd), int(msg_fd), int(cmd_fd))
 

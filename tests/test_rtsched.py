@@ -1,0 +1,124 @@
+"""The chain's CPU (`realtime.chain_cpu`): which CPU it names, who moves onto it, who keeps off.
+
+Affinity is per thread on Linux, so each move is made in a thread of its own and read back there;
+the CLI and the publisher are read back from /proc, as a user would check them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+import pytest
+from support import CLI, CONFIG, ROOT
+
+from dashboards.sinks import free_port
+from drivers.tomlconf import ConfigError
+from service.config import load_config
+from service.rtsched import chain_cpus, keep_off, pin_chain
+from service.telemetry.link import TelemetryLink
+
+ALLOWED = os.sched_getaffinity(0)
+T = TypeVar("T")
+
+
+def in_thread(fn: Callable[[], T]) -> T:
+    out: list[T] = []
+    t = threading.Thread(target=lambda: out.append(fn()))
+    t.start()
+    t.join()
+    return out[0]
+
+
+def cpus_allowed(pid: int) -> set[int]:
+    """A process's main-thread affinity as /proc shows it ("0-1", "1", "0,2-3")."""
+    text = Path(f"/proc/{pid}/status").read_text()
+    found = re.search(r"^Cpus_allowed_list:\s*(\S+)$", text, re.M)
+    assert found is not None
+    cpus: set[int] = set()
+    for part in found.group(1).split(","):
+        lo, _, hi = part.partition("-")
+        cpus.update(range(int(lo), int(hi or lo) + 1))
+    return cpus
+
+
+def test_the_setting_names_a_cpu_of_this_machine() -> None:
+    assert chain_cpus("off") is None
+    assert chain_cpus("auto") == ({max(ALLOWED)} if len(ALLOWED) >= 2 else None)
+    assert chain_cpus(min(ALLOWED)) == {min(ALLOWED)}
+    cfg = load_config(CONFIG, ["realtime.chain_cpu=auto"])
+    assert cfg.realtime.chain_cpu == "auto" and load_config(CONFIG).realtime.chain_cpu == "off"
+    with pytest.raises(ConfigError, match=r"realtime\.chain_cpu.*CPU 4096 is not one"):
+        load_config(CONFIG, ["realtime.chain_cpu=4096"])
+
+
+def test_pinning_moves_only_the_calling_thread() -> None:
+    target = {max(ALLOWED)}
+
+    def pin() -> tuple[str, set[int]]:
+        return pin_chain(target), os.sched_getaffinity(0)
+
+    said, mask = in_thread(pin)
+    assert mask == target and f"on CPU {max(ALLOWED)}" in said
+    assert os.sched_getaffinity(0) == ALLOWED  # this thread, and so the test process, untouched
+    assert in_thread(lambda: pin_chain(None)) == ""
+
+
+def test_a_helper_keeps_off_the_chain_cpu_when_another_remains() -> None:
+    chain = {max(ALLOWED)}
+
+    def off() -> set[int]:
+        keep_off(chain)
+        return os.sched_getaffinity(0)
+
+    assert in_thread(off) == (ALLOWED - chain or ALLOWED)  # one CPU: nowhere else to go, it stays
+
+
+def test_the_telemetry_publisher_runs_off_the_chain_cpu(tmp_path: Path) -> None:
+    if len(ALLOWED) < 2:
+        pytest.skip(f"this machine has {len(ALLOWED)} CPU: nowhere for the publisher to keep off to")
+    from service.cli.telemetry_wiring import worker_spec
+
+    port = free_port()
+    zcfg = tmp_path / "peer.json5"
+    zcfg.write_text(json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}},
+                                "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}))  # fmt: skip
+    cfg = load_config(CONFIG, ["realtime.chain_cpu=auto", f'telemetry.zenoh_config="{zcfg}"'])
+    spec = worker_spec(cfg)
+    assert spec.avoid_cpus == [max(ALLOWED)]
+    link = TelemetryLink(spec).start()
+    try:
+        assert link.pid is not None
+        assert cpus_allowed(link.pid) == ALLOWED - {max(ALLOWED)}
+    finally:
+        link.close()
+
+
+def test_the_bus_under_fifo_runs_on_the_chain_cpu() -> None:
+    """As a user starts it: `mrm-hil bus --set realtime.chain_cpu=auto`."""
+    if len(ALLOWED) < 2:
+        pytest.skip(f"this machine has {len(ALLOWED)} CPU: the chain is not pinned there")
+    port = free_port()
+    p = subprocess.Popen(
+        [*CLI, "bus", "--set", f"bus.port={port}", "--set", "realtime.chain_cpu=auto"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        assert p.stdout is not None
+        first = p.stdout.readline()  # the real-time line comes before the hub serves
+        if "refused" in first:
+            pytest.skip(f"SCHED_FIFO not granted here, so nothing is pinned: {first.strip()}")
+        assert f"on CPU {max(ALLOWED)} with the rest of the chain" in first, first
+        assert cpus_allowed(p.pid) == {max(ALLOWED)}
+    finally:
+        p.terminate()
+        p.wait(10)
