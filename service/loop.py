@@ -24,7 +24,8 @@ from drivers.identity import IdentityMismatch, check_identity
 from drivers.joint_bus import CycleReadout, JointBus, identity_of
 from drivers.protocol import SEQ_MODULO, FaultFlag, ModuleState, NmtCommand
 from service.clock import Clock
-from service.cycle import CycleCore, Plan
+from service.controllers.base import Controller
+from service.cycle import CycleCore, Plan, TrajectorySource
 from service.safety import Cause, Violation
 from service.sample import CycleSample, TelemetrySink
 from service.stats import CycleStats
@@ -92,8 +93,6 @@ class ControlLoop:
     ) -> None:
         self.bus = joint_bus
         self.core = core
-        self.controller = core.controller
-        self.trajectory = core.trajectory
         self.safety = core.safety
         self.clock = clock
         self.settings = settings
@@ -127,6 +126,24 @@ class ControlLoop:
         # (ENABLED after a disable, FAULT after a clear): not yet a sign of another master.
         self._in_flight_until = 0
         self._guard_warned_cycle = -(10**9)
+
+    @property
+    def controller(self) -> Controller:
+        """The law the core runs; set it only while disabled (the command API checks)."""
+        return self.core.controller
+
+    @controller.setter
+    def controller(self, law: Controller) -> None:
+        self.core.controller = law
+
+    @property
+    def trajectory(self) -> TrajectorySource:
+        """What the core follows; a new one starts at t = 0 with the next enable."""
+        return self.core.trajectory
+
+    @trajectory.setter
+    def trajectory(self, source: TrajectorySource) -> None:
+        self.core.trajectory = source
 
     @property
     def t_enabled_s(self) -> float:

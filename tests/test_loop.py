@@ -13,9 +13,13 @@ from support import lockstep_sim
 
 from drivers.protocol import FaultFlag, ModuleState
 from service.config import load_config
+from service.controllers.params import TrajectoryParams
+from service.daemon import make_configured_controller
 from service.harness.lockstep import Sim
 from service.loop import EnableRefused, RobotState
 from service.recording import RecordingSink
+from service.remote import RemoteCommands
+from service.telemetry.commands import Command, ControllerArgs, Verb
 from virtual_bus.faults import KINDS, Fault, parse_fault
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -252,3 +256,43 @@ def test_real_time_loop_shortens_the_gil_switch_interval_only_while_it_runs() ->
     with lockstep_sim() as lockstep:  # lockstep runs are not real time: nothing to change
         lockstep.loop.run(0.01, on_cycle=lambda _: seen.append(sys.getswitchinterval()))
     assert seen[-1] == before
+
+
+class _Pending:
+    def __init__(self, command: Command) -> None:
+        self.command = command
+        self.answer: tuple[bool, str | None] | None = None
+
+    def reply(self, ok: bool, error: str | None = None) -> None:
+        self.answer = (ok, error)
+
+
+class _Inbox:
+    def __init__(self) -> None:
+        self.queue: list[_Pending] = []
+
+    def drain(self) -> list[_Pending]:
+        out, self.queue = self.queue, []
+        return out
+
+
+def test_a_remote_controller_and_trajectory_reach_the_cycle_core() -> None:
+    """The loop's `controller` and `trajectory` are the core's: what the command API sets is what runs."""
+    sink = RecordingSink(2000, 2)
+    inbox = _Inbox()
+    with lockstep_sim(controller="rbf_robust", sink=sink) as sim:
+        cfg = sim.cfg
+        sim.loop.commands = RemoteCommands(inbox, lambda name: make_configured_controller(cfg, name))
+        traj = TrajectoryParams(amplitude_deg=[5.0, 5.0], omega_rad_s=[1.0, 1.0], offset_deg=[2.0, -2.0])
+        switch = [
+            _Pending(Command(Verb.CONTROLLER, ControllerArgs("pd"))),
+            _Pending(Command(Verb.TRAJECTORY, traj)),
+        ]
+        inbox.queue = list(switch)
+        sim.loop.run_once()
+        assert [p.answer for p in switch] == [(True, None), (True, None)]
+        assert sim.loop.core.controller.name == "pd"
+        np.testing.assert_allclose(np.degrees(sim.loop.core.trajectory.sample(0.0).q_rad), [2.0, -2.0])
+        sim.loop.request_enable()
+        samples = [sim.loop.run_once() for _ in range(3)]
+    assert samples[-1].enabled and samples[-1].signals == {}  # pd's (none), not rbf_robust's
