@@ -89,6 +89,18 @@ def _node_list(text: str) -> list[int]:
     return nodes
 
 
+def _speed_list(text: str) -> list[float]:
+    import math
+
+    try:
+        speeds = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: speeds in rad/s separated by commas") from None
+    if len(speeds) < 5 or not all(math.isfinite(v) and 0.0 < v <= 2.0 for v in speeds):
+        raise argparse.ArgumentTypeError(f"{text!r}: at least 5 speeds, each in (0, 2] rad/s")
+    return speeds
+
+
 def _existing_file(text: str) -> Path:
     path = Path(text)
     if not path.is_file():
@@ -303,6 +315,42 @@ def build_parser() -> argparse.ArgumentParser:
         "a real module needs SYNCs paced in real time, the default)",
     )
     p.set_defaults(handler=_lazy("service.cli.check_module", "main"))
+
+    p = sub.add_parser(
+        "calibrate",
+        help="identify each module's torsion zero and friction (eq 19) from motions: a config overlay",
+    )
+    _add_rt(p)
+    _add_config(p)
+    p.add_argument(
+        "--node", type=_node_list, default=None, metavar="N,M", help="the modules to calibrate (default: all)"
+    )
+    p.add_argument(
+        "--allow-motion",
+        action="store_true",
+        help="required: each joint moves at constant speeds in both directions around the homing "
+        "pose (q = 0), inside its configured limits, the others holding the homing pose",
+    )
+    p.add_argument(
+        "--out", type=Path, default=Path("out/calibration.toml"), help="the overlay (extends the config)"
+    )
+    p.add_argument("--plots", type=Path, default=None, metavar="DIR", help="PNGs (default: beside --out)")
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="every figure as JSON")
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default="pd",
+        help="the law that drives the motions (default pd: the robust laws' switching terms put "
+        "more current ripple into the measurement than friction itself)",
+    )
+    p.add_argument(
+        "--speeds",
+        type=_speed_list,
+        default=None,
+        metavar="V1,V2,…",
+        help="pass speeds in rad/s, at least 5 (default 0.02 … 0.6)",
+    )
+    p.set_defaults(handler=_lazy("service.cli.calibrate", "main"))
 
     p = sub.add_parser("sweep", help="the experiment over a grid of config values: table, plots, resumable")
     _add_config(p)

@@ -1,0 +1,67 @@
+"""The calibration's results as a TOML overlay that `extends` the config it was measured with.
+
+Keys are the config's own (`estimator.torsion_zero_rad`, `controller.<law>.friction.*`), so the
+overlay is a config: `--config out/calibration.toml` runs with the identified values. The config
+has one nominal friction per law, shared by the joints: the overlay writes the mean over the
+calibrated joints and says so; each joint's own values are in the comments (and in --json).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from service.calibration.run import JointResult
+from service.config import MrmConfig
+from service.controllers import NAMES
+
+FRICTION_KEYS = ("b_f_nms_per_rad", "f_c_nm", "f_s_nm", "f_tau_s2_per_rad2")
+
+
+def _num(x: float) -> str:
+    if not math.isfinite(x):
+        raise ValueError(f"refusing to write a non-finite value ({x})")
+    return f"{x:.6g}"
+
+
+def friction_values(r: JointResult) -> tuple[float, float, float, float]:
+    f = r.friction
+    return (f.b_f_nms_per_rad, f.f_c_nm, f.f_s_nm, f.f_tau_s2_per_rad2)
+
+
+def overlay_text(cfg: MrmConfig, config_path: Path, out: Path, results: Sequence[JointResult]) -> str:
+    zeros = list(cfg.estimator.torsion_zero_rad) or [0.0] * len(cfg.modules)
+    for r in results:
+        zeros[r.joint] = r.torsion_zero_rad
+    extends = os.path.relpath(config_path.resolve(), out.resolve().parent)
+    if extends.startswith(".."):  # outside the overlay's directory: an absolute path reads better
+        extends = str(config_path.resolve())
+    when = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    lines = [
+        f"# mrm-hil calibrate, {when}: nodes {', '.join(str(r.node) for r in results)}",
+        f'extends = "{extends}"',
+        "",
+        "[estimator]",
+    ]
+    for r in results:
+        lines.append(
+            f"# {r.name} (node {r.node}): torsion zero {r.torsion_zero_rad * 1e6:.1f} ± "
+            f"{r.torsion_zero_sd_rad * 1e6:.1f} µrad (was {r.torsion_zero_used_rad * 1e6:.1f}), "
+            f"gear torque at the homing pose {r.homing_torque_nm:.2f} N·m"
+        )
+    lines.append(f"torsion_zero_rad = [{', '.join(_num(z) for z in zeros)}]")
+    means = [sum(friction_values(r)[k] for r in results) / len(results) for k in range(4)]
+    for law in NAMES:
+        if "friction" not in type(cfg.controller.params(law)).model_fields:
+            continue
+        lines += ["", f"[controller.{law}.friction]"]
+        if len(results) > 1:
+            lines.append("# the config has one nominal friction for all joints: the mean of the joints")
+        for r in results:
+            vals = ", ".join(f"{k} {_num(v)}" for k, v in zip(FRICTION_KEYS, friction_values(r), strict=True))
+            lines.append(f"# {r.name}: {vals}")
+        lines += [f"{k} = {_num(v)}" for k, v in zip(FRICTION_KEYS, means, strict=True)]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,137 @@
+"""The calibration motion: constant-velocity passes in both directions, one joint at a time.
+
+WHY passes in pairs: at constant velocity the motor's torque balances the torque through the gear
+plus friction, γ·k_t·i = τ + f(v) sgn v. Where a forward and a backward pass cross the same
+position at the same speed, gravity and the other joints' loads are the same and friction flips,
+so half the difference of (γ·k_t·i − τ̂) is friction alone and half the sum is what the torque
+estimate τ̂ gets wrong: a torsion-zero error, times the gear's stiffness.
+
+Each speed gets its own window: long enough for `cruise_s` of constant velocity plus the ramps,
+centred on the homing pose (q = 0), inside the joint limits. The other joints hold the homing pose.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.controllers.base import Reference
+
+DEFAULT_SPEEDS_RAD_S = (0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.25, 0.4, 0.6)
+
+
+@dataclass(frozen=True, slots=True)
+class Move:
+    """A trapezoidal move of one joint from `start_rad` to `end_rad`; t is time since it began."""
+
+    start_rad: float
+    end_rad: float
+    speed_rad_s: float  # cruise speed (reduced when the distance is too short to reach it)
+    accel_rad_s2: float
+
+    @property
+    def ramp_s(self) -> float:
+        return self.speed_rad_s / self.accel_rad_s2
+
+    @property
+    def duration_s(self) -> float:
+        d = abs(self.end_rad - self.start_rad)
+        return 2.0 * self.ramp_s + (d - self.speed_rad_s * self.ramp_s) / self.speed_rad_s
+
+    def at(self, t_s: float) -> tuple[float, float, float]:
+        """(q, q̇, q̈) at t_s (clamped to the move)."""
+        sign = 1.0 if self.end_rad >= self.start_rad else -1.0
+        v, a, tr, total = self.speed_rad_s, self.accel_rad_s2, self.ramp_s, self.duration_s
+        t = min(max(t_s, 0.0), total)
+        if t < tr:
+            s, ds, dds = 0.5 * a * t * t, a * t, a
+        elif t <= total - tr:
+            s, ds, dds = 0.5 * v * tr + v * (t - tr), v, 0.0
+        else:
+            r = total - t
+            s, ds, dds = abs(self.end_rad - self.start_rad) - 0.5 * a * r * r, a * r, -a
+        if t_s >= total:
+            ds = dds = 0.0
+        return self.start_rad + sign * s, sign * ds, sign * dds
+
+
+def move(start_rad: float, end_rad: float, speed_rad_s: float, accel_rad_s2: float) -> Move:
+    """A move that reaches `speed_rad_s` if the distance allows, else a triangle at a lower peak."""
+    d = abs(end_rad - start_rad)
+    speed = min(speed_rad_s, math.sqrt(max(d, 1e-12) * accel_rad_s2))
+    return Move(start_rad, end_rad, speed, accel_rad_s2)
+
+
+@dataclass(frozen=True, slots=True)
+class Pass:
+    """The constant-velocity part of one move: what identification reads."""
+
+    joint: int
+    speed_index: int
+    direction: int  # +1 forward, -1 backward
+    t0_s: float  # plan time the cruise starts
+    t1_s: float  # and ends
+
+
+@dataclass(frozen=True, slots=True)
+class Segment:
+    t0_s: float
+    joint: int
+    move: Move
+
+
+class CalibrationPlan:
+    """Holds every joint at the homing pose except the one moving; a TrajectorySource."""
+
+    def __init__(
+        self,
+        n_joints: int,
+        joints: Sequence[int],
+        limits_rad: Sequence[tuple[float, float]],
+        *,
+        speeds_rad_s: Sequence[float] = DEFAULT_SPEEDS_RAD_S,
+        cruise_s: float = 0.6,
+        accel_rad_s2: float = 2.0,
+        settle_s: float = 1.5,
+        margin_rad: float = math.radians(5.0),
+        reposition_rad_s: float = 0.3,
+    ) -> None:
+        if not speeds_rad_s or min(speeds_rad_s) <= 0.0:
+            raise ValueError("calibration speeds must be positive")
+        self.n = n_joints
+        self.speeds_rad_s = tuple(float(v) for v in speeds_rad_s)
+        self.segments: list[Segment] = []
+        self.passes: list[Pass] = []
+        t = settle_s  # the enable blend brings the arm to the homing pose first
+        for j in joints:
+            lo, hi = limits_rad[j]
+            room = min(-lo, hi) - margin_rad
+            for k, v in enumerate(self.speeds_rad_s):
+                half = 0.5 * v * cruise_s + v * v / accel_rad_s2
+                if half > room:
+                    raise ValueError(
+                        f"joint {j + 1}: a pass at {v:g} rad/s needs ±{math.degrees(half):.1f}° around "
+                        f"the homing pose, the limits leave ±{math.degrees(room):.1f}°"
+                    )
+                legs = ((0.0, -half, 0), (-half, half, 1), (half, -half, -1), (-half, 0.0, 0))
+                for start, end, direction in legs:
+                    # only the passes are measured: getting to and from them may go faster
+                    m = move(start, end, v if direction else max(v, reposition_rad_s), accel_rad_s2)
+                    self.segments.append(Segment(t, j, m))
+                    if direction:
+                        self.passes.append(Pass(j, k, direction, t + m.ramp_s, t + m.duration_s - m.ramp_s))
+                    t += m.duration_s
+            t += 0.5  # rest between joints
+        self.duration_s = t + 0.5
+        self._starts = [s.t0_s for s in self.segments]
+
+    def sample(self, t_s: float) -> Reference:
+        q, dq, ddq = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
+        i = int(np.searchsorted(self._starts, t_s, side="right")) - 1
+        if i >= 0:
+            seg = self.segments[i]
+            q[seg.joint], dq[seg.joint], ddq[seg.joint] = seg.move.at(t_s - seg.t0_s)
+        return Reference(q_rad=np.array(q), dq_rad_s=np.array(dq), ddq_rad_s2=np.array(ddq))

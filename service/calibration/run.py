@@ -1,0 +1,103 @@
+"""Run a calibration plan on a loop (any clock, any bus) and turn its samples into results.
+
+The loop is the daemon's own (`build_loop`): the same estimator, limits, watchdogs and fault
+handling as `mrm-hil run`, so a calibration stops exactly as a run would (zero current, DISABLE)
+on any fault, and nothing is identified from a motion that did not finish.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.calibration.identify import (
+    FrictionFit,
+    SpeedPoint,
+    fit_friction,
+    speed_points,
+    torsion_zero_rad,
+)
+from service.calibration.plan import CalibrationPlan
+from service.config import MrmConfig
+from service.loop import ControlLoop, RobotState
+from service.recording import RecordingSink
+from service.sample import CycleSample
+
+HOMING_WINDOW_RAD = math.radians(1.0)
+
+
+class CalibrationAborted(RuntimeError):
+    """The motion did not finish (a fault, a stop): nothing is identified from it."""
+
+
+@dataclass(frozen=True, slots=True)
+class JointResult:
+    joint: int  # index in the config's modules
+    node: int
+    name: str
+    points: list[SpeedPoint]
+    friction: FrictionFit
+    torsion_zero_rad: float
+    torsion_zero_sd_rad: float
+    torsion_zero_used_rad: float
+    homing_torque_nm: float  # what the gear carried at the homing pose during the passes
+
+
+def plan_for(cfg: MrmConfig, joints: Sequence[int], speeds_rad_s: Sequence[float]) -> CalibrationPlan:
+    limits = [(math.radians(m.q_min_deg), math.radians(m.q_max_deg)) for m in cfg.modules]
+    return CalibrationPlan(len(cfg.modules), joints, limits, speeds_rad_s=speeds_rad_s)
+
+
+def start_plan(loop: ControlLoop, plan: CalibrationPlan) -> None:
+    """The plan as the loop's trajectory, enabling at the next cycle (EnableRefused in FAULT)."""
+    loop.trajectory = plan
+    loop.request_enable()
+
+
+def follow_plan(
+    loop: ControlLoop,
+    plan: CalibrationPlan,
+    sink: RecordingSink,
+    on_cycle: Callable[[CycleSample], None] | None = None,
+) -> None:
+    """Follow the plan to its end, disable; CalibrationAborted if it did not get there."""
+    warmup_s = loop.settings.enable_warmup_cycles * loop.period_s
+    loop.run(warmup_s + plan.duration_s + 2 * loop.period_s, on_cycle)
+    state, cause = loop.state, loop.fault_cause
+    loop.disable("calibration done")
+    if state is not RobotState.ENABLED:
+        raise CalibrationAborted(f"the robot left ENABLED ({state.value}: {cause or 'stopped'})")
+    t = sink.trace()["t_s"]
+    if len(t) == 0 or t[-1] < plan.duration_s - 0.01:
+        got = t[-1] if len(t) else 0.0
+        raise CalibrationAborted(f"the motion stopped at {got:.2f} s of {plan.duration_s:.2f} s")
+
+
+def identify(
+    cfg: MrmConfig, plan: CalibrationPlan, sink: RecordingSink, joints: Sequence[int]
+) -> list[JointResult]:
+    """Per joint: friction at each speed, the eq (19) fit and the torsion zero (identify.py)."""
+    tr = sink.trace()
+    t, q, i, tau = tr["t_s"], tr["q_rad"], tr["current_cmd_a"], tr["tau_est_nm"]
+    est = cfg.estimator
+    zeros = list(est.torsion_zero_rad) or [0.0] * len(cfg.modules)
+    out = []
+    for j in joints:
+        m = cfg.modules[j]
+        y = m.gear_ratio * m.torque_constant_nm_per_a * i[:, j] - tau[:, j]
+        passes = [p for p in plan.passes if p.joint == j]
+        points = speed_points(passes, t, q[:, j], y, homing_rad=HOMING_WINDOW_RAD)
+        fit = fit_friction(
+            np.array([p.speed_rad_s for p in points]), np.array([p.friction_nm for p in points])
+        )
+        in_pass = np.zeros(len(t), dtype=bool)
+        for p in passes:
+            in_pass |= (t >= p.t0_s) & (t <= p.t1_s)
+        near = in_pass & (np.abs(q[:, j]) <= HOMING_WINDOW_RAD)
+        tau0 = float(np.mean(tau[near, j])) if near.any() else 0.0
+        zero, zero_sd = torsion_zero_rad(points, zeros[j], est.k_f0_nm_per_rad, est.c_f_per_nm, tau0)
+        out.append(JointResult(j, m.node, m.name, points, fit, zero, zero_sd, zeros[j], tau0))
+    return out

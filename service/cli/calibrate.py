@@ -1,0 +1,169 @@
+"""`mrm-hil calibrate --allow-motion`: torsion zero and friction of each module, as a config overlay.
+
+Start-up as `mrm-hil run` (config → bus → modules and identity → real time), then the daemon's
+own loop follows the calibration plan (service/calibration/plan.py) with the chosen law. Any
+fault, Ctrl-C or SIGTERM ends the motion the way `run` ends (zero current, DISABLE) and writes
+nothing. Exit 0 with the overlay written; 1 when the motion or the bus failed; 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+from drivers.bus import open_bus
+from drivers.console import console
+from drivers.identity import IdentityMismatch
+from service.calibration.identify import FrictionFit
+from service.calibration.overlay import overlay_text
+from service.calibration.plan import DEFAULT_SPEEDS_RAD_S
+from service.calibration.run import (
+    CalibrationAborted,
+    JointResult,
+    follow_plan,
+    identify,
+    plan_for,
+    start_plan,
+)
+from service.cli import enter_realtime
+from service.config import MrmConfig, load_config
+from service.daemon import StopOnSignal, build_loop, check_modules
+from service.loop import EnableRefused, LoopEvent
+from service.recording import RecordingSink
+
+
+def main(args: argparse.Namespace) -> int:
+    out, err = console(sys.stdout), console(sys.stderr)
+    try:
+        return _calibrate(args)
+    finally:
+        out.close()
+        err.close()
+
+
+def _joints(cfg: MrmConfig, nodes: list[int] | None) -> list[int]:
+    by_node = {m.node: j for j, m in enumerate(cfg.modules)}
+    unknown = [n for n in nodes or [] if n not in by_node]
+    if unknown:
+        raise ValueError(f"node(s) {unknown} are not in the config (configured: {sorted(by_node)})")
+    return sorted(by_node[n] for n in nodes) if nodes else list(range(len(cfg.modules)))
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    out, err = console(sys.stdout), console(sys.stderr)
+    cfg = load_config(args.config, list(args.overrides))
+    speeds = args.speeds or list(DEFAULT_SPEEDS_RAD_S)
+    try:
+        joints = _joints(cfg, args.node)
+        plan = plan_for(cfg, joints, speeds)
+    except ValueError as exc:
+        err.print(f"mrm-hil calibrate: {exc}")
+        return 2
+    names = ", ".join(cfg.modules[j].name for j in joints)
+    what = (
+        f"{names}: {len(speeds)} speeds {min(speeds):g}…{max(speeds):g} rad/s, both directions around "
+        f"the homing pose, {plan.duration_s:.0f} s of motion under {args.controller}"
+    )
+    if not args.allow_motion:
+        err.print(f"mrm-hil calibrate moves the joints ({what}): run it again with --allow-motion")
+        return 2
+    sink = RecordingSink(round((plan.duration_s + 5.0) / cfg.loop.period_s), len(cfg.modules))
+    loop = build_loop(
+        cfg,
+        open_bus(cfg.bus.to_bus_config()),
+        sink=sink,
+        controller=args.controller,
+        on_event=lambda e: err.print(f"[{e.kind}] {e.message}") if _worth_saying(e) else None,
+    )
+    try:
+        try:
+            check_modules(loop, timeout_s=1.5)
+            start_plan(loop, plan)
+        except (LookupError, IdentityMismatch, EnableRefused) as exc:
+            err.print(f"mrm-hil calibrate: {exc}")
+            return 1
+        out.print(f"mrm-hil calibrate: {what}")
+        rt = cfg.realtime
+        enter_realtime(
+            "mrm-hil calibrate", args.rt_priority, rt.daemon_priority, rt.lock_memory, rt.chain_cpu
+        )
+        with StopOnSignal(loop):
+            follow_plan(loop, plan, sink)
+    except CalibrationAborted as exc:
+        err.print(f"mrm-hil calibrate: aborted, nothing written: {exc}")
+        return 1
+    finally:
+        loop.shutdown()
+        loop.bus.bus.shutdown()
+    try:
+        results = identify(cfg, plan, sink, joints)
+    except ValueError as exc:
+        err.print(f"mrm-hil calibrate: the data do not identify the model: {exc}")
+        return 1
+    for r in results:
+        out.print(_table(r))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(overlay_text(cfg, args.config, args.out, results), encoding="utf-8")
+    out.print(f"overlay: {args.out} (use it with --config {args.out})")
+    plots = _plots(results, args.plots or args.out.parent, err)
+    if plots:
+        out.print("plots: " + ", ".join(str(p) for p in plots))
+    if args.json is not None:
+        args.json.write_text(json.dumps([_as_json(r) for r in results], indent=1), encoding="utf-8")
+    return 0
+
+
+def _worth_saying(event: LoopEvent) -> bool:
+    return event.kind.value in ("fault", "warning")
+
+
+def _fit_label(f: FrictionFit) -> str:
+    return (
+        f"eq 19 fit: b_f {f.b_f_nms_per_rad:.3g}, f_c {f.f_c_nm:.3g}, f_s {f.f_s_nm:.3g}, "
+        f"f_τ {f.f_tau_s2_per_rad2:.3g}"
+    )
+
+
+def _table(r: JointResult) -> str:
+    f, sd = r.friction, r.friction.sd
+    rows = [
+        f"{r.name} (node {r.node})",
+        f"  torsion_zero_rad   {r.torsion_zero_rad:+.4e} ± {r.torsion_zero_sd_rad:.1e}  "
+        f"(was {r.torsion_zero_used_rad:+.4e}; gear torque at the homing pose {r.homing_torque_nm:.2f} N·m)",
+        f"  b_f_nms_per_rad    {f.b_f_nms_per_rad:10.4g} ± {sd[0]:.2g}",
+        f"  f_c_nm             {f.f_c_nm:10.4g} ± {sd[1]:.2g}",
+        f"  f_s_nm             {f.f_s_nm:10.4g} ± {sd[2]:.2g}",
+        f"  f_tau_s2_per_rad2  {f.f_tau_s2_per_rad2:10.4g} ± {sd[3]:.2g}",
+        f"  fit rms residual   {f.rms_residual_nm:.3g} N·m over {len(r.points)} speeds",
+    ]
+    return "\n".join(rows)
+
+
+def _plots(results: list[JointResult], directory: Path, err: object) -> list[Path]:
+    try:
+        from dashboards.calibration_plot import plot_friction
+    except ImportError as exc:  # matplotlib is in the dashboard extra
+        console(sys.stderr).print(f"mrm-hil calibrate: no plots ({exc}; pip install '.[dashboard]')")
+        return []
+    return [
+        plot_friction(
+            directory / f"calibration-{r.name}.png",
+            f"{r.name} (node {r.node}): friction vs velocity",
+            [p.speed_rad_s for p in r.points],
+            [p.friction_nm for p in r.points],
+            [p.friction_sd_nm for p in r.points],
+            r.friction,
+            _fit_label(r.friction),
+        )
+        for r in results
+    ]
+
+
+def _as_json(r: JointResult) -> dict[str, object]:
+    d = asdict(r)
+    d["friction"]["sd"] = list(r.friction.sd)
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}

@@ -1,0 +1,165 @@
+"""`mrm-hil calibrate`: the motion, the identification and the overlay, on the emulator.
+
+The identification is checked against the emulator's truth (the friction its rotors feel, the
+torsion zero the commissioning value was derived from), on synthetic data where the answer is
+known exactly, and end to end as a user runs it: hub + emulator in wall time + the CLI.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from support import CLI, CONFIG, ROOT, lockstep_sim, user_chain
+
+from service.calibration.identify import fit_friction, speed_points, torsion_zero_rad
+from service.calibration.plan import CalibrationPlan, Move, move
+from service.calibration.run import follow_plan, identify, plan_for, start_plan
+from service.config import load_config
+from service.recording import RecordingSink
+
+LIMITS = [(-math.radians(60), math.radians(60))] * 2
+FEW_SPEEDS = (0.02, 0.05, 0.1, 0.25, 0.5)
+COMMISSIONED_ZERO_RAD = (1.728e-4, 1.497e-4)  # config/mrm2.toml, derived from the emulator's truth
+
+
+def eq19(v: np.ndarray, b: float, fc: float, fs: float, ft: float) -> np.ndarray:
+    return np.asarray(np.sign(v) * (b * np.abs(v) + fc + fs * np.exp(-ft * v * v)), dtype=float)
+
+
+@given(
+    start=st.floats(-0.5, 0.5),
+    length=st.floats(1e-3, 0.5),
+    down=st.booleans(),
+    speed=st.floats(0.01, 1.0),
+    accel=st.floats(0.5, 10.0),
+)
+@settings(max_examples=60, deadline=None)
+def test_a_move_goes_where_it_says_and_its_rates_are_its_derivatives(
+    start: float, length: float, down: bool, speed: float, accel: float
+) -> None:
+    end = start - length if down else start + length
+    m = move(start, end, speed, accel)
+    assert m.speed_rad_s <= speed + 1e-12
+    t = np.linspace(0.0, m.duration_s, 2001)
+    q, dq, _ = np.array([m.at(x) for x in t]).T
+    assert q[0] == pytest.approx(start, abs=1e-12) and q[-1] == pytest.approx(end, abs=1e-9)
+    assert np.all(np.abs(dq) <= m.speed_rad_s + 1e-9)
+    np.testing.assert_allclose(np.gradient(q, t), dq, atol=accel * (t[1] - t[0]) * 2 + 1e-9)
+    assert m.at(m.duration_s + 1.0) == (end, 0.0, 0.0)
+
+
+def test_the_plan_stays_inside_the_limits_and_holds_the_other_joints() -> None:
+    plan = CalibrationPlan(2, [1], LIMITS, speeds_rad_s=FEW_SPEEDS)
+    t = np.arange(0.0, plan.duration_s, 1e-3)
+    q = np.array([plan.sample(x).q_rad for x in t])
+    assert np.all(q[:, 0] == 0.0) and np.abs(q[:, 1]).max() < math.radians(60)
+    assert [(p.speed_index, p.direction) for p in plan.passes] == [(k, d) for k in range(5) for d in (1, -1)]
+    for p in plan.passes:  # cruise: constant commanded speed
+        dq = np.array([plan.sample(x).dq_rad_s[1] for x in np.linspace(p.t0_s, p.t1_s, 50)])
+        np.testing.assert_allclose(dq, p.direction * FEW_SPEEDS[p.speed_index], rtol=1e-9)
+    with pytest.raises(ValueError, match=r"joint 2: a pass at 0\.6 rad/s needs"):
+        CalibrationPlan(2, [1], [LIMITS[0], (-0.3, 0.3)], speeds_rad_s=(0.1, 0.2, 0.3, 0.4, 0.6))
+    assert isinstance(plan.segments[0].move, Move)
+
+
+def test_synthetic_passes_give_back_friction_and_the_zero_error() -> None:
+    """y = γk_t i − τ̂ = gravity-free friction ± plus the τ̂ error of a wrong zero, k (z − z_used)."""
+    plan = CalibrationPlan(1, [0], LIMITS[:1], speeds_rad_s=FEW_SPEEDS)
+    t = np.arange(0.0, plan.duration_s, 1e-3)
+    ref = [plan.sample(x) for x in t]
+    q, dq = np.array([r.q_rad[0] for r in ref]), np.array([r.dq_rad_s[0] for r in ref])
+    truth = (1.2, 3.0, 4.0, 80.0)
+    k_f0, c_f, tau = 8300.0, 0.089, 2.0
+    zero_true, zero_used = 1.5e-4, 0.0
+    k = k_f0 * (1 + (c_f * tau) ** 2)
+    y = eq19(dq, *truth) - k * (zero_true - zero_used) + 0.05 * np.sin(40 * q)  # + position ripple
+    points = speed_points(plan.passes, t, q, y)
+    np.testing.assert_allclose([p.speed_rad_s for p in points], FEW_SPEEDS, rtol=1e-6)
+    np.testing.assert_allclose([p.friction_nm for p in points], eq19(np.array(FEW_SPEEDS), *truth), atol=0.02)
+    zero, _ = torsion_zero_rad(points, zero_used, k_f0, c_f, tau)
+    assert zero == pytest.approx(zero_true, abs=1e-7)
+
+
+@given(b=st.floats(0.2, 3.0), fc=st.floats(0.5, 5.0), fs=st.floats(0.5, 5.0), ft=st.floats(20.0, 400.0))
+@settings(max_examples=25, deadline=None)
+def test_the_fit_recovers_eq19_from_noise_free_points(b: float, fc: float, fs: float, ft: float) -> None:
+    v = np.array([0.01, 0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.25, 0.4, 0.6, 1.0])
+    fit = fit_friction(v, eq19(v, b, fc, fs, ft))
+    got = (fit.b_f_nms_per_rad, fit.f_c_nm, fit.f_s_nm, fit.f_tau_s2_per_rad2)
+    np.testing.assert_allclose(got, (b, fc, fs, ft), rtol=0.05, atol=0.05)  # the f_τ grid's step: 3.4 %
+    with pytest.raises(ValueError, match="at least 5"):
+        fit_friction(v[:4], eq19(v[:4], b, fc, fs, ft))
+
+
+def test_on_the_emulator_friction_matches_what_its_rotors_feel_and_the_zero_is_found() -> None:
+    """Lockstep: joint 2 from a wrong torsion zero (0), every speed's friction against the truth."""
+    cfg = load_config(CONFIG, ["emulator.settle_s=0.3", "estimator.torsion_zero_rad=[1.728e-4, 0.0]"])
+    plan = plan_for(cfg, [0, 1], FEW_SPEEDS)
+    sink = RecordingSink(round(plan.duration_s / 1e-3) + 2000, 2)
+    true_friction: list[list[float]] = []
+    with lockstep_sim("estimator.torsion_zero_rad=[1.728e-4, 0.0]", controller="pd", sink=sink) as sim:
+        start_plan(sim.loop, plan)
+        follow_plan(sim.loop, plan, sink, lambda _: true_friction.append(sim.emulator.truth().friction_nm))
+    results = identify(cfg, plan, sink, [0, 1])
+    trace = sink.trace(enabled_only=False)
+    on = sink.enabled[: sink.n]
+    t, q = trace["t_s"][on], trace["q_rad"][on]
+    felt = np.array(true_friction)[: sink.n][on]
+    j1 = results[0]
+    truth_points = speed_points([p for p in plan.passes if p.joint == 0], t, q[:, 0], felt[:, 0])
+    np.testing.assert_allclose(
+        [p.friction_nm for p in j1.points], [p.friction_nm for p in truth_points], rtol=0.05
+    )
+    j2 = results[1]
+    assert j2.torsion_zero_used_rad == 0.0
+    assert j2.torsion_zero_rad == pytest.approx(COMMISSIONED_ZERO_RAD[1], abs=20e-6)
+    for r in results:  # the fitted curve goes through its points
+        v = np.array([p.speed_rad_s for p in r.points])
+        np.testing.assert_allclose(r.friction(v), [p.friction_nm for p in r.points], rtol=0.1)
+
+
+def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path: Path) -> None:
+    out = tmp_path / "cal" / "calibration.toml"
+    speeds = ",".join(map(str, FEW_SPEEDS))
+    with user_chain(tmp_path, "--time", "wall") as port:
+        base = [*CLI, "calibrate", "--set", f"bus.port={port}", "--node", "2", "--out", str(out)]
+        refused = subprocess.run(base, capture_output=True, text=True, cwd=ROOT, timeout=60)
+        assert refused.returncode == 2 and "--allow-motion" in refused.stderr and not out.exists()
+        done = subprocess.run(
+            [*base, "--allow-motion", "--speeds", speeds, "--json", str(tmp_path / "cal.json")],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=180,
+        )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "joint2 (node 2)" in done.stdout and "f_tau_s2_per_rad2" in done.stdout
+    cfg = load_config(out)  # the overlay extends the config it was measured with
+    base_cfg = load_config(CONFIG)
+    assert cfg.estimator.torsion_zero_rad[0] == base_cfg.estimator.torsion_zero_rad[0]  # not calibrated
+    assert cfg.estimator.torsion_zero_rad[1] == pytest.approx(COMMISSIONED_ZERO_RAD[1], abs=20e-6)
+    assert cfg.controller.rbf_robust.friction != base_cfg.controller.rbf_robust.friction
+    assert cfg.controller.pd.friction == cfg.controller.robust.friction == cfg.controller.rbf_robust.friction
+    png = out.parent / "calibration-joint2.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (row,) = json.loads((tmp_path / "cal.json").read_text())
+    assert row["node"] == 2 and len(row["points"]) == len(FEW_SPEEDS)
+
+
+def test_a_fault_during_the_motion_writes_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "calibration.toml"
+    with user_chain(tmp_path, "--time", "wall", "--fault", "unplug:node=2,at=3") as port:
+        done = subprocess.run(
+            [*CLI, "calibrate", "--set", f"bus.port={port}", "--node", "2", "--allow-motion",
+             "--speeds", ",".join(map(str, FEW_SPEEDS)), "--out", str(out)],
+            capture_output=True, text=True, cwd=ROOT, timeout=180,
+        )  # fmt: skip
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "aborted, nothing written" in done.stderr and not out.exists()
