@@ -65,7 +65,14 @@ def follow_plan(
 ) -> None:
     """Follow the plan to its end, disable; CalibrationAborted if it did not get there."""
     warmup_s = loop.settings.enable_warmup_cycles * loop.period_s
-    loop.run(warmup_s + plan.duration_s + 2 * loop.period_s, on_cycle)
+
+    def each(sample: CycleSample) -> None:
+        if loop.state is RobotState.FAULT:  # the motion is over: no point holding a faulted arm
+            loop.stop()
+        if on_cycle is not None:
+            on_cycle(sample)
+
+    loop.run(warmup_s + plan.duration_s + 2 * loop.period_s, each)
     state, cause = loop.state, loop.fault_cause
     loop.disable("calibration done")
     if state is not RobotState.ENABLED:
