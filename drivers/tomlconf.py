@@ -55,6 +55,34 @@ def load_toml(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     return deep_merge(load_toml(path.parent / parent, (*_seen, path)), data)
 
 
+def extends_root(path: Path) -> Path:
+    """The file at the end of `path`'s `extends` chain: where the chain's relative paths live.
+
+    WHY: an overlay that extends a config from elsewhere (`mrm-hil calibrate --out /tmp/x.toml`)
+    sets numbers; the files the config names (emulator truth, Zenoh config, URDF) stay where the
+    config that named them is.
+    """
+    seen: set[Path] = set()
+    path = path.resolve()
+    while path not in seen:
+        seen.add(path)
+        parent = load_toml_shallow(path).get("extends")
+        if not isinstance(parent, str):
+            return path
+        path = (path.parent / parent).resolve()
+    raise ConfigError(f"{path}: `extends` loops back to itself")
+
+
+def load_toml_shallow(path: Path) -> dict[str, Any]:
+    """One file's own table, `extends` not followed (errors as load_toml's)."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} not found") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
 def parse_value(text: str) -> Any:
     """A --set value is a TOML literal (1, 0.5, true, "x", [1, 2]); bare words are strings."""
     try:

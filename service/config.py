@@ -28,7 +28,7 @@ from drivers.identity import ModuleIdentity
 from drivers.joint_bus import ModuleSpec
 from drivers.protocol import CURRENT_SCALE_A, MAX_NODE_ID, STATUS_EVERY_SYNCS, TimeSource
 from drivers.socketcand import DEFAULT_PORT
-from drivers.tomlconf import ConfigError, apply_overrides, format_validation_error, load_toml
+from drivers.tomlconf import ConfigError, apply_overrides, extends_root, format_validation_error, load_toml
 from service.controllers import NAMES, PARAMS
 from service.controllers.params import (
     EstimatorParams,
@@ -269,7 +269,9 @@ class MrmConfig(Strict):
     controller: ControllerSection = Field(default_factory=ControllerSection)
     telemetry: TelemetrySection = Field(default_factory=TelemetrySection)  # type: ignore[arg-type]
     emulator: EmulatorSection = Field(default_factory=EmulatorSection)  # type: ignore[arg-type]
-    base_dir: str = Field(".", description="set by the loader: paths are relative to the config file")
+    base_dir: str = Field(
+        ".", description="set by the loader: paths are relative to the root file of the extends chain"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> MrmConfig:
@@ -315,7 +317,7 @@ def load_config(path: Path, overrides: Iterable[str] = ()) -> MrmConfig:
     """Load, layer and validate; raise ConfigError with one readable message."""
     data = load_toml(path)
     data = apply_overrides(data, overrides)
-    data.setdefault("base_dir", str(path.resolve().parent))
+    data.setdefault("base_dir", str(extends_root(path).parent))  # paths are the root config's
     try:
         cfg = MrmConfig.model_validate(data)
     except ValidationError as exc:

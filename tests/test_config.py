@@ -103,3 +103,18 @@ def test_cli_exits_2_with_one_message(command: str) -> None:
     assert res.returncode == 2, res.stderr
     assert "modules.0.gear_ratio" in res.stderr and "greater than 1" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_an_overlay_elsewhere_keeps_the_paths_of_the_config_it_extends(tmp_path: Path) -> None:
+    """`calibrate --out /tmp/x.toml` writes such an overlay: numbers only, the files stay put."""
+    overlay = tmp_path / "overlay.toml"
+    overlay.write_text(f'extends = "{MRM2}"\n[estimator]\ntorsion_zero_rad = [1e-4, 2e-4]\n')
+    cfg, base = load_config(overlay), load_config(MRM2)
+    assert cfg.estimator.torsion_zero_rad == [1e-4, 2e-4]
+    assert cfg.path(cfg.telemetry.zenoh_config) == base.path(base.telemetry.zenoh_config)
+    assert cfg.path(cfg.telemetry.zenoh_config).is_file()
+    loop = tmp_path / "a.toml"
+    loop.write_text('extends = "b.toml"\n')
+    (tmp_path / "b.toml").write_text('extends = "a.toml"\n')
+    with pytest.raises(ConfigError, match="loops back"):
+        load_config(loop)

@@ -1,0 +1,77 @@
+"""`calibrate` on the emulator in lockstep: identified values beside the emulator's truth.
+
+Truth: the realised constant part of each module's friction (nominal + its drawn offset, the
+slow variation averages out over a run) and the commissioning torsion zero of config/mrm2.toml
+(derived from the truth's kinematic error at the homing pose). Also the friction each speed's
+passes measured beside what the emulated rotor felt over the same passes.
+
+Usage: python bench/bench_calibrate.py [--zero-start 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.calibration.identify import speed_points
+from service.calibration.plan import DEFAULT_SPEEDS_RAD_S
+from service.calibration.run import follow_plan, identify, plan_for, start_plan
+from service.config import load_config
+from service.harness.lockstep import Sim
+from service.recording import RecordingSink
+
+ROOT = Path(__file__).resolve().parents[1]
+NAMES = ("b_f_nms_per_rad", "f_c_nm", "f_s_nm", "f_tau_s2_per_rad2")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--zero-start", type=float, default=None, help="start from this torsion zero (rad)")
+    args = ap.parse_args()
+    sets = ["emulator.settle_s=0.3"]
+    if args.zero_start is not None:
+        sets.append(f"estimator.torsion_zero_rad=[{args.zero_start}, {args.zero_start}]")
+    cfg = load_config(ROOT / "config" / "mrm2.toml", sets)
+    commissioned = load_config(ROOT / "config" / "mrm2.toml").estimator.torsion_zero_rad
+    plan = plan_for(cfg, [0, 1], DEFAULT_SPEEDS_RAD_S)
+    sink = RecordingSink(round(plan.duration_s / cfg.loop.period_s) + 2000, 2)
+    felt: list[list[float]] = []
+    t0 = time.perf_counter()
+    with Sim(cfg, controller="pd", sink=sink) as sim:
+        start_plan(sim.loop, plan)
+        follow_plan(sim.loop, plan, sink, lambda _: felt.append(sim.emulator.truth().friction_nm))
+        truth = []
+        for act in sim.emulator.arm._acts:
+            nominal, offsets = act.friction._nominal, act.friction.offsets
+            truth.append([n + o for n, o in zip(nominal, offsets, strict=True)])
+    wall = time.perf_counter() - t0
+    results = identify(cfg, plan, sink, [0, 1])
+    on = sink.enabled[: sink.n]
+    tr = sink.trace(enabled_only=False)
+    t, q, f_true = tr["t_s"][on], tr["q_rad"][on], np.array(felt)[: sink.n][on]
+    print(f"calibrate in lockstep: {plan.duration_s:.0f} s of motion in {wall:.1f} s wall, law pd")
+    for r, tv in zip(results, truth, strict=True):
+        got = (r.friction.b_f_nms_per_rad, r.friction.f_c_nm, r.friction.f_s_nm, r.friction.f_tau_s2_per_rad2)
+        print(f"{r.name}: gear torque at the homing pose {r.homing_torque_nm:.2f} N·m")
+        print(f"  {'':20s} {'identified':>12s} {'± 1σ':>8s} {'truth':>10s} {'error':>8s}")
+        for name, g, sd, tv_ in zip(NAMES, got, r.friction.sd, tv, strict=True):
+            err = (g - tv_) / tv_ if tv_ else math.nan
+            print(f"  {name:20s} {g:12.4g} {sd:8.2g} {tv_:10.4g} {err:+8.1%}")
+        zc = commissioned[r.joint]
+        print(
+            f"  {'torsion_zero_rad':20s} {r.torsion_zero_rad:12.4e} {r.torsion_zero_sd_rad:8.1e} {zc:10.4e} "
+            f"{(r.torsion_zero_rad - zc) * 1e6:+7.1f} µrad (started at {r.torsion_zero_used_rad:.4e})"
+        )
+        passes = [p for p in plan.passes if p.joint == r.joint]
+        felt_points = speed_points(passes, t, q[:, r.joint], f_true[:, r.joint])
+        print("  speed rad/s   measured N·m   felt by the rotor N·m")
+        for mp, fp in zip(r.points, felt_points, strict=True):
+            print(f"  {mp.speed_rad_s:10.3f} {mp.friction_nm:14.3f} {fp.friction_nm:14.3f}")
+
+
+if __name__ == "__main__":
+    main()
