@@ -56,7 +56,7 @@ def main() -> None:
     print(f"calibrate in lockstep: {plan.duration_s:.0f} s of motion in {wall:.1f} s wall, law pd")
     for r, tv in zip(results, truth, strict=True):
         got = (r.friction.b_f_nms_per_rad, r.friction.f_c_nm, r.friction.f_s_nm, r.friction.f_tau_s2_per_rad2)
-        print(f"{r.name}: gear torque at the homing pose {r.homing_torque_nm:.2f} N·m")
+        print(f"{r.name}: gear torque at the homing pose {', '.join(f'{x:.2f}' for x in r.loads_nm)} N·m")
         print(f"  {'':20s} {'identified':>12s} {'± 1σ':>8s} {'truth':>10s} {'error':>8s}")
         for name, g, sd, tv_ in zip(NAMES, got, r.friction.sd, tv, strict=True):
             err = (g - tv_) / tv_ if tv_ else math.nan
@@ -66,7 +66,9 @@ def main() -> None:
             f"  {'torsion_zero_rad':20s} {r.torsion_zero_rad:12.4e} {r.torsion_zero_sd_rad:8.1e} {zc:10.4e} "
             f"{(r.torsion_zero_rad - zc) * 1e6:+7.1f} µrad (started at {r.torsion_zero_used_rad:.4e})"
         )
-        passes = [p for p in plan.passes if p.joint == r.joint]
+        k = "not identified" if r.k_f0_nm_per_rad is None else f"{r.k_f0_nm_per_rad:.5g}"
+        print(f"  {'k_f0_nm_per_rad':20s} {k:>12s} (config {cfg.estimator.k_f0_nm_per_rad:.5g})")
+        passes = [p for p in plan.passes if p.joint == r.joint and p.pose == 0]
         felt_points = speed_points(passes, t, q[:, r.joint], f_true[:, r.joint])
         print("  speed rad/s   measured N·m   felt by the rotor N·m")
         for mp, fp in zip(r.points, felt_points, strict=True):

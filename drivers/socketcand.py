@@ -16,6 +16,7 @@ Wire format (socketcand raw mode, the same as python-can 4.6 speaks): `< hi >`, 
 from __future__ import annotations
 
 import collections
+import math
 import re
 import select
 import socket
@@ -130,7 +131,8 @@ class SocketcandBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._queue:
             return self._queue.popleft(), False
-        deadline = None if timeout is None else time.monotonic() + timeout
+        # an infinite timeout (a lockstep cycle's deadline) blocks, as None does: select refuses inf
+        deadline = None if timeout is None or not math.isfinite(timeout) else time.monotonic() + timeout
         while True:
             wait = None if deadline is None else max(deadline - time.monotonic(), 0.0)
             try:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import enum
 import gc
+import math
 import sys
 import threading
 import time
@@ -69,6 +70,12 @@ class LoopSettings:
     bus_guard: str = "stop"  # another master on the bus: "stop" (ESTOP) | "warn"
     gc_control: bool = False  # real time: GC frozen and kept out of the cycle
     gil_switch_interval_s: float | None = None  # real time: hand the GIL back this fast
+
+
+# Lockstep with a bus of its own (no in-process pump: `--set loop.clock="lockstep"` against an
+# emulator in sync time) waits for FEEDBACK this long of wall time, then the cycle closes with the
+# silent modules missing, as a real-time cycle would: three such cycles fault the robot.
+LOCKSTEP_FEEDBACK_WAIT_S = 0.5
 
 
 class EnableRefused(RuntimeError):
@@ -382,6 +389,8 @@ class ControlLoop:
         start_s = time.perf_counter()
         # FEEDBACK may come until the window closes; what is left of the period is for compute and commands
         window_end_s = self.clock.deadline_s() - self.period_s + self.feedback_window_s
+        if window_end_s == math.inf:  # lockstep over a real bus: a silent module must not hang us
+            window_end_s = start_s + LOCKSTEP_FEEDBACK_WAIT_S
         self.bus.start_cycle(seq=self.clock.index)
         # while the modules answer: nothing here needs their FEEDBACK
         plan = self.core.plan(self.bus.seq, self.state is RobotState.ENABLED)

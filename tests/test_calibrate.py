@@ -18,7 +18,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from support import CLI, CONFIG, ROOT, lockstep_sim, user_chain
 
-from service.calibration.identify import fit_friction, speed_points, torsion_zero_rad
+from service.calibration.identify import (
+    SpeedPoint,
+    fit_friction,
+    speed_points,
+    torsion_zero_rad,
+    zero_and_stiffness,
+)
 from service.calibration.plan import CalibrationPlan, Move, move
 from service.calibration.run import follow_plan, identify, plan_for, start_plan
 from service.config import load_config
@@ -87,6 +93,30 @@ def test_synthetic_passes_give_back_friction_and_the_zero_error() -> None:
     assert zero == pytest.approx(zero_true, abs=1e-7)
 
 
+@given(
+    zero=st.floats(-3e-4, 3e-4),
+    k_true=st.floats(7e3, 1e4),  # within ±20 % of the model: tan stays on one branch
+    loads=st.lists(st.floats(-15, 15), min_size=2, max_size=4),
+)
+@settings(max_examples=50, deadline=None)
+def test_several_loads_separate_the_torsion_zero_from_the_stiffness(
+    zero: float, k_true: float, loads: list[float]
+) -> None:
+    """Residuals an estimator with k_f0 8300 and zero 0 would see, at loads a newton-metre apart."""
+    c_f, k_used = 0.089, 8300.0
+    if max(loads) - min(loads) < 1.0:
+        loads = [*loads, max(loads) + 1.5]
+    points = []
+    for pose, tau in enumerate(loads):
+        w = zero + math.atan(c_f * tau) / (c_f * k_true)  # the torsion the gear really has
+        tau_hat = math.tan(c_f * k_used * w) / c_f  # what the estimator makes of it
+        points.append(SpeedPoint(0.1, 3.0, 0.0, tau - tau_hat, 3, pose, tau_hat))
+    got_zero, _, got_k = zero_and_stiffness(points, 0.0, k_used, c_f)
+    assert got_zero == pytest.approx(zero, abs=1e-9) and got_k == pytest.approx(k_true, rel=1e-6)
+    _, _, none = zero_and_stiffness(points[:1], 0.0, k_used, c_f)
+    assert none is None  # one load: the stiffness stays the config's
+
+
 @given(b=st.floats(0.2, 3.0), fc=st.floats(0.5, 5.0), fs=st.floats(0.5, 5.0), ft=st.floats(20.0, 400.0))
 @settings(max_examples=25, deadline=None)
 def test_the_fit_recovers_eq19_from_noise_free_points(b: float, fc: float, fs: float, ft: float) -> None:
@@ -117,8 +147,9 @@ def test_on_the_emulator_friction_matches_what_its_rotors_feel_and_the_zero_is_f
     np.testing.assert_allclose(
         [p.friction_nm for p in j1.points], [p.friction_nm for p in truth_points], rtol=0.05
     )
+    assert not j1.zero_trusted and j1.homing_torque_nm > 5.0  # a loaded gear: its zero is not written
     j2 = results[1]
-    assert j2.torsion_zero_used_rad == 0.0
+    assert j2.zero_trusted and j2.torsion_zero_used_rad == 0.0
     assert j2.torsion_zero_rad == pytest.approx(COMMISSIONED_ZERO_RAD[1], abs=20e-6)
     for r in results:  # the fitted curve goes through its points
         v = np.array([p.speed_rad_s for p in r.points])
@@ -128,8 +159,11 @@ def test_on_the_emulator_friction_matches_what_its_rotors_feel_and_the_zero_is_f
 def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path: Path) -> None:
     out = tmp_path / "cal" / "calibration.toml"
     speeds = ",".join(map(str, FEW_SPEEDS))
-    with user_chain(tmp_path, "--time", "wall") as port:
-        base = [*CLI, "calibrate", "--set", f"bus.port={port}", "--node", "2", "--out", str(out)]
+    # The daemon's lockstep clock over the hub, the emulator in sync time: every frame crosses the
+    # real bus, and a vCPU stall of this shared machine cannot stop the motion (docs/realtime.md).
+    with user_chain(tmp_path, "--time", "sync") as port:
+        sets = ["--set", f"bus.port={port}", "--set", 'loop.clock="lockstep"']
+        base = [*CLI, "calibrate", *sets, "--node", "2", "--out", str(out)]
         refused = subprocess.run(base, capture_output=True, text=True, cwd=ROOT, timeout=60)
         assert refused.returncode == 2 and "--allow-motion" in refused.stderr and not out.exists()
         done = subprocess.run(
@@ -155,9 +189,10 @@ def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path
 
 def test_a_fault_during_the_motion_writes_nothing(tmp_path: Path) -> None:
     out = tmp_path / "calibration.toml"
-    with user_chain(tmp_path, "--time", "wall", "--fault", "unplug:node=2,at=3") as port:
+    with user_chain(tmp_path, "--time", "sync", "--fault", "unplug:node=2,at=3") as port:
         done = subprocess.run(
-            [*CLI, "calibrate", "--set", f"bus.port={port}", "--node", "2", "--allow-motion",
+            [*CLI, "calibrate", "--set", f"bus.port={port}", "--set", 'loop.clock="lockstep"', "--node", "2",
+             "--allow-motion",
              "--speeds", ",".join(map(str, FEW_SPEEDS)), "--out", str(out)],
             capture_output=True, text=True, cwd=ROOT, timeout=180,
         )  # fmt: skip

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import multiprocessing as mp
 import os
 import queue
@@ -649,3 +650,22 @@ def test_a_10_mb_burst_from_one_client_drops_nobody() -> None:
             flooder.close()
             a.shutdown()
             b.shutdown()
+
+
+def test_an_infinite_receive_timeout_blocks_until_a_frame(hub: HubThread) -> None:
+    """A lockstep cycle waits for FEEDBACK with deadline inf: the client must block, not overflow."""
+    from drivers.bus import BusConfig
+    from drivers.bus import open_bus as open_ours
+
+    a = open_bus(hub.port)
+    b = open_ours(BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=hub.port))
+    try:
+        got: list[can.Message | None] = []
+        waiter = threading.Thread(target=lambda: got.append(b.recv(timeout=math.inf)))
+        waiter.start()
+        a.send(seq_msg(0x321, 7))
+        waiter.join(10.0)
+        assert not waiter.is_alive() and got and got[0] is not None and got[0].arbitration_id == 0x321
+    finally:
+        a.shutdown()
+        b.shutdown()

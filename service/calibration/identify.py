@@ -31,6 +31,8 @@ class SpeedPoint:
     friction_sd_nm: float  # spread of that over the positions
     residual_nm: float  # ½(y₊ + y₋) near the homing pose: τ̂'s error there
     residual_positions: int  # position bins that residual averages
+    pose: int = 0  # the plan's load pose (the other joints' angle)
+    tau_nm: float = math.nan  # mean τ̂ near the homing pose: the load the gear carried there
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,22 +59,24 @@ def speed_points(
     t_s: F64,
     q_rad: F64,
     y_nm: F64,
+    tau_nm: F64 | None = None,
     *,
     bin_rad: float = math.radians(0.25),
     homing_rad: float = math.radians(1.0),
     trim_s: float = 0.05,
 ) -> list[SpeedPoint]:
     """Pair each speed's forward and backward pass of one joint (t_s, q_rad, y_nm: its samples)."""
-    by_speed: dict[int, dict[int, Pass]] = {}
+    by_speed: dict[tuple[int, int], dict[int, Pass]] = {}
     for p in passes:
-        by_speed.setdefault(p.speed_index, {})[p.direction] = p
+        by_speed.setdefault((p.pose, p.speed_index), {})[p.direction] = p
     out = []
-    for k in sorted(by_speed):
-        pair = by_speed[k]
+    for pose, k in sorted(by_speed):
+        pair = by_speed[(pose, k)]
         if set(pair) != {1, -1}:
             continue
         binned: dict[int, dict[int, list[float]]] = {1: {}, -1: {}}
         speeds = []
+        loads = []
         for direction, p in pair.items():
             sel = (t_s >= p.t0_s + trim_s) & (t_s <= p.t1_s - trim_s)
             if sel.sum() < 10:
@@ -81,6 +85,8 @@ def speed_points(
                 )
             tq, qq = t_s[sel], q_rad[sel]
             speeds.append(abs(float(np.polyfit(tq, qq, 1)[0])))
+            if tau_nm is not None and (np.abs(qq) <= homing_rad).any():
+                loads.append(float(np.mean(tau_nm[sel][np.abs(qq) <= homing_rad])))
             for b, yv in zip(np.floor(qq / bin_rad).astype(int), y_nm[sel], strict=True):
                 binned[direction].setdefault(int(b), []).append(float(yv))
         common = sorted(set(binned[1]) & set(binned[-1]))
@@ -99,6 +105,8 @@ def speed_points(
                 friction_sd_nm=float(np.std(half_diff)),
                 residual_nm=float(np.mean(half_sum[near])) if near.any() else math.nan,
                 residual_positions=int(near.sum()),
+                pose=pose,
+                tau_nm=float(np.mean(loads)) if loads else math.nan,
             )
         )
     return out
@@ -164,6 +172,43 @@ def fit_friction(speed_rad_s: F64, friction_nm: F64, spread_nm: F64 | None = Non
         sd=(float(sd3[0]), float(sd3[1]), float(sd3[2]), float(sd_ft)),
         rms_residual_nm=math.sqrt(sse_min / len(v)),
     )
+
+
+def zero_and_stiffness(
+    points: Sequence[SpeedPoint], zero_used_rad: float, k_f0_nm_per_rad: float, c_f_per_nm: float
+) -> tuple[float, float, float | None]:
+    """(torsion zero, its 1-σ, k_f0 or None) from the residuals at several loads (the plan's poses).
+
+    The true torque at the homing pose is τ = τ̂ + residual (friction cancels in the half sum).
+    Through the flexspline law (eq 12), atan(c_f τ)/c_f = k_f0 (w − z) with w the torsion the
+    estimator saw, z_used + atan(c_f τ̂)/(c_f k_f0,used): a straight line in w whose slope is the
+    gear's k_f0 and whose zero crossing is the torsion zero. One load cannot tell the two apart
+    (then k_f0 is None: the configured one is kept and only the zero moves); two or more can.
+    """
+    by_pose: dict[int, list[SpeedPoint]] = {}
+    for p in points:
+        if math.isfinite(p.residual_nm) and math.isfinite(p.tau_nm):
+            by_pose.setdefault(p.pose, []).append(p)
+    if not by_pose:
+        raise ValueError("no pass crossed the homing pose")
+    tau_hat = np.array([np.mean([p.tau_nm for p in ps]) for ps in by_pose.values()])
+    tau = tau_hat + np.array([np.mean([p.residual_nm for p in ps]) for ps in by_pose.values()])
+    w = zero_used_rad + np.arctan(c_f_per_nm * tau_hat) / (c_f_per_nm * k_f0_nm_per_rad)
+    y = np.arctan(c_f_per_nm * tau) / c_f_per_nm
+    spread = np.ptp(tau_hat)
+    if len(by_pose) < 2 or spread < 1.0:  # loads too close to separate zero from stiffness
+        zero, sd = torsion_zero_rad(
+            list(points), zero_used_rad, k_f0_nm_per_rad, c_f_per_nm, float(tau_hat.mean())
+        )
+        return zero, sd, None
+    a = np.column_stack([w, np.ones_like(w)])
+    (k, b), *_ = np.linalg.lstsq(a, y, rcond=None)
+    zero = -b / k
+    sd = math.inf
+    if len(w) > 2:  # the intercept's variance from the residuals, through z = −b/k
+        var = float(np.sum((a @ np.array([k, b]) - y) ** 2)) / (len(w) - 2)
+        sd = math.sqrt(var * float(np.linalg.inv(a.T @ a)[1, 1])) / abs(k)
+    return float(zero), sd, float(k)
 
 
 def torsion_zero_rad(

@@ -35,7 +35,8 @@ def friction_values(r: JointResult) -> tuple[float, float, float, float]:
 def overlay_text(cfg: MrmConfig, config_path: Path, out: Path, results: Sequence[JointResult]) -> str:
     zeros = list(cfg.estimator.torsion_zero_rad) or [0.0] * len(cfg.modules)
     for r in results:
-        zeros[r.joint] = r.torsion_zero_rad
+        if r.zero_trusted:
+            zeros[r.joint] = r.torsion_zero_rad
     extends = os.path.relpath(config_path.resolve(), out.resolve().parent)
     if extends.startswith(".."):  # outside the overlay's directory: an absolute path reads better
         extends = str(config_path.resolve())
@@ -47,12 +48,17 @@ def overlay_text(cfg: MrmConfig, config_path: Path, out: Path, results: Sequence
         "[estimator]",
     ]
     for r in results:
+        kept = "" if r.zero_trusted else ": NOT written, one load that high is mostly a stiffness error"
         lines.append(
             f"# {r.name} (node {r.node}): torsion zero {r.torsion_zero_rad * 1e6:.1f} ± "
             f"{r.torsion_zero_sd_rad * 1e6:.1f} µrad (was {r.torsion_zero_used_rad * 1e6:.1f}), "
-            f"gear torque at the homing pose {r.homing_torque_nm:.2f} N·m"
+            f"gear torque at the homing pose {r.homing_torque_nm:.2f} N·m{kept}"
         )
     lines.append(f"torsion_zero_rad = [{', '.join(_num(z) for z in zeros)}]")
+    stiff = [(r.name, r.k_f0_nm_per_rad) for r in results if r.k_f0_nm_per_rad is not None]
+    if stiff:  # identified from several loads; one value for all gears in the config: the mean
+        lines.append(f"# k_f0 per joint: {', '.join(f'{name} {_num(k)}' for name, k in stiff)}")
+        lines.append(f"k_f0_nm_per_rad = {_num(sum(k for _, k in stiff) / len(stiff))}")
     means = [sum(friction_values(r)[k] for r in results) / len(results) for k in range(4)]
     for law in NAMES:
         if "friction" not in type(cfg.controller.params(law)).model_fields:

@@ -7,7 +7,12 @@ so half the difference of (γ·k_t·i − τ̂) is friction alone and half the s
 estimate τ̂ gets wrong: a torsion-zero error, times the gear's stiffness.
 
 Each speed gets its own window: long enough for `cruise_s` of constant velocity plus the ramps,
-centred on the homing pose (q = 0), inside the joint limits. The other joints hold the homing pose.
+centred on the homing pose (q = 0), inside the joint limits. The other joints hold the homing pose
+for the speed sweep, then, if asked, other angles (`load_poses_rad`) for one more pair of passes
+each: on an arm where that changes the torque the gear carries at the homing pose by a newton-metre
+or more, it separates a torsion-zero error (the same at every load) from a stiffness error
+(growing with the load). On the emulated arm it does not: joint 1's load at its homing pose is
+mostly its own link's (9.2 N·m at q₂ = 0, 8.7 at q₂ = ±0.7 rad).
 """
 
 from __future__ import annotations
@@ -74,13 +79,15 @@ class Pass:
     direction: int  # +1 forward, -1 backward
     t0_s: float  # plan time the cruise starts
     t1_s: float  # and ends
+    pose: int = 0  # index in load_poses_rad: the angle the other joints hold
 
 
 @dataclass(frozen=True, slots=True)
 class Segment:
     t0_s: float
-    joint: int
+    joint: int  # the joint that moves
     move: Move
+    hold_rad: tuple[float, ...]  # every joint's angle meanwhile (the moving one's entry unused)
 
 
 class CalibrationPlan:
@@ -98,40 +105,77 @@ class CalibrationPlan:
         settle_s: float = 1.5,
         margin_rad: float = math.radians(5.0),
         reposition_rad_s: float = 0.3,
+        load_poses_rad: Sequence[float] = (0.0,),
+        load_speed_rad_s: float = 0.25,
     ) -> None:
         if not speeds_rad_s or min(speeds_rad_s) <= 0.0:
             raise ValueError("calibration speeds must be positive")
+        if not load_poses_rad or load_poses_rad[0] != 0.0:
+            raise ValueError("the first load pose is the homing pose, 0.0")
         self.n = n_joints
         self.speeds_rad_s = tuple(float(v) for v in speeds_rad_s)
+        self.load_speed_rad_s = load_speed_rad_s
+        self.load_poses_rad = tuple(float(x) for x in load_poses_rad) if n_joints > 1 else (0.0,)
         self.segments: list[Segment] = []
         self.passes: list[Pass] = []
-        t = settle_s  # the enable blend brings the arm to the homing pose first
+        self._accel = accel_rad_s2
+        self._reposition = reposition_rad_s
+        self._hold = [0.0] * n_joints
+        self._t = settle_s  # the enable blend brings the arm to the homing pose first
         for j in joints:
             lo, hi = limits_rad[j]
             room = min(-lo, hi) - margin_rad
-            for k, v in enumerate(self.speeds_rad_s):
-                half = 0.5 * v * cruise_s + v * v / accel_rad_s2
-                if half > room:
-                    raise ValueError(
-                        f"joint {j + 1}: a pass at {v:g} rad/s needs ±{math.degrees(half):.1f}° around "
-                        f"the homing pose, the limits leave ±{math.degrees(room):.1f}°"
-                    )
-                legs = ((0.0, -half, 0), (-half, half, 1), (half, -half, -1), (-half, 0.0, 0))
-                for start, end, direction in legs:
-                    # only the passes are measured: getting to and from them may go faster
-                    m = move(start, end, v if direction else max(v, reposition_rad_s), accel_rad_s2)
-                    self.segments.append(Segment(t, j, m))
-                    if direction:
-                        self.passes.append(Pass(j, k, direction, t + m.ramp_s, t + m.duration_s - m.ramp_s))
-                    t += m.duration_s
-            t += 0.5  # rest between joints
-        self.duration_s = t + 0.5
-        self._starts = [s.t0_s for s in self.segments]
+            for pose, angle in enumerate(self.load_poses_rad):
+                for k in range(n_joints):  # the others to this pose's angle, one at a time
+                    if k != j:
+                        self._check_pose(k, angle, limits_rad[k], margin_rad)
+                        self._reposition_to(k, angle)
+                speeds = list(enumerate(self.speeds_rad_s)) if pose == 0 else [(-1, load_speed_rad_s)]
+                for k, v in speeds:
+                    half = 0.5 * v * cruise_s + v * v / accel_rad_s2
+                    if half > room:
+                        raise ValueError(
+                            f"joint {j + 1}: a pass at {v:g} rad/s needs ±{math.degrees(half):.1f}° around "
+                            f"the homing pose, the limits leave ±{math.degrees(room):.1f}°"
+                        )
+                    self._pair(j, k, v, half, pose)
+            for k in range(n_joints):
+                if k != j:
+                    self._reposition_to(k, 0.0)
+            self._t += 0.5  # rest between joints
+        self.duration_s = self._t + 0.5
+        self._starts = [seg.t0_s for seg in self.segments]
+
+    @staticmethod
+    def _check_pose(k: int, angle: float, limits: tuple[float, float], margin: float) -> None:
+        if not limits[0] + margin <= angle <= limits[1] - margin:
+            raise ValueError(f"joint {k + 1}: load pose {math.degrees(angle):.0f}° is outside its limits")
+
+    def _add(self, joint: int, m: Move) -> None:
+        self.segments.append(Segment(self._t, joint, m, tuple(self._hold)))
+        self._t += m.duration_s
+
+    def _reposition_to(self, k: int, angle: float) -> None:
+        if self._hold[k] != angle:
+            self._add(k, move(self._hold[k], angle, self._reposition, self._accel))
+            self._hold[k] = angle
+
+    def _pair(self, j: int, k: int, v: float, half: float, pose: int) -> None:
+        """Out to −half, a forward and a backward pass at v, back to the homing pose."""
+        legs = ((0.0, -half, 0), (-half, half, 1), (half, -half, -1), (-half, 0.0, 0))
+        for start, end, direction in legs:
+            # only the passes are measured: getting to and from them may go faster
+            m = move(start, end, v if direction else max(v, self._reposition), self._accel)
+            if direction:
+                t0 = self._t + m.ramp_s
+                self.passes.append(Pass(j, k, direction, t0, self._t + m.duration_s - m.ramp_s, pose))
+            self._add(j, m)
 
     def sample(self, t_s: float) -> Reference:
         q, dq, ddq = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
         i = int(np.searchsorted(self._starts, t_s, side="right")) - 1
         if i >= 0:
             seg = self.segments[i]
+            q = list(seg.hold_rad)
             q[seg.joint], dq[seg.joint], ddq[seg.joint] = seg.move.at(t_s - seg.t0_s)
         return Reference(q_rad=np.array(q), dq_rad_s=np.array(dq), ddq_rad_s2=np.array(ddq))

@@ -18,7 +18,7 @@ from service.calibration.identify import (
     SpeedPoint,
     fit_friction,
     speed_points,
-    torsion_zero_rad,
+    zero_and_stiffness,
 )
 from service.calibration.plan import CalibrationPlan
 from service.config import MrmConfig
@@ -27,6 +27,10 @@ from service.recording import RecordingSink
 from service.sample import CycleSample
 
 HOMING_WINDOW_RAD = math.radians(1.0)
+# Above this load at the homing pose a zero found from one load is mostly the stiffness model's
+# error there (10 % of k_f0 at 2.5 N·m is 30 µrad), and the experiment ran worse with it (joint 1
+# at 9.3 N·m: tracking +38 %): the overlay keeps the configured zero unless k_f0 was identified too.
+ZERO_MAX_LOAD_NM = 2.5
 
 
 class CalibrationAborted(RuntimeError):
@@ -43,12 +47,26 @@ class JointResult:
     torsion_zero_rad: float
     torsion_zero_sd_rad: float
     torsion_zero_used_rad: float
-    homing_torque_nm: float  # what the gear carried at the homing pose during the passes
+    homing_torque_nm: float  # what the gear carried at the homing pose during the speed sweep
+    k_f0_nm_per_rad: float | None  # the flexspline's stiffness from several loads; None: not identified
+    loads_nm: tuple[float, ...] = ()  # the torques at the homing pose the zero was fitted over
+
+    @property
+    def zero_trusted(self) -> bool:
+        """Whether the zero is the gear's, not a stiffness error at one load (ZERO_MAX_LOAD_NM)."""
+        return self.k_f0_nm_per_rad is not None or abs(self.homing_torque_nm) <= ZERO_MAX_LOAD_NM
 
 
-def plan_for(cfg: MrmConfig, joints: Sequence[int], speeds_rad_s: Sequence[float]) -> CalibrationPlan:
+def plan_for(
+    cfg: MrmConfig,
+    joints: Sequence[int],
+    speeds_rad_s: Sequence[float],
+    load_poses_rad: Sequence[float] = (0.0,),
+) -> CalibrationPlan:
     limits = [(math.radians(m.q_min_deg), math.radians(m.q_max_deg)) for m in cfg.modules]
-    return CalibrationPlan(len(cfg.modules), joints, limits, speeds_rad_s=speeds_rad_s)
+    return CalibrationPlan(
+        len(cfg.modules), joints, limits, speeds_rad_s=speeds_rad_s, load_poses_rad=load_poses_rad
+    )
 
 
 def start_plan(loop: ControlLoop, plan: CalibrationPlan) -> None:
@@ -86,7 +104,7 @@ def follow_plan(
 def identify(
     cfg: MrmConfig, plan: CalibrationPlan, sink: RecordingSink, joints: Sequence[int]
 ) -> list[JointResult]:
-    """Per joint: friction at each speed, the eq (19) fit and the torsion zero (identify.py)."""
+    """Per joint: friction at each speed, the eq (19) fit, the torsion zero and the stiffness."""
     tr = sink.trace()
     t, q, i, tau = tr["t_s"], tr["q_rad"], tr["current_cmd_a"], tr["tau_est_nm"]
     est = cfg.estimator
@@ -96,15 +114,18 @@ def identify(
         m = cfg.modules[j]
         y = m.gear_ratio * m.torque_constant_nm_per_a * i[:, j] - tau[:, j]
         passes = [p for p in plan.passes if p.joint == j]
-        points = speed_points(passes, t, q[:, j], y, homing_rad=HOMING_WINDOW_RAD)
+        points = speed_points(passes, t, q[:, j], y, tau[:, j], homing_rad=HOMING_WINDOW_RAD)
+        sweep = [p for p in points if p.pose == 0]  # friction: the speed sweep at the homing pose
         fit = fit_friction(
-            np.array([p.speed_rad_s for p in points]), np.array([p.friction_nm for p in points])
+            np.array([p.speed_rad_s for p in sweep]),
+            np.array([p.friction_nm for p in sweep]),
+            np.array([p.friction_sd_nm for p in sweep]),
         )
-        in_pass = np.zeros(len(t), dtype=bool)
-        for p in passes:
-            in_pass |= (t >= p.t0_s) & (t <= p.t1_s)
-        near = in_pass & (np.abs(q[:, j]) <= HOMING_WINDOW_RAD)
-        tau0 = float(np.mean(tau[near, j])) if near.any() else 0.0
-        zero, zero_sd = torsion_zero_rad(points, zeros[j], est.k_f0_nm_per_rad, est.c_f_per_nm, tau0)
-        out.append(JointResult(j, m.node, m.name, points, fit, zero, zero_sd, zeros[j], tau0))
+        zero, zero_sd, k_f0 = zero_and_stiffness(points, zeros[j], est.k_f0_nm_per_rad, est.c_f_per_nm)
+        by_pose: dict[int, list[float]] = {}
+        for p in points:
+            by_pose.setdefault(p.pose, []).append(p.tau_nm)
+        loads = tuple(round(float(np.nanmean(v)), 2) for _, v in sorted(by_pose.items()))
+        homing = float(np.nanmean([p.tau_nm for p in sweep]))
+        out.append(JointResult(j, m.node, m.name, sweep, fit, zero, zero_sd, zeros[j], homing, k_f0, loads))
     return out

@@ -101,6 +101,18 @@ def _speed_list(text: str) -> list[float]:
     return speeds
 
 
+def _degree_list(text: str) -> list[float]:
+    import math
+
+    try:
+        angles = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: angles in degrees separated by commas") from None
+    if not angles or not all(math.isfinite(a) and a != 0.0 and abs(a) <= 180.0 for a in angles):
+        raise argparse.ArgumentTypeError(f"{text!r}: non-zero angles within ±180°")
+    return angles
+
+
 def _existing_file(text: str) -> Path:
     path = Path(text)
     if not path.is_file():
@@ -349,6 +361,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="V1,V2,…",
         help="pass speeds in rad/s, at least 5 (default 0.02 … 0.6)",
+    )
+    p.add_argument(
+        "--load-poses",
+        dest="load_poses_deg",
+        type=_degree_list,
+        default=None,
+        metavar="A1,A2",
+        help="angles (deg) the other joints also hold for one more pair of passes each, where that "
+        "changes the gear's load at the homing pose by ≥ 1 N·m: then k_f0 is identified beside the zero",
     )
     p.set_defaults(handler=_lazy("service.cli.calibrate", "main"))
 

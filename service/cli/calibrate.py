@@ -59,7 +59,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     speeds = args.speeds or list(DEFAULT_SPEEDS_RAD_S)
     try:
         joints = _joints(cfg, args.node)
-        plan = plan_for(cfg, joints, speeds)
+        poses = [0.0, *(math.radians(d) for d in args.load_poses_deg or [])]
+        plan = plan_for(cfg, joints, speeds, poses)
     except ValueError as exc:
         err.print(f"mrm-hil calibrate: {exc}")
         return 2
@@ -133,7 +134,20 @@ def _table(r: JointResult) -> str:
     rows = [
         f"{r.name} (node {r.node})",
         f"  torsion_zero_rad   {r.torsion_zero_rad:+.4e} ± {r.torsion_zero_sd_rad:.1e}  "
-        f"(was {r.torsion_zero_used_rad:+.4e}; gear torque at the homing pose {r.homing_torque_nm:.2f} N·m)",
+        f"(was {r.torsion_zero_used_rad:+.4e}; gear torque at the homing pose "
+        f"{', '.join(f'{x:.2f}' for x in r.loads_nm)} N·m)"
+        + (
+            ""
+            if r.zero_trusted
+            else "\n                     not written: at that load it is mostly the stiffness model's error"
+            " (--load-poses on an arm where the load changes)"
+        ),
+        "  k_f0_nm_per_rad    "
+        + (
+            f"{r.k_f0_nm_per_rad:10.5g}"
+            if r.k_f0_nm_per_rad is not None
+            else "not identified (one load at the homing pose: the zero absorbs a stiffness error there)"
+        ),
         f"  b_f_nms_per_rad    {f.b_f_nms_per_rad:10.4g} ± {sd[0]:.2g}",
         f"  f_c_nm             {f.f_c_nm:10.4g} ± {sd[1]:.2g}",
         f"  f_s_nm             {f.f_s_nm:10.4g} ± {sd[2]:.2g}",
