@@ -47,7 +47,7 @@ class JointResult:
     torsion_zero_rad: float
     torsion_zero_sd_rad: float
     torsion_zero_used_rad: float
-    homing_torque_nm: float  # what the gear carried at the homing pose during the speed sweep
+    homing_torque_nm: float  # what the gear carried at the homing pose (τ̂ + residual), speed sweep
     k_f0_nm_per_rad: float | None  # the flexspline's stiffness from several loads; None: not identified
     loads_nm: tuple[float, ...] = ()  # the torques at the homing pose the zero was fitted over
 
@@ -126,6 +126,6 @@ def identify(
         for p in points:
             by_pose.setdefault(p.pose, []).append(p.tau_nm)
         loads = tuple(round(float(np.nanmean(v)), 2) for _, v in sorted(by_pose.items()))
-        homing = float(np.nanmean([p.tau_nm for p in sweep]))
+        homing = float(np.nanmean([p.tau_nm + p.residual_nm for p in sweep]))  # τ̂ corrected: the true load
         out.append(JointResult(j, m.node, m.name, sweep, fit, zero, zero_sd, zeros[j], homing, k_f0, loads))
     return out
