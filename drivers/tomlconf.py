@@ -7,7 +7,7 @@ one message naming the key and what is allowed, and exit code 2.
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +30,13 @@ def deep_merge(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any
     return out
 
 
-def load_toml(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
-    """Read a TOML file, resolving `extends = "other.toml"` (relative to the file) first."""
+def load_toml(path: Path, _seen: tuple[Path, ...] = (), *, path_keys: Sequence[str] = ()) -> dict[str, Any]:
+    """Read a TOML file, resolving `extends = "other.toml"` (relative to the file) first.
+
+    `path_keys` (dotted, e.g. "telemetry.zenoh_config"): a relative value is made absolute against
+    the directory of the file that sets it, before the layers merge, so an overlay elsewhere and
+    the config it extends each keep their own relative paths.
+    """
     path = path.resolve()
     if path in _seen:
         raise ConfigError(f"{path}: `extends` loops back to itself")
@@ -47,12 +52,23 @@ def load_toml(path: Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    _absolute_paths(data, path.parent, path_keys)
     parent = data.pop("extends", None)
     if parent is None:
         return data
     if not isinstance(parent, str):
         raise ConfigError(f"{path}: extends must be a file name (string)")
-    return deep_merge(load_toml(path.parent / parent, (*_seen, path)), data)
+    return deep_merge(load_toml(path.parent / parent, (*_seen, path), path_keys=path_keys), data)
+
+
+def _absolute_paths(data: dict[str, Any], directory: Path, path_keys: Sequence[str]) -> None:
+    for key in path_keys:
+        *tables, last = key.split(".")
+        node: Any = data
+        for t in tables:
+            node = node.get(t) if isinstance(node, dict) else None
+        if isinstance(node, dict) and isinstance(node.get(last), str) and not Path(node[last]).is_absolute():
+            node[last] = str(directory / node[last])
 
 
 def extends_root(path: Path) -> Path:

@@ -270,7 +270,8 @@ class MrmConfig(Strict):
     telemetry: TelemetrySection = Field(default_factory=TelemetrySection)  # type: ignore[arg-type]
     emulator: EmulatorSection = Field(default_factory=EmulatorSection)  # type: ignore[arg-type]
     base_dir: str = Field(
-        ".", description="set by the loader: paths are relative to the root file of the extends chain"
+        ".",
+        description="set by the loader: the root config's directory, where unset relative paths live",
     )
 
     @model_validator(mode="after")
@@ -298,6 +299,10 @@ class MrmConfig(Strict):
         return cycle * self.loop.rate_hz
 
 
+# Keys that name files: relative to the file that sets them (an overlay's, or the config it
+# extends); defaults relative to the root config's directory (base_dir).
+PATH_KEYS: Final = ("telemetry.zenoh_config", "emulator.truth")
+
 # Keys renamed to the one unit-suffix style (a quotient is `_per_`: `k_f0_nm_per_rad`, N·m/rad),
 # so an older config gets the new name in its error instead of "unknown key".
 RENAMED_KEYS: Final = {
@@ -315,7 +320,7 @@ RENAMED_KEYS: Final = {
 
 def load_config(path: Path, overrides: Iterable[str] = ()) -> MrmConfig:
     """Load, layer and validate; raise ConfigError with one readable message."""
-    data = load_toml(path)
+    data = load_toml(path, path_keys=PATH_KEYS)
     data = apply_overrides(data, overrides)
     data.setdefault("base_dir", str(extends_root(path).parent))  # paths are the root config's
     try:

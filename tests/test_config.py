@@ -113,6 +113,13 @@ def test_an_overlay_elsewhere_keeps_the_paths_of_the_config_it_extends(tmp_path:
     assert cfg.estimator.torsion_zero_rad == [1e-4, 2e-4]
     assert cfg.path(cfg.telemetry.zenoh_config) == base.path(base.telemetry.zenoh_config)
     assert cfg.path(cfg.telemetry.zenoh_config).is_file()
+    # ... and its own relative paths are its own (a deployed daemon's Zenoh config beside its TOML)
+    (tmp_path / "zenoh").mkdir()
+    (tmp_path / "zenoh" / "mine.json5").write_text("{}")
+    overlay.write_text(f'extends = "{MRM2}"\n[telemetry]\nzenoh_config = "zenoh/mine.json5"\n')
+    mine = load_config(overlay)
+    assert mine.path(mine.telemetry.zenoh_config) == tmp_path / "zenoh" / "mine.json5"
+    assert mine.path(mine.emulator.truth) == base.path(base.emulator.truth)
     loop = tmp_path / "a.toml"
     loop.write_text('extends = "b.toml"\n')
     (tmp_path / "b.toml").write_text('extends = "a.toml"\n')
