@@ -160,9 +160,10 @@ class RealtimeSection(Strict):
     chain_cpu: int | Literal["auto", "off"] = Field(
         "off",
         description=(
-            "one CPU for every real-time process of the chain (bus, emulate, run), so a stall of "
-            "that CPU freezes the whole chain at once instead of silencing the modules while the "
-            "daemon runs; the daemon's telemetry publisher keeps off it. 'auto' = the last CPU when "
+            "under SCHED_FIFO, one CPU for every real-time process of the chain (bus, emulate, "
+            "run), so a stall of that CPU freezes the whole chain at once instead of silencing the "
+            "modules while the daemon runs; the daemon's telemetry publisher keeps off it. 'auto' = "
+            "the last CPU when "
             "there are two or more; 'off' = wherever the kernel puts them (docs/realtime.md)"
         ),
     )

@@ -26,7 +26,7 @@ from service.calibration.identify import (
     zero_and_stiffness,
 )
 from service.calibration.plan import CalibrationPlan, Move, move
-from service.calibration.run import follow_plan, identify, plan_for, start_plan
+from service.calibration.run import CalibrationAborted, follow_plan, identify, plan_for, start_plan
 from service.config import load_config
 from service.recording import RecordingSink
 
@@ -104,7 +104,7 @@ def test_several_loads_separate_the_torsion_zero_from_the_stiffness(
 ) -> None:
     """Residuals an estimator with k_f0 8300 and zero 0 would see, at loads a newton-metre apart."""
     c_f, k_used = 0.089, 8300.0
-    if max(loads) - min(loads) < 1.0:
+    if max(loads) - min(loads) < 1.5:
         loads = [*loads, max(loads) + 1.5]
     points = []
     for pose, tau in enumerate(loads):
@@ -198,3 +198,19 @@ def test_a_fault_during_the_motion_writes_nothing(tmp_path: Path) -> None:
         )  # fmt: skip
     assert done.returncode == 1, done.stdout + done.stderr
     assert "aborted, nothing written" in done.stderr and not out.exists()
+
+
+def test_an_arm_still_blending_in_when_the_passes_start_is_refused() -> None:
+    """The enable blend lasts ≥ 0.5 s once the arm is off the homing pose; a plan that starts its
+    passes sooner would measure the blend, so the motion stops and nothing is identified."""
+    plan = CalibrationPlan(2, [1], LIMITS, speeds_rad_s=FEW_SPEEDS, settle_s=0.2)
+    sink = RecordingSink(round(plan.duration_s / 1e-3) + 2000, 2)
+    with lockstep_sim(controller="pd", sink=sink) as sim:
+        sim.run(0.5)  # the paper's sines take the arm a few degrees away; disabled, the brakes hold it
+        sim.loop.disable("test")
+        sim.loop.run_once()
+        sink.n = 0
+        start_plan(sim.loop, plan)
+        with pytest.raises(CalibrationAborted, match=r"blending away from the homing pose"):
+            follow_plan(sim.loop, plan, sink)
+        assert sim.loop.state.value == "disabled" and sink.n < 1000  # stopped at once, not after 15 s

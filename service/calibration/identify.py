@@ -195,7 +195,7 @@ def zero_and_stiffness(
     tau = tau_hat + np.array([np.mean([p.residual_nm for p in ps]) for ps in by_pose.values()])
     w = zero_used_rad + np.arctan(c_f_per_nm * tau_hat) / (c_f_per_nm * k_f0_nm_per_rad)
     y = np.arctan(c_f_per_nm * tau) / c_f_per_nm
-    spread = np.ptp(tau_hat)
+    spread = np.ptp(tau)  # the loads the gear really carried
     if len(by_pose) < 2 or spread < 1.0:  # loads too close to separate zero from stiffness
         zero, sd = torsion_zero_rad(
             list(points), zero_used_rad, k_f0_nm_per_rad, c_f_per_nm, float(tau_hat.mean())
@@ -203,6 +203,11 @@ def zero_and_stiffness(
         return zero, sd, None
     a = np.column_stack([w, np.ones_like(w)])
     (k, b), *_ = np.linalg.lstsq(a, y, rcond=None)
+    if not 0.5 * k_f0_nm_per_rad <= k <= 2.0 * k_f0_nm_per_rad:  # no gear is that far off its model
+        zero, sd = torsion_zero_rad(
+            list(points), zero_used_rad, k_f0_nm_per_rad, c_f_per_nm, float(tau.mean())
+        )
+        return zero, sd, None
     zero = -b / k
     sd = math.inf
     if len(w) > 2:  # the intercept's variance from the residuals, through z = −b/k

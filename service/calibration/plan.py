@@ -113,6 +113,7 @@ class CalibrationPlan:
         if not load_poses_rad or load_poses_rad[0] != 0.0:
             raise ValueError("the first load pose is the homing pose, 0.0")
         self.n = n_joints
+        self.settle_s = settle_s  # the enable blend must be over by then (follow_plan checks)
         self.speeds_rad_s = tuple(float(v) for v in speeds_rad_s)
         self.load_speed_rad_s = load_speed_rad_s
         self.load_poses_rad = tuple(float(x) for x in load_poses_rad) if n_joints > 1 else (0.0,)

@@ -83,14 +83,25 @@ def follow_plan(
 ) -> None:
     """Follow the plan to its end, disable; CalibrationAborted if it did not get there."""
     warmup_s = loop.settings.enable_warmup_cycles * loop.period_s
+    blend: list[float] = []  # the enable blend's duration, read at the first enabled cycle
 
     def each(sample: CycleSample) -> None:
         if loop.state is RobotState.FAULT:  # the motion is over: no point holding a faulted arm
             loop.stop()
+        if sample.enabled and not blend:
+            blend.append(loop.core.approach.duration_s if loop.core.approach is not None else 0.0)
+            if blend[0] > plan.settle_s:  # still blending into the first passes: they would lie
+                loop.stop()
         if on_cycle is not None:
             on_cycle(sample)
 
     loop.run(warmup_s + plan.duration_s + 2 * loop.period_s, each)
+    if blend and blend[0] > plan.settle_s:
+        loop.disable("calibration refused")
+        raise CalibrationAborted(
+            f"the arm started {blend[0]:.1f} s of blending away from the homing pose (at most "
+            f"{plan.settle_s:.1f} s): bring it within about 20° of q = 0 first"
+        )
     state, cause = loop.state, loop.fault_cause
     loop.disable("calibration done")
     if state is not RobotState.ENABLED:

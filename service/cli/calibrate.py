@@ -72,7 +72,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     if not args.allow_motion:
         err.print(f"mrm-hil calibrate moves the joints ({what}): run it again with --allow-motion")
         return 2
-    sink = RecordingSink(round((plan.duration_s + 5.0) / cfg.loop.period_s), len(cfg.modules))
+    warmup_s = cfg.loop.enable_warmup_s
+    sink = RecordingSink(round((warmup_s + plan.duration_s + 5.0) / cfg.loop.period_s), len(cfg.modules))
     loop = build_loop(
         cfg,
         open_bus(cfg.bus.to_bus_config()),
@@ -114,7 +115,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     if plots:
         out.print("plots: " + ", ".join(str(p) for p in plots))
     if args.json is not None:
-        args.json.write_text(json.dumps([_as_json(r) for r in results], indent=1), encoding="utf-8")
+        rows = [_as_json(r) for r in results]
+        args.json.write_text(json.dumps(rows, indent=1, allow_nan=False), encoding="utf-8")
     return 0
 
 
@@ -177,7 +179,16 @@ def _plots(results: list[JointResult], directory: Path, err: object) -> list[Pat
     ]
 
 
-def _as_json(r: JointResult) -> dict[str, object]:
-    d = asdict(r)
-    d["friction"]["sd"] = list(r.friction.sd)
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+def _as_json(r: JointResult) -> object:
+    return _finite(asdict(r))
+
+
+def _finite(v: object) -> object:
+    """NaN and ±inf (a speed without a residual, an uncertainty with no degrees of freedom) → null."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    return v
