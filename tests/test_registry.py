@@ -56,7 +56,7 @@ class ToyController:
 
 @pytest.fixture
 def toy() -> Iterator[ControllerSpec]:
-    spec = ControllerSpec("toy", ToyParams, ToyController, "a constant torque", ToyController.SIGNALS)
+    spec = ControllerSpec("toy", ToyParams, ToyController, "a constant torque")  # SIGNALS from the class
     register(spec)
     try:
         yield spec

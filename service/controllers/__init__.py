@@ -54,7 +54,11 @@ class ControllerSpec:
     params: type[BaseModel]  # its `[controller.<name>]` table
     factory: Callable[[Any, PlantModel], Controller]  # (params of `params`' type, plant) → law
     summary: str  # one line for --help and the guide
-    signals: tuple[Signal, ...] = ()  # what its `internals.signals` holds: telemetry, recordings, dashboard
+    signals: tuple[Signal, ...] = ()  # what its `internals.signals` holds; default: the factory's SIGNALS
+
+    def __post_init__(self) -> None:
+        if not self.signals:  # said once, on the law's class, where the law computes them
+            object.__setattr__(self, "signals", tuple(getattr(self.factory, "SIGNALS", ())))
 
 
 REGISTRY: list[ControllerSpec] = [
@@ -63,14 +67,12 @@ REGISTRY: list[ControllerSpec] = [
         RbfRobustParams,
         RbfRobustController,
         "the paper's law: model + robust + two RBF networks",
-        RbfRobustController.SIGNALS,
     ),
     ControllerSpec(
         "robust",
         RobustParams,
         RobustController,
         "the conventional robust baseline (switching bound)",
-        RobustController.SIGNALS,
     ),
     ControllerSpec(
         "pd", PdParams, PdController, "sliding-variable PD with model compensation, no robust terms"
