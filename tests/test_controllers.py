@@ -380,3 +380,18 @@ def test_an_unregistered_controller_name_is_a_config_error() -> None:
     root = __import__("pathlib").Path(__file__).resolve().parents[1]
     with pytest.raises(ConfigError, match="choose one of rbf_robust, robust, pd"):
         load_config(root / "config" / "mrm2.toml", ['controller.name="pid"'])
+
+
+@pytest.mark.parametrize("name", list(NAMES))
+def test_each_law_reports_exactly_the_signals_it_declares(name: str) -> None:
+    """What telemetry, recordings and the dashboard lay out (SIGNALS) is what the law fills."""
+    from service.controllers import SPECS
+
+    c = make_controller(name, None, PLANT)
+    c.step(0.0, 1e-3, STATE, REF)
+    spec = SPECS[name]
+    got = c.internals.signals
+    assert list(got) == [s.name for s in spec.signals]
+    for s in spec.signals:
+        assert got[s.name].ndim == (2 if s.per_node else 1) and got[s.name].shape[0] == PLANT.joints
+        assert np.all(np.isfinite(got[s.name]))
