@@ -89,28 +89,29 @@ def _node_list(text: str) -> list[int]:
     return nodes
 
 
+def _numbers(text: str, unit: str, ok: Callable[[float], bool], need: str, at_least: int = 1) -> list[float]:
+    """A comma-separated list of numbers, each passing `ok`; ArgumentTypeError saying `need`."""
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: {unit} separated by commas") from None
+    if len(values) < at_least or not all(ok(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: {need}")
+    return values
+
+
 def _speed_list(text: str) -> list[float]:
     import math
 
-    try:
-        speeds = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: speeds in rad/s separated by commas") from None
-    if len(speeds) < 5 or not all(math.isfinite(v) and 0.0 < v <= 2.0 for v in speeds):
-        raise argparse.ArgumentTypeError(f"{text!r}: at least 5 speeds, each in (0, 2] rad/s")
-    return speeds
+    return _numbers(text, "speeds in rad/s", lambda v: math.isfinite(v) and 0.0 < v <= 2.0,
+                    "at least 5 speeds, each in (0, 2] rad/s", at_least=5)  # fmt: skip
 
 
 def _degree_list(text: str) -> list[float]:
     import math
 
-    try:
-        angles = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: angles in degrees separated by commas") from None
-    if not angles or not all(math.isfinite(a) and a != 0.0 and abs(a) <= 180.0 for a in angles):
-        raise argparse.ArgumentTypeError(f"{text!r}: non-zero angles within ±180°")
-    return angles
+    return _numbers(text, "angles in degrees", lambda a: math.isfinite(a) and a != 0.0 and abs(a) <= 180.0,
+                    "non-zero angles within ±180°")  # fmt: skip
 
 
 def _existing_file(text: str) -> Path:
@@ -369,7 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="A1,A2",
         help="angles (deg) the other joints also hold for one more pair of passes each, where that "
-        "changes the gear's load at the homing pose by ≥ 1 N·m: then k_f0 is identified beside the zero",
+        "changes the gear's load at the homing pose by ≥ 1 N·m: then k_f0 is identified beside the zero "
+        "(write --load-poses=-30,30 when the first is negative)",
     )
     p.set_defaults(handler=_lazy("service.cli.calibrate", "main"))
 

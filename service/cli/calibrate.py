@@ -111,7 +111,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(overlay_text(cfg, args.config, args.out, results), encoding="utf-8")
     out.print(f"overlay: {args.out} (use it with --config {args.out})")
-    plots = _plots(results, args.plots or args.out.parent, err)
+    plots = _plots(results, args.plots or args.out.parent)
     if plots:
         out.print("plots: " + ", ".join(str(p) for p in plots))
     if args.json is not None:
@@ -159,7 +159,7 @@ def _table(r: JointResult) -> str:
     return "\n".join(rows)
 
 
-def _plots(results: list[JointResult], directory: Path, err: object) -> list[Path]:
+def _plots(results: list[JointResult], directory: Path) -> list[Path]:
     try:
         from dashboards.calibration_plot import plot_friction
     except ImportError as exc:  # matplotlib is in the dashboard extra
