@@ -175,7 +175,7 @@ class CycleCore:
             period_s=0.0,
             compute_latency_s=0.0,
             deadline_missed=False,
-            signals={name: v.copy() for name, v in ints.signals.items()},
+            signals=dict(ints.signals),  # the law's arrays are fresh each step: no second copy
             missing_nodes=readout.missing_nodes,
             enabled=enabled,
         )
