@@ -40,18 +40,7 @@ def load_toml(path: Path, _seen: tuple[Path, ...] = (), *, path_keys: Sequence[s
     path = path.resolve()
     if path in _seen:
         raise ConfigError(f"{path}: `extends` loops back to itself")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path} not found") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path} is a directory, not a config file") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not a text file (TOML is UTF-8 text)") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    data = _read(path)
     _absolute_paths(data, path.parent, path_keys)
     parent = data.pop("extends", None)
     if parent is None:
@@ -82,21 +71,27 @@ def extends_root(path: Path) -> Path:
     path = path.resolve()
     while path not in seen:
         seen.add(path)
-        parent = load_toml_shallow(path).get("extends")
+        parent = _read(path).get("extends")
         if not isinstance(parent, str):
             return path
         path = (path.parent / parent).resolve()
     raise ConfigError(f"{path}: `extends` loops back to itself")
 
 
-def load_toml_shallow(path: Path) -> dict[str, Any]:
-    """One file's own table, `extends` not followed (errors as load_toml's)."""
+def _read(path: Path) -> dict[str, Any]:
+    """One file's own table, `extends` not followed; ConfigError says what is wrong with it."""
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"config file {path} not found") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: {exc}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path} is a directory, not a config file") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file (TOML is UTF-8 text)") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
 
 def parse_value(text: str) -> Any:
