@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from service.calibration.identify import speed_points
+from service.calibration.overlay import FRICTION_KEYS, friction_values
 from service.calibration.plan import DEFAULT_SPEEDS_RAD_S
 from service.calibration.run import follow_plan, identify, plan_for, start_plan
 from service.config import load_config
@@ -25,7 +26,7 @@ from service.harness.lockstep import Sim
 from service.recording import RecordingSink
 
 ROOT = Path(__file__).resolve().parents[1]
-NAMES = ("b_f_nms_per_rad", "f_c_nm", "f_s_nm", "f_tau_s2_per_rad2")
+NAMES = FRICTION_KEYS
 
 
 def main() -> None:
@@ -55,7 +56,7 @@ def main() -> None:
     t, q, f_true = tr["t_s"][on], tr["q_rad"][on], np.array(felt)[: sink.n][on]
     print(f"calibrate in lockstep: {plan.duration_s:.0f} s of motion in {wall:.1f} s wall, law pd")
     for r, tv in zip(results, truth, strict=True):
-        got = (r.friction.b_f_nms_per_rad, r.friction.f_c_nm, r.friction.f_s_nm, r.friction.f_tau_s2_per_rad2)
+        got = friction_values(r)
         print(f"{r.name}: gear torque at the homing pose {', '.join(f'{x:.2f}' for x in r.loads_nm)} N·m")
         print(f"  {'':20s} {'identified':>12s} {'± 1σ':>8s} {'truth':>10s} {'error':>8s}")
         for name, g, sd, tv_ in zip(NAMES, got, r.friction.sd, tv, strict=True):

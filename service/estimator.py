@@ -58,10 +58,7 @@ class Estimator:
         self._cw = p.c_w_per_nm
         self._wg_rad = [1.0 / (g * p.c_w_per_nm * p.k_w0_nm_per_rad) for g in gamma]  # max Δθ_w/γ [link rad]
         self._arg_max = math.atan(p.c_f_per_nm * p.tau_fc_max_nm)
-        zero = list(p.torsion_zero_rad) or [0.0] * n
-        if len(zero) != n:
-            raise ValueError(f"{n} joints but {len(zero)} torsion_zero_rad entries")
-        self._zero_rad = zero
+        self._zero_rad = p.torsion_zeros_rad(n)
         self._alpha_dt = -1.0
         self._alpha = 1.0
         self.reset()

@@ -174,6 +174,15 @@ def fit_friction(speed_rad_s: F64, friction_nm: F64, spread_nm: F64 | None = Non
     )
 
 
+def points_by_pose(points: Sequence[SpeedPoint]) -> dict[int, list[SpeedPoint]]:
+    """The points that crossed the homing pose, by load pose, in pose order."""
+    by_pose: dict[int, list[SpeedPoint]] = {}
+    for p in sorted(points, key=lambda p: p.pose):
+        if math.isfinite(p.residual_nm) and math.isfinite(p.tau_nm):
+            by_pose.setdefault(p.pose, []).append(p)
+    return by_pose
+
+
 def zero_and_stiffness(
     points: Sequence[SpeedPoint], zero_used_rad: float, k_f0_nm_per_rad: float, c_f_per_nm: float
 ) -> tuple[float, float, float | None]:
@@ -185,10 +194,7 @@ def zero_and_stiffness(
     gear's k_f0 and whose zero crossing is the torsion zero. One load cannot tell the two apart
     (then k_f0 is None: the configured one is kept and only the zero moves); two or more can.
     """
-    by_pose: dict[int, list[SpeedPoint]] = {}
-    for p in points:
-        if math.isfinite(p.residual_nm) and math.isfinite(p.tau_nm):
-            by_pose.setdefault(p.pose, []).append(p)
+    by_pose = points_by_pose(points)
     if not by_pose:
         raise ValueError("no pass crossed the homing pose")
     tau_hat = np.array([np.mean([p.tau_nm for p in ps]) for ps in by_pose.values()])

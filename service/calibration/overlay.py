@@ -17,8 +17,9 @@ from pathlib import Path
 from service.calibration.run import JointResult
 from service.config import MrmConfig
 from service.controllers import NAMES
+from service.controllers.params import FrictionNominal
 
-FRICTION_KEYS = ("b_f_nms_per_rad", "f_c_nm", "f_s_nm", "f_tau_s2_per_rad2")
+FRICTION_KEYS = tuple(FrictionNominal.model_fields)  # the config's names, in eq 19's order
 
 
 def _num(x: float) -> str:
@@ -33,7 +34,7 @@ def friction_values(r: JointResult) -> tuple[float, float, float, float]:
 
 
 def overlay_text(cfg: MrmConfig, config_path: Path, out: Path, results: Sequence[JointResult]) -> str:
-    zeros = list(cfg.estimator.torsion_zero_rad) or [0.0] * len(cfg.modules)
+    zeros = cfg.estimator.torsion_zeros_rad(len(cfg.modules))
     for r in results:
         if r.zero_trusted:
             zeros[r.joint] = r.torsion_zero_rad

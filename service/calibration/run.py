@@ -17,6 +17,7 @@ from service.calibration.identify import (
     FrictionFit,
     SpeedPoint,
     fit_friction,
+    points_by_pose,
     speed_points,
     zero_and_stiffness,
 )
@@ -119,7 +120,7 @@ def identify(
     tr = sink.trace()
     t, q, i, tau = tr["t_s"], tr["q_rad"], tr["current_cmd_a"], tr["tau_est_nm"]
     est = cfg.estimator
-    zeros = list(est.torsion_zero_rad) or [0.0] * len(cfg.modules)
+    zeros = est.torsion_zeros_rad(len(cfg.modules))
     out = []
     for j in joints:
         m = cfg.modules[j]
@@ -133,10 +134,9 @@ def identify(
             np.array([p.friction_sd_nm for p in sweep]),
         )
         zero, zero_sd, k_f0 = zero_and_stiffness(points, zeros[j], est.k_f0_nm_per_rad, est.c_f_per_nm)
-        by_pose: dict[int, list[float]] = {}
-        for p in points:
-            by_pose.setdefault(p.pose, []).append(p.tau_nm)
-        loads = tuple(round(float(np.nanmean(v)), 2) for _, v in sorted(by_pose.items()))
+        loads = tuple(
+            round(float(np.mean([p.tau_nm for p in ps])), 2) for ps in points_by_pose(points).values()
+        )
         homing = float(np.nanmean([p.tau_nm + p.residual_nm for p in sweep]))  # τ̂ corrected: the true load
         out.append(JointResult(j, m.node, m.name, sweep, fit, zero, zero_sd, zeros[j], homing, k_f0, loads))
     return out

@@ -157,6 +157,14 @@ class EstimatorParams(_Strict):
             "feed-forward over-compensates the gear load, and joint 1 limit-cycles"
         ),
     )
+
+    def torsion_zeros_rad(self, joints: int) -> list[float]:
+        """`torsion_zero_rad` for `joints` joints (empty = zeros); ValueError on another count."""
+        zero = list(self.torsion_zero_rad) or [0.0] * joints
+        if len(zero) != joints:
+            raise ValueError(f"{joints} joints but {len(zero)} torsion_zero_rad entries")
+        return zero
+
     velocity_cutoff_hz: float = Field(
         default=200.0,
         gt=0.0,
