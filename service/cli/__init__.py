@@ -181,6 +181,18 @@ def _add_faults(p: argparse.ArgumentParser) -> None:
 EXTRAS = {"pybullet": "sim", "rerun": "dashboard", "matplotlib": "dashboard", "distributed": "cluster"}
 
 
+def with_consoles(body: Callable[[], int]) -> int:
+    """Run a command's body, then flush and close the stdout/stderr consoles it printed through."""
+    from drivers.console import console
+
+    out, err = console(sys.stdout), console(sys.stderr)
+    try:
+        return body()
+    finally:
+        out.close()
+        err.close()
+
+
 def _lazy(module: str, func: str) -> Handler:
     def run(args: argparse.Namespace) -> int:
         import importlib

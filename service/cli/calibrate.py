@@ -29,7 +29,7 @@ from service.calibration.run import (
     plan_for,
     start_plan,
 )
-from service.cli import enter_realtime
+from service.cli import enter_realtime, with_consoles
 from service.config import MrmConfig, load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
 from service.loop import EnableRefused, LoopEvent
@@ -37,12 +37,7 @@ from service.recording import RecordingSink
 
 
 def main(args: argparse.Namespace) -> int:
-    out, err = console(sys.stdout), console(sys.stderr)
-    try:
-        return _calibrate(args)
-    finally:
-        out.close()
-        err.close()
+    return with_consoles(lambda: _calibrate(args))
 
 
 def _joints(cfg: MrmConfig, nodes: list[int] | None) -> list[int]:

@@ -18,7 +18,7 @@ from drivers.bus import open_bus
 from drivers.console import console
 from drivers.identity import IdentityMismatch
 from drivers.traffic_log import open_logged_bus
-from service.cli import enter_realtime
+from service.cli import enter_realtime, with_consoles
 from service.config import load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
 from service.loop import EnableRefused, LoopEvent
@@ -26,12 +26,7 @@ from service.sample import TelemetrySink
 
 
 def main(args: argparse.Namespace) -> int:
-    out, err = console(sys.stdout), console(sys.stderr)
-    try:
-        return _run(args)
-    finally:
-        out.close()
-        err.close()
+    return with_consoles(lambda: _run(args))
 
 
 def _run(args: argparse.Namespace) -> int:
