@@ -23,6 +23,7 @@ from virtual_bus.actuator import (
     MotorEncoder,
 )
 from virtual_bus.arm import Arm
+from virtual_bus.drive_kernel import DriveTrains, drive_step
 from virtual_bus.truth import DEFAULT_TRUTH_PATH, ArmTruth, load_truth, merge_truth, truth_from_dict
 
 G = 9.81
@@ -181,6 +182,57 @@ def test_hot_path_agrees_with_the_separate_models() -> None:
         assert link == pytest.approx(link_drive - 0.02 * dq, rel=1e-9, abs=1e-12)
         expected_limit = fric.coulomb_nm(v, q, th) / GAMMA + (0.6 if k % 2 else 0.0)
         assert limit == pytest.approx(expected_limit, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    "friction",
+    [
+        {},  # f_q on eq 9's harmonics: the coefficient path
+        {"fq_wave_harmonic": 3.3, "fq_joint_harmonic": 1.7},  # harmonics of its own: the cos path
+        {"enabled": False},
+    ],
+    ids=["fq-on-eq9", "fq-own", "friction-off"],
+)
+def test_compiled_drive_step_is_bit_identical_to_the_python_models(friction: dict[str, object]) -> None:
+    """The kernel Arm runs must give exactly the floats of JointActuator.forces, state included."""
+    base = ArmTruth().modules[0]
+    truth = base.model_copy(update={"friction": base.friction.model_copy(update=friction)})
+
+    def mk(seed: int) -> np.random.Generator:
+        return np.random.Generator(np.random.PCG64(seed))
+
+    ref = [JointActuator(truth, 2.5e-4, mk(1), mk(2)), JointActuator(truth, 2.5e-4, mk(3), mk(4))]
+    twin = [JointActuator(truth, 2.5e-4, mk(1), mk(2)), JointActuator(truth, 2.5e-4, mk(3), mk(4))]
+    kernel = DriveTrains(twin)
+    rng = np.random.default_rng(5)
+    t = 0.0
+    for k in range(300):
+        refs = rng.uniform(-30, 30, 2).tolist()  # beyond the peak current too: the clamp
+        x = []
+        for _ in range(2):
+            q = rng.uniform(-2, 2)
+            x += [GAMMA * q + rng.uniform(-0.05, 0.05), rng.uniform(-300, 300), q, rng.uniform(-3, 3)]
+        for a, b in zip(ref, twin, strict=True):
+            a.brake_engaged = b.brake_engaged = bool(k % 3 == 0)
+        expected = [ref[j].forces(t, refs[j], *x[4 * j : 4 * j + 4]) for j in range(2)]
+        kernel.load(refs)
+        if t >= kernel.next_update_s:
+            kernel.update_friction(t)
+        drive_step(kernel.params, kernel.state, kernel.refs_a, np.array(x), kernel.torques, kernel.limits)
+        kernel.store()
+        got = [(kernel.torques[2 * j], kernel.torques[2 * j + 1], kernel.limits[j]) for j in range(2)]
+        assert got == expected, f"step {k}"
+        for a, b in zip(ref, twin, strict=True):
+            assert (b.current.current_a, b.drive._u, b.drive._u_prev) == (
+                a.current.current_a,
+                a.drive._u,
+                a.drive._u_prev,
+            )
+            assert (b.last_link_torque_nm, b.last_viscous_motor_nm) == (
+                a.last_link_torque_nm,
+                a.last_viscous_motor_nm,
+            )
+        t += 0.0173  # crosses the friction's update interval now and then
 
 
 # ---------------------------------------------------------------- friction

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from virtual_bus.actuator import JointActuator
+from virtual_bus.drive_kernel import DriveTrains, drive_step
 from virtual_bus.plant import JointState, Plant
 from virtual_bus.truth import ArmTruth, load_truth, resolve_urdf
 
@@ -75,6 +76,7 @@ class Arm:
         self._refs = [0.0] * self.n_joints
         for a in self._acts:
             a.brake_engaged = True
+        self._kernel = DriveTrains(self._acts)
 
     # -- inputs ----------------------------------------------------------------------------
     @property
@@ -118,26 +120,29 @@ class Arm:
         self._debt_s -= n_steps * dt
         refs = [float(x) for x in current_ref_a]
         self._refs = refs
-        acts = self._acts
+        if n_steps == 0:
+            return
+        kernel = self._kernel
+        kernel.load(refs)
+        params, state, refs_a, torques, limits = (
+            kernel.params,
+            kernel.state,
+            kernel.refs_a,
+            kernel.torques,
+            kernel.limits,
+        )
         step = self._plant.step
         states = self._states
         k = self._steps
-        pairs = list(zip(acts, refs, strict=True))
         for _ in range(n_steps):
             t = k * dt
-            torques: list[float] = []
-            limits: list[float] = []
-            j = 0
-            for act, ref in pairs:
-                rotor = states[j]
-                link = states[j + 1]
-                rt, lt, lim = act.forces(t, ref, rotor[0], rotor[1], link[0], link[1])
-                torques.append(rt)
-                torques.append(lt)
-                limits.append(lim)
-                j += 2
-            states = step(torques, limits)
+            if t >= kernel.next_update_s:
+                kernel.update_friction(t)
+            x = np.array([v for s in states for v in s[:2]])
+            drive_step(params, state, refs_a, x, torques, limits)
+            states = step(torques.tolist(), limits.tolist())
             k += 1
+        kernel.store()
         self._states = states
         self._steps = k
 
