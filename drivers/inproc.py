@@ -17,6 +17,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import can
@@ -37,29 +38,58 @@ class InProcessBus(can.BusABC):
             self._peers.append(self)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._deliver(
+            ((msg.arbitration_id, bytes(msg.data)),),
+            msg.is_extended_id,
+            msg.is_remote_frame,
+            msg.is_error_frame,
+            msg.dlc,
+        )
+
+    def send_frames(self, frames: Iterable[tuple[int, bytes]]) -> None:
+        """Standard data frames (id, data), in order: what `JointBus` and the emulator batch per cycle."""
+        self._deliver(tuple(frames), False, False, False, None)
+
+    def _deliver(
+        self,
+        frames: Sequence[tuple[int, bytes]],
+        extended: bool,
+        remote: bool,
+        error: bool,
+        dlc: int | None,
+    ) -> None:
         if self not in self._peers:
             raise can.CanOperationError("the in-process bus is shut down")
         stamp = time.time()
-        data = bytes(msg.data)
         for peer in self._peers:
             if peer is self:
                 continue
-            peer._rx.append(
-                can.Message(
-                    timestamp=stamp,
-                    arbitration_id=msg.arbitration_id,
-                    is_extended_id=msg.is_extended_id,
-                    is_remote_frame=msg.is_remote_frame,
-                    is_error_frame=msg.is_error_frame,
-                    dlc=msg.dlc,
-                    data=data,
-                    channel=self.channel,
-                    is_rx=True,
+            rx = peer._rx
+            for arbitration_id, data in frames:
+                rx.append(
+                    can.Message(
+                        timestamp=stamp,
+                        arbitration_id=arbitration_id,
+                        is_extended_id=extended,
+                        is_remote_frame=remote,
+                        is_error_frame=error,
+                        dlc=len(data) if dlc is None else dlc,
+                        data=bytes(data),
+                        channel=self.channel,
+                        is_rx=True,
+                    )
                 )
-            )
             if peer._waiting:
                 with peer._ready:
                     peer._ready.notify()
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """BusABC.recv, minus its filter and log calls when a frame is queued and no filter is set."""
+        if self._rx and self._filters is None:
+            return self._rx.popleft()
+        if timeout == 0.0 and not self._rx:
+            return None
+        return super().recv(timeout)
 
     _waiting = False
 
