@@ -22,7 +22,16 @@ from dataclasses import dataclass, field
 import can
 
 from drivers.identity import ModuleIdentity
-from drivers.protocol import DLC, STATUS_EVERY_SYNCS, SYNC_ID, FaultFlag, ModuleState, TimeSource
+from drivers.protocol import (
+    CURRENT_CMD_BASE,
+    DLC,
+    MAX_NODE_ID,
+    STATUS_EVERY_SYNCS,
+    SYNC_ID,
+    FaultFlag,
+    ModuleState,
+    TimeSource,
+)
 from virtual_bus.arm import Arm, ArmState
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.faults import FaultInjector
@@ -255,7 +264,13 @@ class Emulator:
         now = self.now_s
         if self.time_source is TimeSource.SYNC:
             self._latched = None
+        # The modules' CAN controllers filter by ID, as on hardware: another node's CURRENT_CMD
+        # never reaches a module's firmware (half the twin calls of a cycle, bench/bench_sim.py).
+        cmd_node = msg.arbitration_id - CURRENT_CMD_BASE
+        addressed = cmd_node if 1 <= cmd_node <= MAX_NODE_ID else None
         for twin in self.twins:
+            if addressed is not None and twin.node != addressed:
+                continue
             if self.faults.faults and self.faults.unplugged(twin.node, now):
                 continue  # an unplugged module hears nothing
             frames = twin.handle(msg.arbitration_id, data, now)
