@@ -118,19 +118,14 @@ class Arm:
         self._debt_s += duration_s
         n_steps = int(self._debt_s / dt + _STEP_SLACK)
         self._debt_s -= n_steps * dt
-        refs = [float(x) for x in current_ref_a]
+        refs = [float(c) for c in current_ref_a]
         self._refs = refs
         if n_steps == 0:
             return
         kernel = self._kernel
         kernel.load(refs)
-        params, state, refs_a, torques, limits = (
-            kernel.params,
-            kernel.state,
-            kernel.refs_a,
-            kernel.torques,
-            kernel.limits,
-        )
+        params, state, refs_a, x = kernel.params, kernel.state, kernel.refs_a, kernel.x
+        torques, limits = kernel.torques, kernel.limits
         step = self._plant.step
         states = self._states
         k = self._steps
@@ -138,7 +133,11 @@ class Arm:
             t = k * dt
             if t >= kernel.next_update_s:
                 kernel.update_friction(t)
-            x = np.array([v for s in states for v in s[:2]])
+            i = 0
+            for s in states:  # (θ_m, θ̇_m, q, q̇) per module: position and velocity of each joint
+                x[i] = s[0]
+                x[i + 1] = s[1]
+                i += 2
             drive_step(params, state, refs_a, x, torques, limits)
             states = step(torques.tolist(), limits.tolist())
             k += 1

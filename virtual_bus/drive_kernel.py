@@ -196,6 +196,7 @@ class DriveTrains:
         self.params = np.zeros((n, N_PARAMS))
         self.state = np.zeros((n, N_STATE))
         self.refs_a = np.zeros(n)
+        self.x = np.zeros(4 * n)  # the plant joints' (θ_m, θ̇_m, q, q̇) per module, for the next step
         self.torques = np.zeros(2 * n)
         self.limits = np.zeros(n)
         for j, a in enumerate(self._acts):
@@ -243,10 +244,9 @@ class DriveTrains:
 
     def store(self) -> None:
         """Copy what the steps changed back into the actuators."""
-        for j, a in enumerate(self._acts):
-            s = self.state[j]
-            a.current.current_a = float(s[S_CURRENT_A])
-            a.drive._u = float(s[S_U])
-            a.drive._u_prev = float(s[S_U_PREV])
-            a.last_link_torque_nm = float(s[S_LINK_NM])
-            a.last_viscous_motor_nm = float(s[S_VISCOUS_NM])
+        for a, s in zip(self._acts, self.state.tolist(), strict=True):
+            a.current.current_a = s[S_CURRENT_A]
+            a.drive._u = s[S_U]
+            a.drive._u_prev = s[S_U_PREV]
+            a.last_link_torque_nm = s[S_LINK_NM]
+            a.last_viscous_motor_nm = s[S_VISCOUS_NM]

@@ -375,11 +375,10 @@ class Emulator:
         physics step (the serve loop's CPU fell by more than half). If no SYNC comes, the loop
         goes on stepping in wall time from the end of this period. An NMT frame (DISABLE, ESTOP)
         arriving mid-period acts from the end of the period already computed: at most one
-        period late.
+        period late. The twins tick once, at the period's end, as in lockstep (their watchdog and
+        ANNOUNCE need a tick per period, not per physics step): one call into the physics per period.
         """
-        steps = round(self.period_s / self.arm.step_s)
-        for _ in range(steps):
-            self._advance(self.arm.step_s)
+        self._advance(self.period_s)
 
     def truth(self) -> ArmState:
         """True arm state: for tests and the dashboard only, never on the wire."""
