@@ -22,12 +22,15 @@ from service.calibration.identify import (
     SpeedPoint,
     fit_friction,
     speed_points,
+    torque_through_gear_nm,
     torsion_zero_rad,
     zero_and_stiffness,
 )
 from service.calibration.plan import CalibrationPlan, Move, move
 from service.calibration.run import CalibrationAborted, follow_plan, identify, plan_for, start_plan
 from service.config import load_config
+from service.daemon import plant_model
+from service.estimator import Estimator
 from service.recording import RecordingSink
 
 LIMITS = [(-math.radians(60), math.radians(60))] * 2
@@ -91,6 +94,54 @@ def test_synthetic_passes_give_back_friction_and_the_zero_error() -> None:
     np.testing.assert_allclose([p.friction_nm for p in points], eq19(np.array(FEW_SPEEDS), *truth), atol=0.02)
     zero, _ = torsion_zero_rad(points, zero_used, k_f0, c_f, tau)
     assert zero == pytest.approx(zero_true, abs=1e-7)
+
+
+@pytest.mark.parametrize("phase", [0.0, 1.1, 2.6])
+def test_the_zero_is_read_at_the_homing_pose_not_averaged_over_the_gears_ripple(phase: float) -> None:
+    """The torsion offset ripples twice per motor turn; the zero is its value at q = 0."""
+    plan = CalibrationPlan(1, [0], LIMITS[:1], speeds_rad_s=FEW_SPEEDS)
+    t = np.arange(0.0, plan.duration_s, 1e-3)
+    ref = [plan.sample(x) for x in t]
+    q, dq = np.array([r.q_rad[0] for r in ref]), np.array([r.dq_rad_s[0] for r in ref])
+    k_f0, c_f, tau, gamma = 8300.0, 0.089, 2.0, 101.0
+    k = k_f0 * (1 + (c_f * tau) ** 2)
+    ripple_rad = 6e-5 * np.cos(2.0 * gamma * q + phase)  # the kinematic error's wave-generator term
+    zero_true = 1.0e-4 + 6e-5 * math.cos(phase)  # the offset the gear shows at the homing pose
+    y = eq19(dq, 1.2, 3.0, 4.0, 80.0) - k * (1.0e-4 + ripple_rad)
+    mean = torsion_zero_rad(speed_points(plan.passes, t, q, y), 0.0, k_f0, c_f, tau)[0]
+    at_homing = torsion_zero_rad(speed_points(plan.passes, t, q, y, gear_ratio=gamma), 0.0, k_f0, c_f, tau)[0]
+    assert at_homing == pytest.approx(zero_true, abs=5e-6)
+    if abs(math.cos(phase)) > 0.5:  # the plain mean misses the ripple's value there
+        assert abs(mean - zero_true) > 2e-5
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.floats(-40.0, 40.0),  # the torque the gear carries, link side
+    st.floats(-0.2, 0.2),  # the motor command the online estimate used (mostly friction)
+)
+def test_offline_torque_drives_the_wave_generator_with_the_gears_own_torque(
+    tau_true_nm: float, tau_w_used_nm: float
+) -> None:
+    """The live estimator's τ̂ for a torsion made with the gear's own torque, corrected offline."""
+    cfg = load_config(CONFIG)
+    e, gamma = cfg.estimator, cfg.modules[0].gear_ratio
+    wg = 1.0 / (gamma * e.c_w_per_nm * e.k_w0_nm_per_rad)
+    tau_w = tau_true_nm / gamma
+    wave = math.copysign((1.0 - math.exp(-e.c_w_per_nm * abs(tau_w))) * wg, tau_w)
+    torsion = math.atan(e.c_f_per_nm * tau_true_nm) / (e.c_f_per_nm * e.k_f0_nm_per_rad) + wave
+    est = Estimator(e, plant_model(cfg), [2000, 2000], [17, 17])
+    tau_online = est.torque_from_torsion_nm(torsion, tau_w_used_nm, 0)
+    got = torque_through_gear_nm(
+        np.array([tau_online]),
+        np.array([tau_w_used_nm]),
+        gamma,
+        e.k_f0_nm_per_rad,
+        e.c_f_per_nm,
+        e.k_w0_nm_per_rad,
+        e.c_w_per_nm,
+    )
+    assert got[0] == pytest.approx(tau_true_nm, abs=1e-6)
 
 
 @given(

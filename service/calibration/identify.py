@@ -54,6 +54,50 @@ class FrictionFit:
         return out
 
 
+def torque_through_gear_nm(
+    tau_est_nm: F64,
+    tau_w_used_nm: F64,
+    gear_ratio: float,
+    k_f0_nm_per_rad: float,
+    c_f_per_nm: float,
+    k_w0_nm_per_rad: float,
+    c_w_per_nm: float,
+    zero_shift_rad: float = 0.0,
+) -> F64:
+    """τ̂ again, with eq 14's wave-generator torsion driven by the torque the gear carries (τ/γ),
+    and the torsion zero moved by `zero_shift_rad` from the one the estimator used.
+
+    WHY: online the estimator must predict the wave-generator torsion from the previous motor
+    command (`tau_w_used_nm`: it has nothing better before this sample's torque is known). In a
+    constant-speed pass the command is mostly friction and flips sign with the direction, while
+    the gear's own torque does not: the prediction is then off by up to k_f0/(γ c_w k_w0) (0.69
+    N·m on these gears) with the sign of the motion, which the half difference of the two passes
+    reads as Coulomb friction (+21-23 % f_c before this). Offline the whole record is known, so
+    solve τ = tan(c_f k_f0 (w − Δθ_w(τ/γ)/γ))/c_f for the torsion w the estimator saw; the fixed
+    point contracts by k_f0/(γ² k_w0) < 1 per iteration.
+    """
+    cfk = c_f_per_nm * k_f0_nm_per_rad
+    wg_rad = 1.0 / (gear_ratio * c_w_per_nm * k_w0_nm_per_rad)
+
+    def wave_rad(tau_w_nm: F64) -> F64:
+        out: F64 = np.sign(tau_w_nm) * (1.0 - np.exp(-c_w_per_nm * np.abs(tau_w_nm))) * wg_rad
+        return out
+
+    tau_est = np.asarray(tau_est_nm, dtype=float)
+    torsion_rad = np.arctan(c_f_per_nm * tau_est) / cfk + wave_rad(np.asarray(tau_w_used_nm, dtype=float))
+    torsion_rad -= zero_shift_rad
+    rate = k_f0_nm_per_rad / (gear_ratio * gear_ratio * k_w0_nm_per_rad)
+    if rate >= 1.0:
+        raise ValueError(f"k_f0/(γ² k_w0) = {rate:.2f} ≥ 1: the wave-generator correction does not converge")
+    tau = tau_est.copy()
+    for _ in range(200):
+        nxt: F64 = np.tan(cfk * (torsion_rad - wave_rad(tau / gear_ratio))) / c_f_per_nm
+        if np.max(np.abs(nxt - tau), initial=0.0) < 1e-9:
+            return nxt
+        tau = nxt
+    return tau
+
+
 def speed_points(
     passes: Sequence[Pass],
     t_s: F64,
@@ -64,8 +108,13 @@ def speed_points(
     bin_rad: float = math.radians(0.25),
     homing_rad: float = math.radians(1.0),
     trim_s: float = 0.05,
+    gear_ratio: float | None = None,
 ) -> list[SpeedPoint]:
-    """Pair each speed's forward and backward pass of one joint (t_s, q_rad, y_nm: its samples)."""
+    """Pair each speed's forward and backward pass of one joint (t_s, q_rad, y_nm: its samples).
+
+    With `gear_ratio`, the residual is read at the homing pose itself, not averaged over the
+    window around it: `_at_homing` separates the wave generator's ripple from the offset.
+    """
     by_speed: dict[tuple[int, int], dict[int, Pass]] = {}
     for p in passes:
         by_speed.setdefault((p.pose, p.speed_index), {})[p.direction] = p
@@ -103,13 +152,35 @@ def speed_points(
                 speed_rad_s=float(np.mean(speeds)),
                 friction_nm=float(np.mean(half_diff)),
                 friction_sd_nm=float(np.std(half_diff)),
-                residual_nm=float(np.mean(half_sum[near])) if near.any() else math.nan,
+                residual_nm=_at_homing(centres[near], half_sum[near], gear_ratio) if near.any() else math.nan,
                 residual_positions=int(near.sum()),
                 pose=pose,
                 tau_nm=float(np.mean(loads)) if loads else math.nan,
             )
         )
     return out
+
+
+WAVE_HARMONIC_PER_MOTOR_RAD = 2.0  # eq 9's ω_w: the wave generator bends the flexspline twice a turn
+
+
+def _at_homing(q_rad: F64, half_sum_nm: F64, gear_ratio: float | None) -> float:
+    """½(y₊ + y₋) at q = 0: offset + the kinematic error's wave-generator ripple, fitted over the window.
+
+    WHY: the torsion offset the gear shows repeats twice per motor turn (eq 9, ±55-65 µrad on the
+    emulated gears), and the ±1° window spans more than one period of it, so its plain mean is the
+    offset averaged over the ripple, off the homing pose's own value by the ripple's amplitude.
+    A fit c + a·cos(2γq) + b·sin(2γq) separates the two; at q = 0 it is c + a. Without the gear
+    ratio, with too few bins for three coefficients or under half a period of it, the mean.
+    """
+    if gear_ratio is None or len(q_rad) < 5:
+        return float(np.mean(half_sum_nm))
+    phase = WAVE_HARMONIC_PER_MOTOR_RAD * gear_ratio * q_rad
+    if np.ptp(phase) < math.pi:  # under half a ripple period: c and a are not separable
+        return float(np.mean(half_sum_nm))
+    a = np.column_stack([np.ones_like(phase), np.cos(phase), np.sin(phase)])
+    (c, ca, _), *_ = np.linalg.lstsq(a, half_sum_nm, rcond=None)
+    return float(c + ca)
 
 
 def _nonnegative_lstsq(a: F64, y: F64) -> tuple[F64, float]:
@@ -198,7 +269,7 @@ def zero_and_stiffness(
     if not by_pose:
         raise ValueError("no pass crossed the homing pose")
     tau_hat = np.array([np.mean([p.tau_nm for p in ps]) for ps in by_pose.values()])
-    tau = tau_hat + np.array([np.mean([p.residual_nm for p in ps]) for ps in by_pose.values()])
+    tau = tau_hat + np.array([np.median([p.residual_nm for p in ps]) for ps in by_pose.values()])
     w = zero_used_rad + np.arctan(c_f_per_nm * tau_hat) / (c_f_per_nm * k_f0_nm_per_rad)
     y = np.arctan(c_f_per_nm * tau) / c_f_per_nm
     spread = np.ptp(tau)  # the loads the gear really carried
@@ -239,5 +310,7 @@ def torsion_zero_rad(
     if len(r) == 0:
         raise ValueError("no pass crossed the homing pose")
     k = k_f0_nm_per_rad * (1.0 + (c_f_per_nm * tau_nm) ** 2)
-    sd = float(np.std(r) / math.sqrt(len(r))) / k if len(r) > 1 else math.inf
-    return zero_used_rad - float(np.mean(r)) / k, sd
+    # the median: one speed whose passes cross the window off their cruise must not move the zero
+    # (1.25: the median's standard error over the mean's, for normal scatter)
+    sd = 1.25 * float(np.std(r) / math.sqrt(len(r))) / k if len(r) > 1 else math.inf
+    return zero_used_rad - float(np.median(r)) / k, sd

@@ -8,26 +8,30 @@ on any fault, and nothing is identified from a motion that did not finish.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from service.calibration.identify import (
+    F64,
     FrictionFit,
     SpeedPoint,
     fit_friction,
     points_by_pose,
     speed_points,
+    torque_through_gear_nm,
     zero_and_stiffness,
 )
-from service.calibration.plan import CalibrationPlan
+from service.calibration.plan import CalibrationPlan, Pass
 from service.config import MrmConfig
 from service.loop import ControlLoop, RobotState
 from service.recording import RecordingSink
 from service.sample import CycleSample
 
 HOMING_WINDOW_RAD = math.radians(1.0)
+ZERO_ROUNDS = 8
+ZERO_SETTLED_RAD = 0.1e-6
 # Above this load at the homing pose a zero found from one load is mostly the stiffness model's
 # error there (10 % of k_f0 at 2.5 N·m is 30 µrad), and the experiment ran worse with it (joint 1
 # at 9.3 N·m: tracking +38 %): the overlay keeps the configured zero unless k_f0 was identified too.
@@ -113,27 +117,74 @@ def follow_plan(
         raise CalibrationAborted(f"the motion stopped at {got:.2f} s of {plan.duration_s:.2f} s")
 
 
+def _points_at(
+    cfg: MrmConfig,
+    tr: Mapping[str, F64],
+    tau_w_used: F64,
+    j: int,
+    passes: Sequence[Pass],
+    zero_used_rad: float,
+    zero_rad: float,
+) -> tuple[list[SpeedPoint], tuple[float, float, float | None]]:
+    """Joint j's speed points with its torques re-read for torsion zero `zero_rad`, and the zero
+    (with its 1-σ and k_f0) those points give."""
+    m, est = cfg.modules[j], cfg.estimator
+    tau = torque_through_gear_nm(
+        tr["tau_est_nm"][:, j],
+        tau_w_used[:, j],
+        m.gear_ratio,
+        est.k_f0_nm_per_rad,
+        est.c_f_per_nm,
+        est.k_w0_nm_per_rad,
+        est.c_w_per_nm,
+        zero_shift_rad=zero_rad - zero_used_rad,
+    )
+    y = m.gear_ratio * m.torque_constant_nm_per_a * tr["current_cmd_a"][:, j] - tau
+    points = speed_points(
+        passes, tr["t_s"], tr["q_rad"][:, j], y, tau, homing_rad=HOMING_WINDOW_RAD, gear_ratio=m.gear_ratio
+    )
+    return points, zero_and_stiffness(points, zero_rad, est.k_f0_nm_per_rad, est.c_f_per_nm)
+
+
 def identify(
     cfg: MrmConfig, plan: CalibrationPlan, sink: RecordingSink, joints: Sequence[int]
 ) -> list[JointResult]:
     """Per joint: friction at each speed, the eq (19) fit, the torsion zero and the stiffness."""
     tr = sink.trace()
-    t, q, i, tau = tr["t_s"], tr["q_rad"], tr["current_cmd_a"], tr["tau_est_nm"]
+    tau_cmd = tr["tau_cmd_nm"]
+    # each estimate used the torque committed one cycle before (CycleCore.step's tau_prev)
+    tau_w_used = np.vstack([tau_cmd[:1], tau_cmd[:-1]])
     est = cfg.estimator
     zeros = est.torsion_zeros_rad(len(cfg.modules))
     out = []
     for j in joints:
         m = cfg.modules[j]
-        y = m.gear_ratio * m.torque_constant_nm_per_a * i[:, j] - tau[:, j]
         passes = [p for p in plan.passes if p.joint == j]
-        points = speed_points(passes, t, q[:, j], y, tau[:, j], homing_rad=HOMING_WINDOW_RAD)
+
+        # One reading's zero assumes the torque error is linear in the zero error, which holds only
+        # near the truth (the flexspline law, and the wave generator's share of the torsion moves
+        # with the torque): re-read the torques at the zero found until it is the zero they give,
+        # by secant steps on (zero given − zero read at).
+        read_at = zeros[j]
+        points, (zero, zero_sd, k_f0) = _points_at(cfg, tr, tau_w_used, j, passes, zeros[j], read_at)
+        prev: tuple[float, float] | None = None
+        for _ in range(ZERO_ROUNDS):
+            gap = zero - read_at
+            if k_f0 is not None or abs(gap) < ZERO_SETTLED_RAD:
+                break
+            if prev is None or gap == prev[1]:
+                nxt = zero
+            else:
+                nxt = read_at - gap * (read_at - prev[0]) / (gap - prev[1])
+            prev = (read_at, gap)
+            read_at = nxt
+            points, (zero, zero_sd, k_f0) = _points_at(cfg, tr, tau_w_used, j, passes, zeros[j], read_at)
         sweep = [p for p in points if p.pose == 0]  # friction: the speed sweep at the homing pose
         fit = fit_friction(
             np.array([p.speed_rad_s for p in sweep]),
             np.array([p.friction_nm for p in sweep]),
             np.array([p.friction_sd_nm for p in sweep]),
         )
-        zero, zero_sd, k_f0 = zero_and_stiffness(points, zeros[j], est.k_f0_nm_per_rad, est.c_f_per_nm)
         loads = tuple(
             round(float(np.mean([p.tau_nm for p in ps])), 2) for ps in points_by_pose(points).values()
         )
