@@ -28,6 +28,19 @@ def _num(x: float) -> str:
     return f"{x:.6g}"
 
 
+def _pooled(values: Sequence[float], sd: Sequence[float]) -> float:
+    """One value from several joints' estimates of it: weighted by 1/σ² (the plain mean if any σ is 0).
+
+    WHY: a joint that stick-slips at low speed gives loose friction estimates (joint 1 of the
+    emulated arm: b_f ± 1.2 N·m·s/rad against ± 0.5 on joint 2); an equal-weight mean let its
+    worst value move the one nominal every joint's law uses.
+    """
+    if any(not math.isfinite(s) or s <= 0.0 for s in sd):
+        return sum(values) / len(values)
+    w = [1.0 / (s * s) for s in sd]
+    return sum(v * wi for v, wi in zip(values, w, strict=True)) / sum(w)
+
+
 def friction_values(r: JointResult) -> tuple[float, float, float, float]:
     f = r.friction
     return (f.b_f_nms_per_rad, f.f_c_nm, f.f_s_nm, f.f_tau_s2_per_rad2)
@@ -60,13 +73,18 @@ def overlay_text(cfg: MrmConfig, config_path: Path, out: Path, results: Sequence
     if stiff:  # identified from several loads; one value for all gears in the config: the mean
         lines.append(f"# k_f0 per joint: {', '.join(f'{name} {_num(k)}' for name, k in stiff)}")
         lines.append(f"k_f0_nm_per_rad = {_num(sum(k for _, k in stiff) / len(stiff))}")
-    means = [sum(friction_values(r)[k] for r in results) / len(results) for k in range(4)]
+    means = [
+        _pooled([friction_values(r)[k] for r in results], [r.friction.sd[k] for r in results])
+        for k in range(4)
+    ]
     for law in NAMES:
         if "friction" not in type(cfg.controller.params(law)).model_fields:
             continue
         lines += ["", f"[controller.{law}.friction]"]
         if len(results) > 1:
-            lines.append("# the config has one nominal friction for all joints: the mean of the joints")
+            lines.append(
+                "# the config has one nominal friction for all joints: the joints' values weighted by 1/σ²"
+            )
         for r in results:
             vals = ", ".join(f"{k} {_num(v)}" for k, v in zip(FRICTION_KEYS, friction_values(r), strict=True))
             lines.append(f"# {r.name}: {vals}")
