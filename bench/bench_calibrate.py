@@ -5,7 +5,7 @@ slow variation averages out over a run) and the commissioning torsion zero of co
 (derived from the truth's kinematic error at the homing pose). Also the friction each speed's
 passes measured beside what the emulated rotor felt over the same passes.
 
-Usage: python bench/bench_calibrate.py [--zero-start 0]
+Usage: python bench/bench_calibrate.py [--zero-start 0] [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -32,8 +32,9 @@ NAMES = FRICTION_KEYS
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--zero-start", type=float, default=None, help="start from this torsion zero (rad)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     args = ap.parse_args()
-    sets = ["emulator.settle_s=0.3"]
+    sets = ["emulator.settle_s=0.3", *args.overrides]
     if args.zero_start is not None:
         sets.append(f"estimator.torsion_zero_rad=[{args.zero_start}, {args.zero_start}]")
     cfg = load_config(ROOT / "config" / "mrm2.toml", sets)
@@ -41,10 +42,16 @@ def main() -> None:
     plan = plan_for(cfg, [0, 1], DEFAULT_SPEEDS_RAD_S)
     sink = RecordingSink(round(plan.duration_s / cfg.loop.period_s) + 2000, 2)
     felt: list[list[float]] = []
+    now: list[list[tuple[float, ...]]] = []  # each module's friction parameters at each cycle
+
+    def observe(sim: Sim) -> None:
+        felt.append(sim.emulator.truth().friction_nm)
+        now.append([a.friction.parameters_at(sim.emulator.now_s) for a in sim.emulator.arm.actuators])
+
     t0 = time.perf_counter()
     with Sim(cfg, controller="pd", sink=sink) as sim:
         start_plan(sim.loop, plan)
-        follow_plan(sim.loop, plan, sink, lambda _: felt.append(sim.emulator.truth().friction_nm))
+        follow_plan(sim.loop, plan, sink, lambda _: observe(sim))
         truth = []
         for act in sim.emulator.arm._acts:
             nominal, offsets = act.friction._nominal, act.friction.offsets
@@ -54,14 +61,25 @@ def main() -> None:
     on = sink.enabled[: sink.n]
     tr = sink.trace(enabled_only=False)
     t, q, f_true = tr["t_s"][on], tr["q_rad"][on], np.array(felt)[: sink.n][on]
+    params_now = np.array(now)[: sink.n][on]  # (cycle, joint, parameter)
     print(f"calibrate in lockstep: {plan.duration_s:.0f} s of motion in {wall:.1f} s wall, law pd")
     for r, tv in zip(results, truth, strict=True):
         got = friction_values(r)
         print(f"{r.name}: gear torque at the homing pose {', '.join(f'{x:.2f}' for x in r.loads_nm)} N·m")
-        print(f"  {'':20s} {'identified':>12s} {'± 1σ':>8s} {'truth':>10s} {'error':>8s}")
-        for name, g, sd, tv_ in zip(NAMES, got, r.friction.sd, tv, strict=True):
+        # the truth's slow variation (±0.4 ρ: ±22 s²/rad² on f_τ) moves it during the sweep itself
+        sweep = [p for p in plan.passes if p.joint == r.joint and p.pose == 0]
+        in_sweep = np.zeros(len(t), dtype=bool)
+        for p in sweep:
+            in_sweep |= (t >= p.t0_s) & (t <= p.t1_s)
+        during = params_now[in_sweep, r.joint].mean(axis=0)
+        print(
+            f"  {'':20s} {'identified':>12s} {'± 1σ':>8s} {'truth':>10s} {'error':>8s}"
+            f" {'in the sweep':>13s} {'error':>8s}"
+        )
+        for name, g, sd, tv_, dv in zip(NAMES, got, r.friction.sd, tv, during, strict=True):
             err = (g - tv_) / tv_ if tv_ else math.nan
-            print(f"  {name:20s} {g:12.4g} {sd:8.2g} {tv_:10.4g} {err:+8.1%}")
+            err_d = (g - dv) / dv if dv else math.nan
+            print(f"  {name:20s} {g:12.4g} {sd:8.2g} {tv_:10.4g} {err:+8.1%} {dv:13.4g} {err_d:+8.1%}")
         zc = commissioned[r.joint]
         print(
             f"  {'torsion_zero_rad':20s} {r.torsion_zero_rad:12.4e} {r.torsion_zero_sd_rad:8.1e} {zc:10.4e} "
@@ -69,8 +87,7 @@ def main() -> None:
         )
         k = "not identified" if r.k_f0_nm_per_rad is None else f"{r.k_f0_nm_per_rad:.5g}"
         print(f"  {'k_f0_nm_per_rad':20s} {k:>12s} (config {cfg.estimator.k_f0_nm_per_rad:.5g})")
-        passes = [p for p in plan.passes if p.joint == r.joint and p.pose == 0]
-        felt_points = speed_points(passes, t, q[:, r.joint], f_true[:, r.joint])
+        felt_points = speed_points(sweep, t, q[:, r.joint], f_true[:, r.joint])
         print("  speed rad/s   measured N·m   felt by the rotor N·m")
         for mp, fp in zip(r.points, felt_points, strict=True):
             print(f"  {mp.speed_rad_s:10.3f} {mp.friction_nm:14.3f} {fp.friction_nm:14.3f}")
