@@ -28,6 +28,11 @@ class Clock(Protocol):
         """perf_counter time by which the current cycle's commands must be out (the next SYNC)."""
         ...
 
+    def catch_up(self) -> None:
+        """Right before the SYNC goes out: a cycle held up since its wake-up moves to the period
+        it really starts in, so the sequence the modules see names the time they latch at."""
+        ...
+
 
 class RealtimeClock:
     def __init__(self, period_s: float, spin_s: float = 0.0) -> None:
@@ -54,15 +59,25 @@ class RealtimeClock:
         late = now - target
         self.index += 1
         self._next = target + self.period_s
+        self._skip_to(now)
+        return late
+
+    def _skip_to(self, now: float) -> None:
         if now >= self._next:  # overran a whole period: skip ahead, don't burst
-            missed = int((now - target) / self.period_s)
+            missed = int((now - self._next) / self.period_s) + 1
             self.skipped_periods += missed
             self.index += missed
-            self._next = target + (missed + 1) * self.period_s
-        return late
+            self._next += missed * self.period_s
 
     def deadline_s(self) -> float:
         return self._next
+
+    def catch_up(self) -> None:
+        """WHY: the estimator takes the sample interval from the SYNC sequence. A process held up
+        between its wake-up and the SYNC (a vCPU stall, a slow command) sent the SYNC of period
+        k in period k + 8, and a joint moving at 0.3 rad/s read as 2.7 rad/s: a velocity fault
+        (bench/bench_realtime.py, 2026-12-17)."""
+        self._skip_to(time.perf_counter())
 
 
 class LockstepClock:
@@ -81,3 +96,6 @@ class LockstepClock:
 
     def deadline_s(self) -> float:
         return float("inf")
+
+    def catch_up(self) -> None:
+        """Lockstep time does not pass between the wake-up and the SYNC."""

@@ -386,6 +386,7 @@ class ControlLoop:
             approach = self.core.approach
             how = f", blending in over {approach.duration_s:.2f} s" if approach else ""
             self._set_state(RobotState.ENABLED, "enable requested" + how)
+        self.clock.catch_up()
         start_s = time.perf_counter()
         # FEEDBACK may come until the window closes; what is left of the period is for compute and commands
         window_end_s = self.clock.deadline_s() - self.period_s + self.feedback_window_s

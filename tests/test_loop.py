@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -296,3 +297,41 @@ def test_a_remote_controller_and_trajectory_reach_the_cycle_core() -> None:
         sim.loop.request_enable()
         samples = [sim.loop.run_once() for _ in range(3)]
     assert samples[-1].enabled and samples[-1].signals == {}  # pd's (none), not rbf_robust's
+
+
+def test_a_cycle_held_up_before_its_sync_sends_the_sync_of_the_period_it_is_in() -> None:
+    """Real time: a slow command between the wake-up and the SYNC must not mislabel the SYNC.
+
+    The estimator divides the counts' change by the periods the SYNC sequence says passed; a
+    SYNC of period k sent in period k + 8 made a joint at 0.3 rad/s read 2.7 rad/s.
+    """
+    cfg = load_config(Path(__file__).resolve().parents[1] / "config" / "mrm2.toml", ["emulator.settle_s=0.3"])
+    hold_s = 0.008
+    seqs: list[int] = []
+    with Sim(cfg, controller="pd", realtime=True) as sim:
+        loop = sim.loop
+        held = {"at": -1}
+
+        def slow_command(lp: object) -> None:
+            if loop.enabled_cycles == 200 and held["at"] < 0:
+                held["at"] = loop.cycle
+                end = time.perf_counter() + hold_s
+                while time.perf_counter() < end:  # the handler itself is slow: it holds the thread
+                    pass
+
+        loop.commands = slow_command
+        loop.request_enable()
+        states: list[RobotState] = []
+
+        def each(_: object) -> None:
+            seqs.append(loop.bus.seq)
+            states.append(loop.state)
+            if held["at"] > 0 and loop.cycle > held["at"] + 20:
+                loop.stop()
+
+        loop.run(2.0, on_cycle=each)
+    k = held["at"]
+    assert k > 0, "the robot never enabled"
+    assert states[k - 1 :] == [RobotState.ENABLED] * len(states[k - 1 :]), loop.fault_cause
+    jump = seqs[k] - seqs[k - 1]
+    assert jump >= round(hold_s / cfg.loop.period_s), f"the held-up cycle's SYNC advanced by {jump}"
