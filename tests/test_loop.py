@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from support import lockstep_sim
 
 from drivers.protocol import FaultFlag, ModuleState
+from service.clock import LockstepClock, RealtimeClock
 from service.config import load_config
 from service.controllers.params import TrajectoryParams
 from service.daemon import make_configured_controller
@@ -299,39 +300,36 @@ def test_a_remote_controller_and_trajectory_reach_the_cycle_core() -> None:
     assert samples[-1].enabled and samples[-1].signals == {}  # pd's (none), not rbf_robust's
 
 
-def test_a_cycle_held_up_before_its_sync_sends_the_sync_of_the_period_it_is_in() -> None:
-    """Real time: a slow command between the wake-up and the SYNC must not mislabel the SYNC.
+def test_a_cycle_held_up_before_its_sync_moves_to_the_period_it_is_in() -> None:
+    """The estimator divides the counts' change by the periods the SYNC sequence says passed; a
+    SYNC of period k sent in period k + 8 made a joint at 0.3 rad/s read 2.7 rad/s."""
+    clock = RealtimeClock(0.001)
+    clock.start()
+    clock.wait()
+    woke = clock.index
+    end = time.perf_counter() + 0.008  # held up after the wake-up (a slow command, a vCPU stall)
+    while time.perf_counter() < end:
+        pass
+    before = time.perf_counter()
+    clock.catch_up()
+    assert clock.index >= woke + 8
+    assert clock.deadline_s() > before  # the deadline is that period's, not one long gone
+    assert clock.deadline_s() - clock.period_s <= time.perf_counter()
 
-    The estimator divides the counts' change by the periods the SYNC sequence says passed; a
-    SYNC of period k sent in period k + 8 made a joint at 0.3 rad/s read 2.7 rad/s.
-    """
-    cfg = load_config(Path(__file__).resolve().parents[1] / "config" / "mrm2.toml", ["emulator.settle_s=0.3"])
-    hold_s = 0.008
-    seqs: list[int] = []
-    with Sim(cfg, controller="pd", realtime=True) as sim:
+
+def test_the_loop_numbers_its_sync_after_catching_up_with_the_clock() -> None:
+    """Whatever the clock says after catch_up() is the sequence on the wire."""
+
+    class HeldUp(LockstepClock):
+        def catch_up(self) -> None:
+            if self.index == 50:
+                self.index += 7  # as a real-time clock does after a 7-period hold-up
+
+    with lockstep_sim() as sim:
         loop = sim.loop
-        held = {"at": -1}
-
-        def slow_command(lp: object) -> None:
-            if loop.enabled_cycles == 200 and held["at"] < 0:
-                held["at"] = loop.cycle
-                end = time.perf_counter() + hold_s
-                while time.perf_counter() < end:  # the handler itself is slow: it holds the thread
-                    pass
-
-        loop.commands = slow_command
-        loop.request_enable()
-        states: list[RobotState] = []
-
-        def each(_: object) -> None:
+        loop.clock = HeldUp(loop.period_s)
+        seqs = []
+        for _ in range(60):
+            loop.run_once()
             seqs.append(loop.bus.seq)
-            states.append(loop.state)
-            if held["at"] > 0 and loop.cycle > held["at"] + 20:
-                loop.stop()
-
-        loop.run(2.0, on_cycle=each)
-    k = held["at"]
-    assert k > 0, "the robot never enabled"
-    assert states[k - 1 :] == [RobotState.ENABLED] * len(states[k - 1 :]), loop.fault_cause
-    jump = seqs[k] - seqs[k - 1]
-    assert jump >= round(hold_s / cfg.loop.period_s), f"the held-up cycle's SYNC advanced by {jump}"
+    assert seqs[50] - seqs[49] == 8
