@@ -307,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_count,
         default=None,
         metavar="N",
-        help="processes (default: one per controller, ≤ CPUs)",
+        help="processes (default: one per controller, ≤ 2 × CPUs)",
     )
     p.add_argument("--no-report", action="store_true", help="skip the PNG figures")
     p.set_defaults(handler=_lazy("service.cli.experiment", "main"))

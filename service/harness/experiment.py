@@ -63,6 +63,20 @@ def _worker(
     return name, _controller_entry(cfg, name, duration_s, out, lambda s: ticks.put((name, s)))
 
 
+def worker_context() -> mp.context.BaseContext:
+    """Workers forked from a server that imported the simulation once, never copies of this process.
+
+    WHY: this process may hold threads and a pybullet client; a fresh interpreter per worker
+    (spawn) is safe but imports numpy, pybullet, numba and the project again: ~0.9 s of CPU per
+    worker, a tenth of a 36 s run. The fork server is a clean process that imports them once.
+    """
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["service.harness.experiment", "virtual_bus.drive_kernel", "pybullet"])
+    return ctx
+
+
 def run_experiment(
     cfg: MrmConfig,
     controllers: list[str],
@@ -73,9 +87,12 @@ def run_experiment(
     jobs: int | None = None,
 ) -> dict[str, Any]:
     """Every controller on the same trajectory and seed; in `jobs` processes (default: one per
-    controller, at most one per CPU). Each run is deterministic, so the results do not depend on
-    `jobs` (tests/test_experiment.py compares a parallel run with a serial one)."""
-    jobs = min(len(controllers), os.cpu_count() or 1) if jobs is None else max(1, jobs)
+    controller while that is at most twice the CPUs, so every CPU stays busy to the end: three
+    runs on two CPUs finish together at 1.5 runs' time instead of 2). Each run is deterministic,
+    so the results do not depend on `jobs` (tests/test_experiment.py compares a parallel run
+    with a serial one)."""
+    cpus = len(os.sched_getaffinity(0))
+    jobs = min(len(controllers), 2 * cpus) if jobs is None else max(1, jobs)
     results: dict[str, Any] = {
         "config": cfg.model_dump(mode="json"),
         "duration_s": duration_s,
@@ -97,8 +114,7 @@ def run_experiment(
                     cfg, name, duration_s, out, lambda s, t=tasks[name]: progress.advance(t, s)
                 )
         else:
-            # spawn, not fork: each worker starts its own pybullet, never a copy of ours
-            ctx = mp.get_context("spawn")
+            ctx = worker_context()
             with ctx.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
                 ticks = manager.Queue()
                 pending = {pool.submit(_worker, cfg, name, duration_s, out, ticks) for name in controllers}
