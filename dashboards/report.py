@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
+import os
 from collections.abc import Mapping
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -194,6 +197,33 @@ def summary_markdown(results: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+_jobs_traces: Mapping[str, Trace] = {}  # what forked renderers read (set before the fork, never pickled)
+_jobs_dir = Path()
+
+
+def _render(job: tuple[str, int, int]) -> Path:
+    kind, j, number = job
+    if kind == "weights":
+        return fig_weights(_jobs_traces[PROPOSED], j, _jobs_dir, number)
+    fig = {"tracking": fig_tracking, "error": fig_error, "torque": fig_torque}[kind]
+    return fig(_jobs_traces, j, _jobs_dir, number)
+
+
+def _render_all(traces: Mapping[str, Trace], directory: Path, jobs: list[tuple[str, int, int]]) -> list[Path]:
+    """The figures in forked processes, one per CPU: each takes a quarter second of Agg rendering,
+    and they share nothing but the traces, which the children inherit instead of receiving."""
+    global _jobs_traces, _jobs_dir
+    _jobs_traces, _jobs_dir = traces, directory
+    try:
+        cpus = len(os.sched_getaffinity(0))
+        if cpus < 2 or "fork" not in mp.get_all_start_methods():
+            return [_render(job) for job in jobs]
+        with ProcessPoolExecutor(min(cpus, len(jobs)), mp_context=mp.get_context("fork")) as pool:
+            return list(pool.map(_render, jobs))
+    finally:
+        _jobs_traces, _jobs_dir = {}, Path()
+
+
 def write_report(directory: Path) -> list[Path]:
     """Figures 2-9 for joints 1-2 (fig 2/3 tracking, 4/5 error, 6/7 torque, 8/9 weights) + summary.md."""
     results_path = directory / "results.json"
@@ -204,13 +234,14 @@ def write_report(directory: Path) -> list[Path]:
     if not _compare(traces):
         raise ReportError(f"{directory}/traces has neither {PROPOSED}.npz nor {CONVENTIONAL}.npz")
     joints = min(2, min(t.joints for t in _compare(traces)))
-    out: list[Path] = []
-    proposed = traces.get(PROPOSED)
-    out += [fig_tracking(traces, j, directory, 2 + j) for j in range(joints)]
-    out += [fig_error(traces, j, directory, 4 + j) for j in range(joints)]
-    out += [fig_torque(traces, j, directory, 6 + j) for j in range(joints)]
-    if proposed is not None:
-        out += [fig_weights(proposed, j, directory, 8 + j) for j in range(joints)]
+    jobs = [
+        (kind, j, first + j)
+        for kind, first in (("tracking", 2), ("error", 4), ("torque", 6))
+        for j in range(joints)
+    ]
+    if PROPOSED in traces:
+        jobs += [("weights", j, 8 + j) for j in range(joints)]
+    out = _render_all(traces, directory, jobs)
     summary = directory / "summary.md"
     figs = "\n".join(f"- ![{p.stem}]({p.name})" for p in out)
     summary.write_text(summary_markdown(results) + "\n## Figures\n\n" + figs + "\n", encoding="utf-8")
