@@ -308,6 +308,7 @@ class Emulator:
         lost_retry_s, retry_at = 0.0, 0.0
         wall0, sim0 = time.monotonic(), self.now_s
         step_s = self.arm.step_s
+        steps_per_period = max(1, round(self.period_s / step_s))
         last = wall0
         while not stop.is_set():
             if self.time_source is TimeSource.WALL:
@@ -352,9 +353,14 @@ class Emulator:
                     # (or with no timestamp) acts at once.
                     until = min(until, bus_s)
                 lag = (until - wall0) - (self.now_s - sim0)
-                # Catch up step by step: the twins tick (and their watchdogs run) in between.
-                for _ in range(int(lag / step_s)):
-                    self._advance(step_s)
+                # Catch up a period at most per call: the twins tick (and their watchdogs run) at
+                # least once per period, as in lockstep, and a late process catches up at a
+                # quarter of the calls it took step by step.
+                steps = int(lag / step_s)
+                while steps > 0:
+                    chunk = min(steps, steps_per_period)
+                    self._advance(chunk * step_s)
+                    steps -= chunk
             else:
                 msg = self.bus.recv(timeout=0.1)
             if msg is not None:
