@@ -18,12 +18,12 @@ import random
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import can
 from chain import ROOT, Chain, daemon_stats, wait_dashboard
-from procstat import StealWatch
+from procstat import CpuWatch, StealWatch
 
 OUT = ROOT / "out" / "bench_realtime"
 
@@ -37,6 +37,7 @@ class Run:
     storm_sent: int
     status_queries: int
     steal_ms: float = 0.0  # hypervisor steal over all vCPUs while the daemon ran
+    cpu: dict[str, float] = field(default_factory=dict)  # each chain process's share of one CPU
 
 
 def storm(port: int, rate_hz: float, seconds: float) -> None:
@@ -107,7 +108,8 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
                     text=True,
                 )
             )
-        with StealWatch() as steal:
+        pids = {p.name: p.popen.pid for p in chain.procs}
+        with StealWatch() as steal, CpuWatch(pids) as cpu:
             daemon.popen.wait(args.seconds + 120)
         for h in helpers:
             h.wait(60)
@@ -115,7 +117,7 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         published = int(stats.get("telemetry", {}).get("offered", 0))
         prog = wait_dashboard(dash.log, published, 30.0)
         faults = [ln for ln in daemon.log.read_text().splitlines() if ln.startswith("[fault]")]
-        return Run(floor, stats, faults, prog, 0, 0, steal.total_ms)
+        return Run(floor, stats, faults, prog, 0, 0, steal.total_ms, cpu.shares())
     finally:
         for h in helpers:
             if h.poll() is None:
@@ -169,6 +171,7 @@ def main() -> None:
             f"{us(s['latency_p50_s'])} p99 {us(s['latency_p99_s'])} max {us(s['latency_max_s'])} µs | misses "
             f"{s['deadline_misses']} ({s['deadline_miss_fraction']:.3%}) | missing {s['missing_replies']}, "
             f"streak max {s['missing_streak_max']} | faults {len(r.faults)} | steal {r.steal_ms:.0f} ms | "
+            f"CPU {' '.join(f'{name} {share:.0%}' for name, share in r.cpu.items())} | "
             f"tracking {s['tracking_rms_deg']} ° | "
             f"telemetry {tel.get('offered')} offered, dashboard {r.dash.get('samples')} samples, "
             f"{r.dash.get('gaps')} gaps"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from pathlib import Path
 
 PAGE_B = os.sysconf("SC_PAGE_SIZE")
@@ -61,3 +62,50 @@ class StealWatch:
                 self.windows += 1
                 self.total_ms += d * 1e3 / TICK_HZ
             prev = cur
+
+
+class CpuWatch:
+    """Each process's share of one CPU while it runs, from its CPU time sampled every `every_s`.
+
+    WHY: whether the chain fits on one vCPU (`realtime.chain_cpu`) is a sum of these; a process
+    that exits keeps the share it had at its last sample.
+    """
+
+    def __init__(self, pids: dict[str, int], every_s: float = 0.25) -> None:
+        self.every_s = every_s
+        self._pids = pids
+        self._first: dict[str, tuple[float, float]] = {}
+        self._last: dict[str, tuple[float, float]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> CpuWatch:
+        self._sample()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _sample(self) -> None:
+        for name, pid in self._pids.items():
+            try:
+                point = (time.monotonic(), cpu_s(pid))
+            except (FileNotFoundError, ProcessLookupError):
+                continue  # gone: its last sample stands
+            self._first.setdefault(name, point)
+            self._last[name] = point
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):  # the sampler's own pace
+            self._sample()
+
+    def shares(self) -> dict[str, float]:
+        """name → CPU time / wall time over the samples (1.0 = one whole CPU)."""
+        out = {}
+        for name, (t0, c0) in self._first.items():
+            t1, c1 = self._last[name]
+            if t1 > t0:
+                out[name] = (c1 - c0) / (t1 - t0)
+        return out
