@@ -184,14 +184,61 @@ def test_hot_path_agrees_with_the_separate_models() -> None:
         assert limit == pytest.approx(expected_limit, rel=1e-9)
 
 
+def test_the_kernel_is_compiled_and_shares_the_models_newton_constants() -> None:
+    """Without numba the bit-identity test would compare the Python fallback with itself."""
+    from virtual_bus import actuator, drive_kernel
+
+    assert hasattr(drive_step, "py_func"), "drive_step is not a numba dispatcher"
+    assert (drive_kernel._NEWTON_LINEAR_RAD, drive_kernel._NEWTON_MAX_IT) == (
+        actuator._NEWTON_LINEAR_RAD,
+        actuator._NEWTON_MAX_IT,
+    )
+
+
+def test_arm_advance_is_the_python_models_step_by_step() -> None:
+    """Arm.advance (kernel) against the loop it replaced, over ragged durations and brake changes."""
+    truth = load_truth(DEFAULT_TRUTH_PATH)
+    arm, ref = Arm(truth, seed=7), Arm(truth, seed=7)
+    rng = np.random.default_rng(11)
+    dt = ref.step_s
+    states, k, debt = ref.plant.states(), 0, 0.0
+    for call in range(150):
+        brakes = [bool(call % 40 < 5), bool(call % 55 < 3)]
+        arm.set_brakes(brakes)
+        ref.set_brakes(brakes)
+        refs = rng.uniform(-1.5, 1.5, 2).tolist()
+        duration = float(rng.choice([0.0, 1e-4, 2.5e-4, 1e-3, 1.7e-3]))
+        arm.advance(refs, duration)
+        debt += duration  # the old loop: whole steps, the remainder carried over
+        n = int(debt / dt + 1e-6)
+        debt -= n * dt
+        for _ in range(n):
+            torques, limits = [], []
+            for j, act in enumerate(ref.actuators):
+                rotor, link = states[2 * j], states[2 * j + 1]
+                rt, lt, lim = act.forces(k * dt, refs[j], rotor[0], rotor[1], link[0], link[1])
+                torques += [rt, lt]
+                limits.append(lim)
+            states = ref.plant.step(torques, limits)
+            k += 1
+        assert arm.plant.states() == states, f"call {call}"
+    for a, b in zip(arm.actuators, ref.actuators, strict=True):
+        assert (a.current.current_a, a.drive._u, a.last_viscous_motor_nm) == (
+            b.current.current_a,
+            b.drive._u,
+            b.last_viscous_motor_nm,
+        )
+
+
 @pytest.mark.parametrize(
     "friction",
     [
-        {},  # f_q on eq 9's harmonics: the coefficient path
+        {},  # f_q on eq 9's first wave harmonic: the coefficient path
+        {"fq_wave_harmonic": 4.0},  # on eq 9's second wave harmonic (2 ω_w): its c2/s2 terms
         {"fq_wave_harmonic": 3.3, "fq_joint_harmonic": 1.7},  # harmonics of its own: the cos path
         {"enabled": False},
     ],
-    ids=["fq-on-eq9", "fq-own", "friction-off"],
+    ids=["fq-on-eq9", "fq-on-eq9-2nd", "fq-own", "friction-off"],
 )
 def test_compiled_drive_step_is_bit_identical_to_the_python_models(friction: dict[str, object]) -> None:
     """The kernel Arm runs must give exactly the floats of JointActuator.forces, state included."""
@@ -211,7 +258,8 @@ def test_compiled_drive_step_is_bit_identical_to_the_python_models(friction: dic
         x = []
         for _ in range(2):
             q = rng.uniform(-2, 2)
-            x += [GAMMA * q + rng.uniform(-0.05, 0.05), rng.uniform(-300, 300), q, rng.uniform(-3, 3)]
+            # torsions to ±5 mrad: beyond the flexspline's linear limit (1.9 mrad at 60 N·m) as well
+            x += [GAMMA * q + rng.uniform(-0.5, 0.5), rng.uniform(-300, 300), q, rng.uniform(-3, 3)]
         for a, b in zip(ref, twin, strict=True):
             a.brake_engaged = b.brake_engaged = bool(k % 3 == 0)
         expected = [ref[j].forces(t, refs[j], *x[4 * j : 4 * j + 4]) for j in range(2)]
@@ -232,7 +280,7 @@ def test_compiled_drive_step_is_bit_identical_to_the_python_models(friction: dic
                 a.last_link_torque_nm,
                 a.last_viscous_motor_nm,
             )
-        t += 0.0173  # crosses the friction's update interval now and then
+        t += 0.0037  # the friction's slow variation is due every third step or so (every 10 ms)
 
 
 # ---------------------------------------------------------------- friction

@@ -488,7 +488,10 @@ class JointActuator:
         q: float,
         dq: float,
     ) -> tuple[float, float, float]:
-        """(rotor torque, link torque, rotor stick limit), Nm, for the coming physics step."""
+        """(rotor torque, link torque, rotor stick limit), Nm, for the coming physics step.
+
+        The readable reference of `drive_kernel.drive_step`, which Arm runs: change both together
+        (tests/test_physics.py holds them to the same floats)."""
         fr = self.friction
         if t_s >= fr._next_update_s:
             fr.update(t_s)

@@ -129,21 +129,23 @@ class Arm:
         step = self._plant.step
         states = self._states
         k = self._steps
-        for _ in range(n_steps):
-            t = k * dt
-            if t >= kernel.next_update_s:
-                kernel.update_friction(t)
-            i = 0
-            for s in states:  # (θ_m, θ̇_m, q, q̇) per module: position and velocity of each joint
-                x[i] = s[0]
-                x[i + 1] = s[1]
-                i += 2
-            drive_step(params, state, refs_a, x, torques, limits)
-            states = step(torques.tolist(), limits.tolist())
-            k += 1
-        kernel.store()
-        self._states = states
-        self._steps = k
+        try:
+            for _ in range(n_steps):
+                t = k * dt
+                if t >= kernel.next_update_s:
+                    kernel.update_friction(t)
+                i = 0
+                for s in states:  # (θ_m, θ̇_m, q, q̇) per module: position and velocity of each joint
+                    x[i] = s[0]
+                    x[i + 1] = s[1]
+                    i += 2
+                drive_step(params, state, refs_a, x, torques, limits)
+                states = step(torques.tolist(), limits.tolist())
+                k += 1
+        finally:  # the models and the plant stay in step even if pybullet raised mid-way
+            kernel.store()
+            self._states = states
+            self._steps = k
 
     # -- sensors -----------------------------------------------------------------------------
     def encoder_counts(self) -> tuple[list[int], list[int]]:

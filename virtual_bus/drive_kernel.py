@@ -18,17 +18,14 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+# No plain-Python fallback: on numpy scalars the kernel would run 5x slower than the Python models
+# it replaces. Without numba the commands that simulate say which extra installs it (`sim`).
+from numba import njit
 from numpy.typing import NDArray
 
 if TYPE_CHECKING:
     from virtual_bus.actuator import JointActuator
-
-try:
-    from numba import njit
-except ImportError:  # pragma: no cover - numba ships with the `sim` extra; plain Python is the fallback
-
-    def njit(*args: object, **kwargs: object) -> object:  # type: ignore[no-redef]
-        return (lambda f: f) if not args or not callable(args[0]) else args[0]
 
 
 # params columns (constants of a run, plus the friction's slow variation)
@@ -39,15 +36,15 @@ except ImportError:  # pragma: no cover - numba ships with the `sim` extra; plai
     P_DAMPING, P_B_BEARING, P_BRAKE_NM,  # gear, bearing, brake
     P_FRICTION_ON, P_FQ_MODE, P_WC1, P_WS1, P_WC2, P_WS2, P_QC, P_QS,  # f_q on eq 9's harmonics
     P_FQ_WAVE, P_NW, P_PHW, P_FQ_JOINT, P_NQ, P_PHQ,  # f_q on harmonics of its own
-    P_B, P_FC, P_FS, P_FTAU,  # friction now (Friction.update)
+    P_B, P_FC, P_FS, P_FTAU,  # friction now (Friction.update): N·m·s/rad, N·m, N·m, s²/rad²
     P_BRAKE_ON,
     N_PARAMS,
 ) = range(46)  # fmt: skip
 # state columns (what a step changes)
 S_CURRENT_A, S_U, S_U_PREV, S_LINK_NM, S_VISCOUS_NM, N_STATE = range(6)
 
-_NEWTON_LINEAR_RAD = 1e-7  # as in actuator.py
-_NEWTON_MAX_IT = 30
+_NEWTON_LINEAR_RAD = 1e-7  # as in actuator.py (a copy: numba's cache watches this file only;
+_NEWTON_MAX_IT = 30  # tests/test_physics.py checks that the two agree)
 
 
 @njit(cache=True)
@@ -122,10 +119,12 @@ def drive_step(
     state: NDArray[np.float64],
     refs_a: NDArray[np.float64],
     x: NDArray[np.float64],
-    torques: NDArray[np.float64],
-    limits: NDArray[np.float64],
+    torques_nm: NDArray[np.float64],
+    limits_nm: NDArray[np.float64],
 ) -> None:
-    """One physics step of every drive train: torques (rotor, link per module) and rotor stick limits."""
+    """One physics step of every drive train: torques (rotor, link per module) and rotor stick limits.
+
+    `x` holds the plant joints as (θ_m rad, θ̇_m rad/s, q rad, q̇ rad/s) per module."""
     for j in range(params.shape[0]):
         p = params[j]
         s = state[j]
@@ -177,9 +176,9 @@ def drive_step(
             limit = 0.0
         if p[P_BRAKE_ON] != 0.0:
             limit += p[P_BRAKE_NM]
-        torques[2 * j] = motor_nm - tau_gear * a_m - visc
-        torques[2 * j + 1] = link_torque
-        limits[j] = limit
+        torques_nm[2 * j] = motor_nm - tau_gear * a_m - visc
+        torques_nm[2 * j + 1] = link_torque
+        limits_nm[j] = limit
 
 
 class DriveTrains:
@@ -223,7 +222,9 @@ class DriveTrains:
         p[P_B], p[P_FC], p[P_FS], p[P_FTAU] = fr.b, fr.fc, fr.fs, fr.ftau
 
     def load(self, refs_a: Sequence[float]) -> None:
-        """Copy the actuators' state and brake flags in, and hold `refs_a` for the steps to come."""
+        """Copy the actuators' state and brake flags in, and hold `refs_a` for the steps to come.
+
+        WHY at every call: between two `Arm.advance` calls the twins may set a brake."""
         for j, a in enumerate(self._acts):
             s = self.state[j]
             s[S_CURRENT_A] = a.current.current_a
@@ -233,7 +234,8 @@ class DriveTrains:
             self.refs_a[j] = refs_a[j]
 
     def update_friction(self, t_s: float) -> None:
-        """Friction.update for the joints due at t_s (the slow variation), as `forces` does first."""
+        """Friction.update for the joints due at t_s, as `forces` does first: the slow variation
+        stays in Python (every 10 ms), the kernel reads its result from the params."""
         for j, a in enumerate(self._acts):
             fr = a.friction
             if t_s >= fr._next_update_s:
@@ -243,7 +245,8 @@ class DriveTrains:
         self.next_update_s = min(a.friction._next_update_s for a in self._acts)
 
     def store(self) -> None:
-        """Copy what the steps changed back into the actuators."""
+        """Copy what the steps changed back into the actuators: sensors, truth() and the tests
+        read the Python models, never the arrays."""
         for a, s in zip(self._acts, self.state.tolist(), strict=True):
             a.current.current_a = s[S_CURRENT_A]
             a.drive._u = s[S_U]

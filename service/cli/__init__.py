@@ -178,7 +178,13 @@ def _add_faults(p: argparse.ArgumentParser) -> None:
 
 
 # optional dependency → the extra that installs it (pyproject.toml)
-EXTRAS = {"pybullet": "sim", "rerun": "dashboard", "matplotlib": "dashboard", "distributed": "cluster"}
+EXTRAS = {
+    "pybullet": "sim",
+    "numba": "sim",
+    "rerun": "dashboard",
+    "matplotlib": "dashboard",
+    "distributed": "cluster",
+}
 
 
 def with_consoles(body: Callable[[], int]) -> int:
