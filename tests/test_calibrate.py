@@ -265,3 +265,12 @@ def test_an_arm_still_blending_in_when_the_passes_start_is_refused() -> None:
         with pytest.raises(CalibrationAborted, match=r"blending away from the homing pose"):
             follow_plan(sim.loop, plan, sink)
         assert sim.loop.state.value == "disabled" and sink.n < 1000  # stopped at once, not after 15 s
+
+
+def test_the_overlay_pools_the_joints_by_their_uncertainty() -> None:
+    from service.calibration.overlay import _pooled
+
+    assert _pooled([0.0, 1.0], [1.2, 0.5]) == pytest.approx((0.0 / 1.44 + 1.0 / 0.25) / (1 / 1.44 + 1 / 0.25))
+    assert _pooled([5.0, 1.0], [math.inf, 0.5]) == 1.0  # a singular fit counts for nothing
+    assert _pooled([186.0, 120.0], [0.0, 14.0]) == pytest.approx(153.0)  # σ = 0 cannot be weighted
+    assert _pooled([2.0, 4.0], [math.inf, math.inf]) == pytest.approx(3.0)

@@ -95,7 +95,9 @@ def torque_through_gear_nm(
         if np.max(np.abs(nxt - tau), initial=0.0) < 1e-9:
             return nxt
         tau = nxt
-    return tau
+    raise ValueError(
+        "the wave-generator correction did not converge in 200 rounds (torques beyond the model?)"
+    )
 
 
 def speed_points(
@@ -172,6 +174,8 @@ def _at_homing(q_rad: F64, half_sum_nm: F64, gear_ratio: float | None) -> float:
     offset averaged over the ripple, off the homing pose's own value by the ripple's amplitude.
     A fit c + a·cos(2γq) + b·sin(2γq) separates the two; at q = 0 it is c + a. Without the gear
     ratio, with too few bins for three coefficients or under half a period of it, the mean.
+    `q_rad` is the estimator's angle, θ_m/γ from the motor encoder, so 2γq is the ripple's own
+    phase 2θ_m even where the gear twists under load.
     """
     if gear_ratio is None or len(q_rad) < 5:
         return float(np.mean(half_sum_nm))

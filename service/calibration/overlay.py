@@ -29,16 +29,21 @@ def _num(x: float) -> str:
 
 
 def _pooled(values: Sequence[float], sd: Sequence[float]) -> float:
-    """One value from several joints' estimates of it: weighted by 1/σ² (the plain mean if any σ is 0).
+    """One value from several joints' estimates of it, weighted by 1/σ².
 
     WHY: a joint that stick-slips at low speed gives loose friction estimates (joint 1 of the
     emulated arm: b_f ± 1.2 N·m·s/rad against ± 0.5 on joint 2); an equal-weight mean let its
-    worst value move the one nominal every joint's law uses.
+    worst value move the one nominal every joint's law uses. An estimate without a finite σ (a
+    singular fit) counts for nothing; a σ of 0 (f_τ when only the best grid point is inside its
+    profile) cannot be weighted, so the finite estimates are then averaged with equal weights.
     """
-    if any(not math.isfinite(s) or s <= 0.0 for s in sd):
+    finite = [(v, s) for v, s in zip(values, sd, strict=True) if math.isfinite(s)]
+    if not finite:
         return sum(values) / len(values)
-    w = [1.0 / (s * s) for s in sd]
-    return sum(v * wi for v, wi in zip(values, w, strict=True)) / sum(w)
+    if any(s <= 0.0 for _, s in finite):
+        return sum(v for v, _ in finite) / len(finite)
+    w = [1.0 / (s * s) for _, s in finite]
+    return sum(v * wi for (v, _), wi in zip(finite, w, strict=True)) / sum(w)
 
 
 def friction_values(r: JointResult) -> tuple[float, float, float, float]:

@@ -152,8 +152,9 @@ def identify(
     """Per joint: friction at each speed, the eq (19) fit, the torsion zero and the stiffness."""
     tr = sink.trace()
     tau_cmd = tr["tau_cmd_nm"]
-    # each estimate used the torque committed one cycle before (CycleCore.step's tau_prev)
-    tau_w_used = np.vstack([tau_cmd[:1], tau_cmd[:-1]])
+    # each estimate used the torque committed one cycle before (CycleCore.step's tau_prev); the
+    # first enabled cycle's, the zero of the disabled one before it
+    tau_w_used = np.vstack([np.zeros_like(tau_cmd[:1]), tau_cmd[:-1]])
     est = cfg.estimator
     zeros = est.torsion_zeros_rad(len(cfg.modules))
     out = []
