@@ -13,6 +13,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import threading
 from collections.abc import Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -215,8 +216,14 @@ def _render_all(traces: Mapping[str, Trace], directory: Path, jobs: list[tuple[s
     global _jobs_traces, _jobs_dir
     _jobs_traces, _jobs_dir = traces, directory
     try:
-        cpus = len(os.sched_getaffinity(0))
-        if cpus < 2 or "fork" not in mp.get_all_start_methods():
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        # forking a process with other threads running can leave a child on a lock it never gets
+        if (
+            cpus < 2
+            or len(jobs) < 2
+            or threading.active_count() > 1
+            or "fork" not in mp.get_all_start_methods()
+        ):
             return [_render(job) for job in jobs]
         with ProcessPoolExecutor(min(cpus, len(jobs)), mp_context=mp.get_context("fork")) as pool:
             return list(pool.map(_render, jobs))

@@ -91,7 +91,7 @@ def run_experiment(
     runs on two CPUs finish together at 1.5 runs' time instead of 2). Each run is deterministic,
     so the results do not depend on `jobs` (tests/test_experiment.py compares a parallel run
     with a serial one)."""
-    cpus = len(os.sched_getaffinity(0))
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     jobs = min(len(controllers), 2 * cpus) if jobs is None else max(1, jobs)
     results: dict[str, Any] = {
         "config": cfg.model_dump(mode="json"),
