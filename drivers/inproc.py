@@ -85,7 +85,7 @@ class InProcessBus(can.BusABC):
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """BusABC.recv, minus its filter and log calls when a frame is queued and no filter is set."""
-        if self._rx and self._filters is None:
+        if self._rx and self.filters is None:
             return self._rx.popleft()
         if timeout == 0.0 and not self._rx:
             return None

@@ -110,7 +110,8 @@ class TwinCounters:
     stale_commands: int = 0
     clamped_commands: int = 0  # applied, but beyond the limit (OVERCURRENT)
     commands_not_enabled: int = 0  # CURRENT_CMD for this node outside ENABLED
-    ignored_frames: int = 0  # everything not for this node, plus malformed and pre-boot frames
+    ignored_frames: int = 0  # what reached the firmware but was not for it, malformed or pre-boot
+    # (the emulator, like a module's CAN controller, filters out other nodes' CURRENT_CMD first)
     malformed_frames: int = 0  # our identifiers with a bad DLC or undefined value (ProtocolError)
     watchdog_trips: int = 0
     emcy_sent: int = 0
