@@ -251,6 +251,10 @@ class JointBus:
 
         A caller may do work that does not depend on this cycle's FEEDBACK before `collect`."""
         self.drain()
+        self.send_sync(seq)
+
+    def send_sync(self, seq: int | None = None) -> None:
+        """SYNC(seq) now, without draining first: for a caller that drained, then chose `seq`."""
         self._seq = (self._seq + 1) % SEQ_MODULO if seq is None else seq % SEQ_MODULO
         self._sync_sent_s = self._clock()
         self._send(encode_sync(self._seq))

@@ -386,13 +386,14 @@ class ControlLoop:
             approach = self.core.approach
             how = f", blending in over {approach.duration_s:.2f} s" if approach else ""
             self._set_state(RobotState.ENABLED, "enable requested" + how)
+        self.bus.drain()  # first, so a hold-up while draining is caught up with too
         self.clock.catch_up()
         start_s = time.perf_counter()
         # FEEDBACK may come until the window closes; what is left of the period is for compute and commands
         window_end_s = self.clock.deadline_s() - self.period_s + self.feedback_window_s
         if window_end_s == math.inf:  # lockstep over a real bus: a silent module must not hang us
             window_end_s = start_s + LOCKSTEP_FEEDBACK_WAIT_S
-        self.bus.start_cycle(seq=self.clock.index)
+        self.bus.send_sync(seq=self.clock.index)
         # while the modules answer: nothing here needs their FEEDBACK
         plan = self.core.plan(self.bus.seq, self.state is RobotState.ENABLED)
         readout = self.bus.collect(window_end_s)
