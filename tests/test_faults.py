@@ -334,13 +334,14 @@ def hub() -> Iterator[HubThread]:
         yield h
 
 
-def _wall_emulator(port: int, stop: threading.Event) -> tuple[object, threading.Thread]:
+def _wall_emulator(port: int, stop: threading.Event, *overrides: str) -> tuple[object, threading.Thread]:
     """A wall-time emulator in a thread of this process (so the test can read its transitions)."""
     out: list[object] = []
     started = threading.Event()
 
     def run() -> None:
-        cfg = load_config(CFG, ["emulator.settle_s=0.3", f"bus.port={port}", 'emulator.time_source="wall"'])
+        sets = ["emulator.settle_s=0.3", f"bus.port={port}", 'emulator.time_source="wall"', *overrides]
+        cfg = load_config(CFG, sets)
         bus = open_bus(cfg.bus.to_bus_config())
         emu = make_emulator(cfg, bus)
         out.append(emu)
@@ -432,8 +433,13 @@ def test_sigkill_leaves_every_module_unpowered_within_20_ms(hub: HubThread) -> N
 
 
 def test_sigterm_disables_on_the_wire_and_exits_0(hub: HubThread) -> None:
+    """SIGTERM: zero current and DISABLE on the wire, exit 0, no module tripping its watchdog.
+
+    The hub and the emulator are threads of this (unprioritised) test process: on a loaded
+    machine they can hold the daemon's commands 20 ms (one CI run), so the modules' watchdog is
+    200 ms here. The daemon's shutdown still has to reach them well before it."""
     stop = threading.Event()
-    emu, th = _wall_emulator(hub.port, stop)
+    emu, th = _wall_emulator(hub.port, stop, "emulator.watchdog_ms=200")
     proc = _daemon(hub.port)
     try:
         _wait_enabled(emu, 30)

@@ -25,10 +25,19 @@ from service.replay import replay
 from service.rtsched import enter_realtime, leave_realtime
 
 WIRE_LSB_A = 1e-4
-# Tolerant timing: this test is about replay, not the machine. The chain takes real-time
-# priority where it may (as a user starts it): unprioritised on a loaded machine, SYNCs sent
-# milliseconds late make the estimated velocities jump and trip the velocity limit.
-TOLERANT = ["loop.missing_cycles_limit=100", "loop.late_cycles_limit=100", "loop.enable_confirm_s=1.0"]
+# Tolerant timing and velocity limits: this test is about replay, not the machine. The chain takes
+# real-time priority where it may (as a user starts it), and the daemon numbers each SYNC for the
+# period it leaves in (Clock.catch_up). But a hub held up on a loaded machine still delivers a
+# SYNC milliseconds late: the modules latch then, the sequence says a period passed, and the
+# estimated velocity jumps past the 2 rad/s limit (CI, twice in 20 suite runs). Replay computes
+# the same estimates from the same log, so a jump is reproduced, not hidden.
+TOLERANT = [
+    "loop.missing_cycles_limit=100",
+    "loop.late_cycles_limit=100",
+    "loop.enable_confirm_s=1.0",
+    "modules.0.dq_max_rad_s=20",
+    "modules.1.dq_max_rad_s=20",
+]
 
 
 @pytest.fixture
