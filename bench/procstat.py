@@ -6,6 +6,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Self
 
 PAGE_B = os.sysconf("SC_PAGE_SIZE")
 TICK_HZ = os.sysconf("SC_CLK_TCK")
@@ -31,7 +32,32 @@ def steal_ticks() -> list[int]:
     return out
 
 
-class StealWatch:
+class _Sampler:
+    """A thread that calls `sample()` every `every_s` while the `with` block runs."""
+
+    def __init__(self, every_s: float) -> None:
+        self.every_s = every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def sample(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        self.sample()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):  # the sampler's own pace
+            self.sample()
+
+
+class StealWatch(_Sampler):
     """Steal time while it runs, sampled every `every_s`: how much of a run the hypervisor took.
 
     WHY: a vCPU the host does not run freezes whatever is on it, FIFO or not; a run's faults can
@@ -39,32 +65,22 @@ class StealWatch:
     """
 
     def __init__(self, every_s: float = 0.02) -> None:
-        self.every_s = every_s
+        super().__init__(every_s)
         self.total_ms = 0.0
         self.windows = 0  # sampling windows in which some vCPU had steal
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._prev: list[int] | None = None
 
-    def __enter__(self) -> StealWatch:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-
-    def _run(self) -> None:
-        prev = steal_ticks()
-        while not self._stop.wait(self.every_s):  # the sampler's own pace
-            cur = steal_ticks()
-            d = sum(c - p for c, p in zip(cur, prev, strict=True))
+    def sample(self) -> None:
+        cur = steal_ticks()
+        if self._prev is not None:
+            d = sum(c - p for c, p in zip(cur, self._prev, strict=True))
             if d:
                 self.windows += 1
                 self.total_ms += d * 1e3 / TICK_HZ
-            prev = cur
+        self._prev = cur
 
 
-class CpuWatch:
+class CpuWatch(_Sampler):
     """Each process's share of one CPU while it runs, from its CPU time sampled every `every_s`.
 
     WHY: whether the chain fits on one vCPU (`realtime.chain_cpu`) is a sum of these; a process
@@ -72,23 +88,12 @@ class CpuWatch:
     """
 
     def __init__(self, pids: dict[str, int], every_s: float = 0.25) -> None:
-        self.every_s = every_s
+        super().__init__(every_s)
         self._pids = pids
         self._first: dict[str, tuple[float, float]] = {}
         self._last: dict[str, tuple[float, float]] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
 
-    def __enter__(self) -> CpuWatch:
-        self._sample()
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-
-    def _sample(self) -> None:
+    def sample(self) -> None:
         for name, pid in self._pids.items():
             try:
                 point = (time.monotonic(), cpu_s(pid))
@@ -96,10 +101,6 @@ class CpuWatch:
                 continue  # gone: its last sample stands
             self._first.setdefault(name, point)
             self._last[name] = point
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.every_s):  # the sampler's own pace
-            self._sample()
 
     def shares(self) -> dict[str, float]:
         """name → CPU time / wall time over the samples (1.0 = one whole CPU)."""
