@@ -345,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="send each SYNC as soon as the last one was answered (an emulator in sync time only; "
         "a real module needs SYNCs paced in real time, the default)",
     )
+    _add_rt(p)
     p.set_defaults(handler=_lazy("service.cli.check_module", "main"))
 
     p = sub.add_parser(

@@ -14,6 +14,7 @@ from rich.table import Table
 
 from drivers.bus import open_bus
 from drivers.conformance import TINY_FRACTION, CheckResult, Prober, Suite, Verdict
+from service.cli import enter_realtime
 from service.config import load_config
 
 _COLOUR = {Verdict.PASS: "green", Verdict.FAIL: "red", Verdict.SKIP: "yellow"}
@@ -45,6 +46,11 @@ def main(args: argparse.Namespace) -> int:
         console.file.flush()  # a line per check as it ends, also through a pipe
 
     bus = open_bus(cfg.bus.to_bus_config())
+    if not args.fast:  # the prober paces SYNCs like the daemon: its own lateness is not the module's
+        rt = cfg.realtime
+        enter_realtime(
+            "mrm-hil check-module", args.rt_priority, rt.daemon_priority, rt.lock_memory, rt.chain_cpu
+        )
     try:
         results = suite.run(Prober(bus, args.node, period_s=cfg.loop.period_s, paced=not args.fast), show)
     finally:
