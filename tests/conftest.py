@@ -1,14 +1,74 @@
-"""Fixtures the test modules share; plain helpers are in support.py."""
+"""Fixtures the test modules share; plain helpers are in support.py.
+
+Wall-time tests (`@pytest.mark.wall_time`) run the chain against the wall clock on a shared VM,
+where the hypervisor at times takes a vCPU away for 10-100 ms (`/proc/stat` steal; see
+docs/realtime.md). A stall like that is the machine's, not the code's, so such a test is rerun up
+to `WALL_TIME_RERUNS` times. Nothing is hidden: every rerun is listed at the end of the session
+with its error and the steal measured while it ran, and a test that fails every attempt fails.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
+from pathlib import Path
 
 import pytest
 from support import lockstep_sim
 
 from service.harness.lockstep import Sim
 from service.recording import RecordingSink
+
+WALL_TIME_RERUNS = 2
+_STEAL_KEY = pytest.StashKey[float]()
+
+
+def _steal_s() -> float:
+    """Seconds the hypervisor has taken from all CPUs since boot (0 where it is not reported)."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8]) / 100.0  # USER_HZ ticks
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.get_closest_marker("wall_time") is not None:
+            item.add_marker(pytest.mark.flaky(reruns=WALL_TIME_RERUNS))
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    item.stash[_STEAL_KEY] = _steal_s()  # from the fixtures' start: the chain runs from there
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Generator[None, None, None]:
+    try:
+        return (yield)
+    finally:
+        item.stash[_STEAL_KEY] = _steal_s() - item.stash[_STEAL_KEY]
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(
+    item: pytest.Item, call: pytest.CallInfo[None]
+) -> Generator[None, pytest.TestReport, pytest.TestReport]:
+    report = yield
+    if call.when == "call" and _STEAL_KEY in item.stash:
+        report.user_properties.append(("steal_s", item.stash[_STEAL_KEY]))
+    return report
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    reruns = terminalreporter.stats.get("rerun", [])
+    if not reruns:
+        return
+    terminalreporter.section(f"wall-time reruns: {len(reruns)} (the machine's steal during each)")
+    for r in reruns:
+        steal = dict(r.user_properties).get("steal_s", 0.0)
+        lines = str(r.longrepr).strip().splitlines() if r.longrepr else [""]
+        error = next((ln[1:].strip() for ln in lines if ln.startswith("E ")), lines[-1])
+        terminalreporter.line(f"{r.nodeid}: steal {steal * 1e3:.0f} ms: {error[:160]}")
 
 
 @pytest.fixture

@@ -83,6 +83,7 @@ def _ctl(client: Path, *verb: str) -> dict[str, object]:
     return reply
 
 
+@pytest.mark.wall_time
 @pytest.mark.parametrize(
     ("enabled", "telemetry"), [(False, False), (False, True), (True, False), (True, True)]
 )

@@ -207,6 +207,7 @@ def test_on_the_emulator_friction_matches_what_its_rotors_feel_and_the_zero_is_f
         np.testing.assert_allclose(r.friction(v), [p.friction_nm for p in r.points], rtol=0.1)
 
 
+@pytest.mark.wall_time
 def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path: Path) -> None:
     out = tmp_path / "cal" / "calibration.toml"
     speeds = ",".join(map(str, FEW_SPEEDS))

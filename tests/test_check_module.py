@@ -181,8 +181,9 @@ def test_encoder_faults_are_the_hosts_to_find_not_the_modules() -> None:
         assert _failed(_run(emu, p)) == set()
 
 
+@pytest.mark.wall_time
 def test_cli_through_the_hub_passes_writes_json_and_ctrl_c_leaves_the_module_disabled(tmp_path: Path) -> None:
-    with user_chain(tmp_path, rt_priority=0) as port:
+    with user_chain(tmp_path) as port:  # real-time priorities where allowed, as a user starts it
         check = [*CLI, "check-module", "--node", "1", "--allow-motion", "--set", f"bus.port={port}"]
         out = tmp_path / "checks.json"
         r = subprocess.run(

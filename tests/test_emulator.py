@@ -134,6 +134,7 @@ def hub() -> Iterator[HubThread]:
         yield h
 
 
+@pytest.mark.wall_time
 def test_closed_loop_pd_over_the_hub_with_the_emulator_in_another_process(hub: HubThread) -> None:
     ctx = mp.get_context("spawn")
     ready, stop = ctx.Event(), ctx.Event()

@@ -24,13 +24,16 @@ from service.loop import ControlLoop, RobotState
 from service.replay import replay
 from service.rtsched import enter_realtime, leave_realtime
 
+pytestmark = pytest.mark.wall_time
 WIRE_LSB_A = 1e-4
 # Tolerant timing and velocity limits: this test is about replay, not the machine. The chain takes
 # real-time priority where it may (as a user starts it), and the daemon numbers each SYNC for the
 # period it leaves in (Clock.catch_up). But a hub held up on a loaded machine still delivers a
 # SYNC milliseconds late: the modules latch then, the sequence says a period passed, and the
-# estimated velocity jumps past the 2 rad/s limit (CI, twice in 20 suite runs). Replay computes
-# the same estimates from the same log, so a jump is reproduced, not hidden.
+# estimated velocity jumps past the 2 rad/s limit (CI, twice in 20 suite runs), or the chain goes
+# 100 ms without a reply (CI once: the feedback limits are their maximum, 100 cycles, and the
+# modules' watchdog is 1 s here; a longer stall reruns the test, see conftest.py).
+# Replay computes the same estimates from the same log, so a jump is reproduced, not hidden.
 TOLERANT = [
     "loop.missing_cycles_limit=100",
     "loop.late_cycles_limit=100",
@@ -47,7 +50,9 @@ def chain(tmp_path: Path) -> Iterator[int]:
         "drop_feedback:node=1,at=1.5,duration=0.002",
         "delay_feedback:node=2,at=2.0,duration=0.01,delay=0.0012",
     ]
-    with user_chain(tmp_path, "--time", "wall", *(a for f in faults for a in ("--fault", f))) as port:
+    args = ["--time", "wall", "--set", "emulator.watchdog_ms=1000"]
+    args += [a for f in faults for a in ("--fault", f)]
+    with user_chain(tmp_path, *args) as port:
         yield port
 
 
