@@ -17,15 +17,20 @@ import json
 import random
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, Self
 
 import can
 from chain import ROOT, Chain, daemon_stats, wait_dashboard
 from procstat import CpuWatch, StealWatch
+from vcpu_probe import Stall, StallWatch
 
 OUT = ROOT / "out" / "bench_realtime"
+STALL_S = 3e-3  # three periods: what the 3-cycle FEEDBACK rule cannot ride out
+BLAME_WINDOW_S = 0.1  # a fault is logged within this of the stall that caused it
 
 
 @dataclass
@@ -38,6 +43,34 @@ class Run:
     status_queries: int
     steal_ms: float = 0.0  # hypervisor steal over all vCPUs while the daemon ran
     cpu: dict[str, float] = field(default_factory=dict)  # each chain process's share of one CPU
+    stalls: list[Stall] = field(default_factory=list)  # an empty FIFO-90 loop's, per CPU
+    fault_times_s: list[float] = field(default_factory=list)  # CLOCK_MONOTONIC, as the log showed them
+
+
+class FaultStamps:
+    """CLOCK_MONOTONIC of each `[fault]` line as it appears in a log (polled every 5 ms): when a
+    fault happened, to set beside the machine's stalls."""
+
+    def __init__(self, log: Path) -> None:
+        self.log, self.times_s = log, list[float]()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Self:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        with self.log.open() as f:
+            pending = ""
+            while not self._stop.wait(0.005):  # the poll's pace
+                pending += f.read()
+                *lines, pending = pending.split("\n")
+                self.times_s += [time.monotonic() for ln in lines if ln.startswith("[fault]")]
 
 
 def storm(port: int, rate_hz: float, seconds: float) -> None:
@@ -109,7 +142,12 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
                 )
             )
         pids = {p.name: p.popen.pid for p in chain.procs}
-        with StealWatch() as steal, CpuWatch(pids) as cpu:
+        with (
+            StealWatch() as steal,
+            CpuWatch(pids) as cpu,
+            StallWatch(enabled=args.stall_watch) as stalls,
+            FaultStamps(daemon.log) as ft,
+        ):
             daemon.popen.wait(args.seconds + 120)
         for h in helpers:
             h.wait(60)
@@ -117,7 +155,7 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         published = int(stats.get("telemetry", {}).get("offered", 0))
         prog = wait_dashboard(dash.log, published, 30.0)
         faults = [ln for ln in daemon.log.read_text().splitlines() if ln.startswith("[fault]")]
-        return Run(floor, stats, faults, prog, 0, 0, steal.total_ms, cpu.shares())
+        return Run(floor, stats, faults, prog, 0, 0, steal.total_ms, cpu.shares(), stalls.stalls, ft.times_s)
     finally:
         for h in helpers:
             if h.poll() is None:
@@ -141,9 +179,16 @@ def main() -> None:
     ap.add_argument(
         "--set", dest="overrides", action="append", default=[], help="config override for the chain"
     )
+    ap.add_argument(
+        "--no-stall-watch",
+        dest="stall_watch",
+        action="store_false",
+        help="no empty FIFO-90 loop per CPU beside the chain (its wake-ups cost ~1 %% of each CPU)",
+    )
     ap.add_argument("--storm-child", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--status-child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    sys.stdout.reconfigure(line_buffering=True)  # type: ignore[union-attr]  # a line per run as it ends
     if args.storm_child:
         storm(int(args.storm_child[0]), float(args.storm_child[1]), float(args.storm_child[2]))
         return
@@ -176,12 +221,39 @@ def main() -> None:
             f"telemetry {tel.get('offered')} offered, dashboard {r.dash.get('samples')} samples, "
             f"{r.dash.get('gaps')} gaps"
         )
-        for f in r.faults[:2]:
-            print(f"         {f}")
+        long = [st for st in r.stalls if st.length_s >= STALL_S]
+        print(
+            "         machine: not watched (--no-stall-watch)"
+            if not args.stall_watch
+            else f"         machine: {len(long)} stalls ≥ {STALL_S * 1e3:.0f} ms of an empty FIFO-90 loop "
+            f"(longest {max((st.length_s for st in r.stalls), default=0) * 1e3:.1f} ms, "
+            f"{len(r.stalls)} ≥ 1 ms)"
+        )
+        for f, t_s in zip(r.faults[:2], r.fault_times_s, strict=False):
+            near = max(
+                (st for st in r.stalls if t_s - BLAME_WINDOW_S <= st.start_s + st.length_s <= t_s + 0.01),
+                key=lambda st: st.length_s,
+                default=None,
+            )
+            why = (
+                f"a {near.length_s * 1e3:.1f} ms stall of CPU {near.cpu} ended "
+                f"{(t_s - near.start_s - near.length_s) * 1e3:.0f} ms before it was logged"
+                if near
+                else f"no stall ≥ 1 ms in the {BLAME_WINDOW_S * 1e3:.0f} ms before"
+            )
+            print(f"         {f}: {why}" if args.stall_watch else f"         {f}")
     ok = [r for r in runs if r.stats]
     if not ok:
         return
     faults = sum(len(r.faults) for r in ok)
+    stamped = [(t, r) for r in ok for t in r.fault_times_s]
+    blamed = sum(
+        any(
+            st.length_s >= STALL_S and t - BLAME_WINDOW_S <= st.start_s + st.length_s <= t + 0.01
+            for st in r.stalls
+        )
+        for t, r in stamped
+    )
     worst_miss = max(r.stats["deadline_miss_fraction"] for r in ok)
     worst_jit = max(r.stats["jitter_p99_s"] for r in ok)
     worst_ratio = max(r.stats["jitter_p99_s"] / max(r.floor["p99_s"], 1e-9) for r in ok)
@@ -199,6 +271,12 @@ def main() -> None:
             "gaps " + ",".join(str(r.dash.get("gaps")) for r in ok),
         ),
     ]
+    calm = [r for r in ok if not any(st.length_s >= STALL_S for st in r.stalls)]
+    print(
+        f"faults logged within {BLAME_WINDOW_S * 1e3:.0f} ms after a stall ≥ {STALL_S * 1e3:.0f} ms of an "
+        f"empty FIFO-90 loop: {blamed} of {len(stamped)}; runs with no such stall: {len(calm)} of "
+        f"{len(ok)}, of which faulted: {sum(bool(r.faults) for r in calm)}"
+    )
     print("goals over all runs:")
     for name, met, fig in goals:
         print(f"  {'met    ' if met else 'NOT met'}  {name}: {fig}")
