@@ -308,7 +308,6 @@ class Emulator:
         lost_retry_s, retry_at = 0.0, 0.0
         wall0, sim0 = time.monotonic(), self.now_s
         step_s = self.arm.step_s
-        steps_per_period = max(1, round(self.period_s / step_s))
         last = wall0
         while not stop.is_set():
             if self.time_source is TimeSource.WALL:
@@ -352,26 +351,33 @@ class Emulator:
                     # command took effect. Never ahead of now; a frame older than the physics
                     # (or with no timestamp) acts at once.
                     until = min(until, bus_s)
-                lag = (until - wall0) - (self.now_s - sim0)
-                # Catch up a period at most per call: the twins tick (and their watchdogs run) at
-                # least once per period, as in lockstep, and a late process catches up at a
-                # quarter of the calls it took step by step.
-                steps = int(lag / step_s)
-                while steps > 0:
-                    chunk = min(steps, steps_per_period)
-                    self._advance(chunk * step_s)
-                    steps -= chunk
+                self.catch_up((until - wall0) - (self.now_s - sim0))
             else:
                 msg = self.bus.recv(timeout=0.1)
             if msg is not None:
                 self.handle(msg)
-                if self.time_source is TimeSource.WALL and _is_sync(msg):
-                    self._look_ahead()
+                if self.time_source is TimeSource.WALL and is_sync(msg):
+                    self.look_ahead()
             if on_second is not None and time.monotonic() >= next_report:
                 next_report += 1.0
                 on_second(self)
 
-    def _look_ahead(self) -> None:
+    def catch_up(self, lag_s: float) -> None:
+        """Advance the physics by the whole steps it is `lag_s` behind the wall clock.
+
+        A period at most per call into the physics: the twins tick (and their watchdogs run) at
+        least once per period, as in lockstep, and a late process catches up at a quarter of the
+        calls it took step by step.
+        """
+        step_s = self.arm.step_s
+        steps = int(lag_s / step_s)
+        per_period = max(1, round(self.period_s / step_s))
+        while steps > 0:
+            chunk = min(steps, per_period)
+            self._advance(chunk * step_s)
+            steps -= chunk
+
+    def look_ahead(self) -> None:
         """Compute the coming period's physics now, right after answering its SYNC.
 
         WHY: under synchronous actuation (protocol v2) the currents are fixed from one SYNC to the
@@ -391,5 +397,5 @@ class Emulator:
         return self.arm.truth()
 
 
-def _is_sync(msg: can.Message) -> bool:
+def is_sync(msg: can.Message) -> bool:
     return msg.arbitration_id == SYNC_ID and not msg.is_extended_id and len(msg.data) == DLC["SYNC"]
