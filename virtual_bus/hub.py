@@ -46,7 +46,7 @@ import time
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Protocol, TypeVar
 
 from drivers.busload import BusLoadMeter
 from drivers.socketcand import DEFAULT_PORT, unix_socket_path
@@ -118,13 +118,19 @@ class HubStats:
     uptime_s: float = 0.0
 
 
-def _format_ts(t: float) -> bytes:
+def format_ts(t: float) -> bytes:
     return b"%.6f" % t
 
 
 def _reason(text: str) -> bytes:
     """Error reasons are plain words: a `<` or `>` would end the line early for the client."""
     return text.replace("<", "").replace(">", "").encode("ascii", "replace")
+
+
+class Member(Protocol):
+    """What the hub fans frames out to: a TCP/unix client, or a member in this process."""
+
+    def deliver(self, payload: bytes) -> bool: ...
 
 
 class _Client(asyncio.Protocol):
@@ -268,7 +274,7 @@ class _Client(asyncio.Protocol):
             m = _SEND_RE.fullmatch(body)
             if m is not None and self.state != self.NO_BUS:
                 if ts is None:
-                    ts = _format_ts(time.time())
+                    ts = format_ts(time.time())
                 line = self._frame_line(m, ts)
                 if line is not None:
                     frames.append(line)
@@ -283,7 +289,7 @@ class _Client(asyncio.Protocol):
             rest = b""
         self._buf = rest
         if frames:
-            self.hub._fanout(self, frames)
+            self.hub.fanout(self, frames)
             self._spend(len(frames))
 
     def _frame_line(self, m: re.Match[bytes], ts: bytes) -> bytes | None:
@@ -300,7 +306,7 @@ class _Client(asyncio.Protocol):
         if len(data_toks) != dlc:
             self._bad(f"DLC {dlc} but {len(data_toks)} data bytes")
             return None
-        self.hub._meter.add(dlc, extended=extended)
+        self.hub.meter_frame(dlc, extended=extended)
         id_out = b"%08X" % can_id if extended else b"%03X" % can_id
         data_hex = b"".join([_HEX[t] for t in data_toks])
         return b"< frame " + id_out + b" " + ts + b" " + data_hex + b" >"
@@ -337,7 +343,7 @@ class _Client(asyncio.Protocol):
 
     def _reply_error(self, reason: str) -> None:
         if self.transport is not None and not self.closed:
-            self.transport.write(b"< error 0 " + _format_ts(time.time()) + b" " + _reason(reason) + b" >")
+            self.transport.write(b"< error 0 " + format_ts(time.time()) + b" " + _reason(reason) + b" >")
 
     def _bad(self, reason: str) -> None:
         self.hub._bad_lines += 1
@@ -358,7 +364,7 @@ class Hub:
         self._meter = BusLoadMeter(self.config.bitrate_bps)
         self._servers: list[asyncio.AbstractServer] = []
         self._clients: set[_Client] = set()
-        self._raw: dict[_Client, None] = {}  # insertion-ordered set of raw-mode receivers
+        self._raw: dict[Member, None] = {}  # insertion-ordered set of raw-mode receivers
         self._frames_out = 0
         self._bad_lines = 0
         self._clients_total = 0
@@ -459,12 +465,24 @@ class Hub:
         self._clients.discard(c)
         self._raw.pop(c, None)
 
-    def _fanout(self, src: _Client, frames: list[bytes]) -> None:
+    def fanout(self, src: Member, frames: list[bytes]) -> None:
+        """Every raw-mode member but `src` gets the frame lines, in one write each."""
         payload = frames[0] if len(frames) == 1 else b"".join(frames)
         n = len(frames)
         for c in tuple(self._raw):
             if c is not src and c.deliver(payload):
                 self._frames_out += n
+
+    def meter_frame(self, dlc: int, *, extended: bool) -> None:
+        """Count a frame put on the bus (the bus-load figure) by a member."""
+        self._meter.add(dlc, extended=extended)
+
+    def attach(self, member: Member) -> None:
+        """A member in this process (the hosted emulator): it receives the fan-out at once."""
+        self._raw[member] = None
+
+    def detach(self, member: Member) -> None:
+        self._raw.pop(member, None)
 
 
 def _answers(path: Path) -> bool:
@@ -492,9 +510,12 @@ async def _serve(
     ready: Callable[[int], None] | None,
     log: Callable[[str], None],
     quiet_gc: Callable[[], None] | None = None,
+    on_start: Callable[[Hub], Callable[[], None]] | None = None,
+    stop_after_s: float | None = None,
 ) -> HubStats:
     hub = Hub(config)
     await hub.start()
+    on_stop = on_start(hub) if on_start is not None else None
     if quiet_gc is not None:
         quiet_gc()
     loop = asyncio.get_running_loop()
@@ -515,6 +536,8 @@ async def _serve(
         log(f"hub: WARNING: listening on {config.host}: anyone who can reach it can drive the robot")
     if ready is not None:
         ready(hub.port)
+    if stop_after_s is not None:
+        loop.call_later(stop_after_s, stop.set)
     t_prev, busy_prev = time.monotonic(), 0.0
     try:
         while not stop.is_set():
@@ -529,6 +552,8 @@ async def _serve(
     finally:
         for sig in installed:
             loop.remove_signal_handler(sig)
+        if on_stop is not None:
+            on_stop()
         await hub.stop()
     final = hub.stats
     avg = final.bus_time_s / final.uptime_s if final.uptime_s > 0 else 0.0
@@ -543,14 +568,18 @@ def serve(
     ready: Callable[[int], None] | None = None,
     log: Callable[[str], None] = print,
     quiet_gc: Callable[[], None] | None = None,
+    on_start: Callable[[Hub], Callable[[], None]] | None = None,
+    stop_after_s: float | None = None,
 ) -> HubStats:
-    """Run the hub in the foreground until SIGINT/SIGTERM; `log` a status line per interval.
+    """Run the hub in the foreground until SIGINT/SIGTERM (or `stop_after_s`); `log` a status
+    line per interval.
 
     `ready(port)` is called once the port is bound. Returns the final stats. `log` must not block
     (the CLI passes `drivers.console`): the hub's event loop runs it. `quiet_gc` (the CLI passes
-    `service.rtsched.quiet_gc`) runs once the hub is up.
+    `service.rtsched.quiet_gc`) runs once the hub is up. `on_start(hub)` runs on the event loop
+    before `ready` (members in this process attach there) and returns what to call at the stop.
     """
-    return run_event_loop(_serve(config, status_interval_s, ready, log, quiet_gc))
+    return run_event_loop(_serve(config, status_interval_s, ready, log, quiet_gc, on_start, stop_after_s))
 
 
 def run_event_loop(main: Coroutine[Any, Any, T]) -> T:
