@@ -270,6 +270,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--duration", type=_positive_seconds, default=None, help="stop after this many wall seconds"
     )
+    p.add_argument(
+        "--serve-bus",
+        action="store_true",
+        help="also serve the userspace bus (as `mrm-hil bus` would, on the config's [bus]): the hub and "
+        "the modules in one process, two processes in the chain instead of three; wall time",
+    )
+    p.add_argument(
+        "--status-interval",
+        type=_positive_seconds,
+        default=1.0,
+        metavar="S",
+        help="with --serve-bus: the hub's status line period (1 s)",
+    )
     p.set_defaults(handler=_lazy("service.cli.emulate", "main"))
 
     p = sub.add_parser("run", help="run the control daemon on the configured bus")

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import signal
+import sys
 import threading
 from collections.abc import Callable
 from types import FrameType
@@ -14,11 +16,13 @@ import can
 from drivers.bus import BusOpenError, open_bus
 from drivers.console import console
 from service.cli import enter_realtime
-from service.config import load_config
+from service.config import MrmConfig, load_config
 from service.harness.lockstep import configured_faults, make_emulator
 from service.rtsched import quiet_gc
 from virtual_bus.arm import load_truth
 from virtual_bus.emulator import Emulator
+from virtual_bus.hosted import HostedEmulator
+from virtual_bus.hub import Hub, HubConfig, serve
 
 
 def _status(emu: Emulator) -> None:
@@ -40,10 +44,19 @@ def main(args: argparse.Namespace) -> int:
         overrides.append(f'emulator.time_source="{args.time_source}"')
     if args.nodes is not None:
         overrides.append(f"emulator.nodes={args.nodes}")
+    if args.serve_bus:
+        if args.time_source not in (None, "wall"):
+            console(sys.stderr).print(
+                "mrm-hil emulate: --serve-bus runs the modules in wall time, not --time sync"
+            )
+            return 2
+        overrides.append('emulator.time_source="wall"')
     cfg = load_config(args.config, overrides)
     cfg.emulator.faults.extend(args.faults)
     configured_faults(cfg)  # a bad --fault stops here, before the bus is opened
     load_truth(cfg.path(cfg.emulator.truth))  # and so does a truth file naming a missing URDF
+    if args.serve_bus:
+        return _serve_bus(cfg, args)
     rt = cfg.realtime
     enter_realtime("mrm-hil emulate", args.rt_priority, rt.emulator_priority, rt.lock_memory, rt.chain_cpu)
     bus = open_bus(cfg.bus.to_bus_config())
@@ -103,3 +116,57 @@ def _reconnect(old: can.BusABC, reopen: Callable[[], can.BusABC | None], stop: t
             return bus
         backoff_s = min(2 * backoff_s, 3.2)
     return old
+
+
+def _serve_bus(cfg: MrmConfig, args: argparse.Namespace) -> int:
+    """The hub and the modules in this one process (virtual_bus.hosted): the chain's two-process layout."""
+    b = cfg.bus
+    if b.interface != "mrm_socketcand":
+        console(sys.stderr).print(
+            f"mrm-hil emulate: --serve-bus serves the userspace bus (bus.interface mrm_socketcand), "
+            f"but the config's bus is {b.interface}:{b.channel}"
+        )
+        return 2
+    config = HubConfig(host=b.host, port=b.port, channel=b.channel, bitrate_bps=b.bitrate_bps)
+    try:
+        config.check()
+    except ValueError as exc:  # a non-loopback host (mrm-hil bus --allow-remote is for that)
+        console(sys.stderr).print(f"mrm-hil emulate: {exc}")
+        return 2
+    rt = cfg.realtime
+    priority = max(rt.bus_priority, rt.emulator_priority)  # one thread does the hub's work too
+    enter_realtime("mrm-hil emulate", args.rt_priority, priority, rt.lock_memory, rt.chain_cpu)
+    emu = make_emulator(cfg, None)
+    out = console()
+
+    def start(hub: Hub) -> Callable[[], None]:
+        hosted = HostedEmulator(hub, emu)
+        emu.boot()
+        loop = asyncio.get_running_loop()
+
+        def every_second() -> None:
+            if not hosted.closed:
+                _status(emu)
+                loop.call_later(1.0, every_second)
+
+        loop.call_later(1.0, every_second)
+        out.print(
+            f"mrm-hil emulate: nodes {[m.node for m in emu.modules]} on the bus it serves "
+            f"({b.host}:{hub.port}, channel {b.channel}), time wall, seed {cfg.emulator.seed}"
+        )
+        return hosted.shutdown
+
+    try:
+        serve(
+            config,
+            status_interval_s=args.status_interval,
+            log=out.print,
+            ready=lambda port: out.print(f"mrm-hil bus: listening on {b.host}:{port}"),
+            quiet_gc=quiet_gc,
+            on_start=start,
+            stop_after_s=args.duration,
+        )
+    finally:
+        emu.arm.close()
+        out.close()
+    return 0

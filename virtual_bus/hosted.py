@@ -1,0 +1,137 @@
+"""The emulator inside the hub's event loop: `mrm-hil emulate --serve-bus`, two processes, not three.
+
+WHY: in the three-process chain a SYNC crosses four process hops before its FEEDBACK is back
+(daemon → hub → emulator → hub → daemon), each a wake-up of a Python process on a loaded vCPU.
+Here the modules hear a frame in the same call in which the hub read it, and their replies go
+straight into the hub's fan-out: two hops, one process fewer to be held up, no GIL shared
+between threads (everything runs on the event loop's thread). Other hosts and tools still join
+over TCP as before; the modules behave exactly as in `emulate --time wall`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Sequence
+
+import can
+
+from virtual_bus.emulator import STALL_S, Emulator, is_sync
+from virtual_bus.hub import Hub, format_ts
+
+
+class HostedEmulator:
+    """A member of the hub (it receives the fan-out like a raw-mode client) and the emulator's bus.
+
+    Frames from the hub act at the time the hub read them; between frames a timer steps the
+    physics in wall time, as `Emulator.run` does in `wall` mode. Except after this process was
+    held up (its timer overdue): the frames that waited in the socket meanwhile were sent during
+    the hold-up, at times nobody recorded, so they act from where the physics stopped, each SYNC
+    a period after the last. Catching up first would run the modules on without the commands the
+    host did send, and trip their watchdogs on this process's stall (the three-process chain
+    knows each frame's time from the hub's timestamp; here the hub stalled with us).
+    """
+
+    def __init__(self, hub: Hub, emulator: Emulator) -> None:
+        self.hub, self.emulator = hub, emulator
+        self.closed = False  # what Hub asks of a member
+        self._loop = asyncio.get_running_loop()
+        self._wall0, self._sim0 = time.monotonic(), emulator.now_s
+        self._timer: asyncio.TimerHandle | None = None
+        self._due_s = 0.0
+        self._look_ahead_due = False
+        self._deferred = False  # a held-up timer let the socket be read before catching up
+        emulator.bus = self  # type: ignore[assignment]  # its sends come back here
+        hub.attach(self)
+        self._arm_timer()
+
+    # -- the hub's side --------------------------------------------------------------
+    def deliver(self, payload: bytes) -> bool:
+        """Frames the hub fans out: `< frame ID ts DATA >` lines, as a TCP member would read them."""
+        for line in payload.split(b">"):
+            fields = line.split()
+            if len(fields) < 4 or fields[1] != b"frame":
+                continue
+            id_tok, data_hex = fields[2], fields[4] if len(fields) > 4 else b""
+            msg = can.Message(
+                arbitration_id=int(id_tok, 16),
+                is_extended_id=len(id_tok) == 8,
+                data=bytes.fromhex(data_hex.decode()),
+            )
+            self._on_frame(msg)
+        return True
+
+    def drop(self) -> None:  # the hub never drops its own process's modules
+        pass
+
+    # -- the emulator's bus ------------------------------------------------------------
+    def send_frames(self, frames: Sequence[tuple[int, bytes]]) -> None:
+        ts = format_ts(time.time())
+        lines = []
+        for arbitration_id, data in frames:
+            self.hub.meter_frame(len(data), extended=False)
+            lines.append(b"< frame %03X %s %s >" % (arbitration_id, ts, data.hex().upper().encode()))
+        self.hub.fanout(self, lines)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.send_frames([(msg.arbitration_id, bytes(msg.data))])
+
+    def shutdown(self) -> None:
+        self.closed = True
+        if self._timer is not None:
+            self._timer.cancel()
+        self.hub.detach(self)
+
+    # -- time ------------------------------------------------------------------------
+    def _catch_up(self) -> None:
+        emu = self.emulator
+        emu.catch_up((time.monotonic() - self._wall0) - (emu.now_s - self._sim0))
+
+    def _on_frame(self, msg: can.Message) -> None:
+        if self._look_ahead_due:  # a frame behind a SYNC in the same read: that period first
+            self._after_sync()
+        if time.monotonic() - self._due_s <= STALL_S:  # not held up: the frame acts now
+            self._catch_up()
+        self.emulator.handle(msg)
+        if is_sync(msg):
+            # the period's physics once the hub has passed the SYNC on to everyone else
+            self._look_ahead_due = True
+            self._loop.call_soon(self._after_sync)
+        self._arm_timer()
+
+    def _after_sync(self) -> None:
+        if self._look_ahead_due and not self.closed:
+            self._look_ahead_due = False
+            self.emulator.look_ahead()
+            self._arm_timer()
+
+    def _arm_timer(self) -> None:
+        """Wake when the next physics step is due, unless a frame comes first.
+
+        Rounded up to whole milliseconds: uvloop's timers have that resolution, and a shorter
+        delay fired at once, before the step was due, again and again (a busy loop). Between
+        SYNCs nothing needs a finer clock: `catch_up` takes every step that is due at once.
+        """
+        if self._timer is not None:
+            self._timer.cancel()
+        emu = self.emulator
+        self._due_s = self._wall0 + (emu.now_s - self._sim0) + emu.arm.step_s
+        delay_ms = math.ceil(max(self._due_s - time.monotonic(), 0.0) * 1e3)
+        self._timer = self._loop.call_later(delay_ms / 1e3, self._tick)
+
+    def _tick(self) -> None:
+        if self.closed:
+            return
+        late_s = time.monotonic() - self._due_s
+        if late_s > STALL_S and not self._deferred:
+            # Held up (the host's FEEDBACK may be late too). The event loop runs its timers
+            # before it reads the sockets: let it read what waited there first.
+            self.emulator.stats.stalls += 1
+            self.emulator.stats.max_gap_s = max(self.emulator.stats.max_gap_s, late_s)
+            self._deferred = True
+            self._timer = self._loop.call_later(0.0, self._tick)
+            return
+        self._deferred = False
+        self._catch_up()
+        self._arm_timer()
