@@ -121,8 +121,9 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
     chain = Chain(OUT / f"run-{i:02d}", list(args.overrides))
     helpers: list[subprocess.Popen[str]] = []
     try:
-        chain.start_bus()
-        chain.start_emulator()
+        if not args.serve_bus:
+            chain.start_bus()
+        chain.start_emulator(serve_bus=args.serve_bus)
         dash = chain.start_dashboard(chain.out / "hil.rrd")
         floor = chain.floor(args.floor_s)
         daemon = chain.start_daemon(args.seconds)
@@ -185,6 +186,11 @@ def main() -> None:
         action="store_false",
         help="no empty FIFO-90 loop per CPU beside the chain (its wake-ups cost ~1 %% of each CPU)",
     )
+    ap.add_argument(
+        "--serve-bus",
+        action="store_true",
+        help="two processes: `emulate --serve-bus` instead of `bus` + `emulate --time wall`",
+    )
     ap.add_argument("--storm-child", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--status-child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -197,10 +203,8 @@ def main() -> None:
         return
     extra = f", storm {args.storm_hz:g} Hz" if args.storm_hz else ""
     extra += f", status queries {args.status_hz:g}/s" if args.status_hz else ""
-    print(
-        f"{args.runs} × {args.seconds:g} s: bus + emulate --time wall + dashboard --save"
-        f" + run --telemetry{extra}"
-    )
+    chain = "emulate --serve-bus" if args.serve_bus else "bus + emulate --time wall"
+    print(f"{args.runs} × {args.seconds:g} s: {chain} + dashboard --save + run --telemetry{extra}")
     runs: list[Run] = []
     for i in range(1, args.runs + 1):
         r = one_run(i, args)

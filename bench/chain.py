@@ -81,9 +81,12 @@ class Chain:
         wait_port(self.bus_port, 20.0)
         return proc
 
-    def start_emulator(self) -> Proc:
-        proc = self.start("emulate", ["emulate", "--time", "wall", *self.sets])
+    def start_emulator(self, *, serve_bus: bool = False) -> Proc:
+        """`emulate --time wall`; with `serve_bus`, `emulate --serve-bus` (no `bus` process then)."""
+        proc = self.start("emulate", ["emulate", "--serve-bus" if serve_bus else "--time=wall", *self.sets])
         wait_log(proc.log, "mrm-hil emulate: nodes", 30.0)
+        if serve_bus:
+            wait_port(self.bus_port, 20.0)
         return proc
 
     def start_dashboard(self, rrd: Path) -> Proc:
