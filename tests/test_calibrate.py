@@ -26,7 +26,7 @@ from service.calibration.identify import (
     torsion_zero_rad,
     zero_and_stiffness,
 )
-from service.calibration.plan import CalibrationPlan, Move, move
+from service.calibration.plan import CalibrationPlan, Move, Pass, move
 from service.calibration.run import CalibrationAborted, follow_plan, identify, plan_for, start_plan
 from service.config import load_config
 from service.daemon import plant_model
@@ -94,6 +94,36 @@ def test_synthetic_passes_give_back_friction_and_the_zero_error() -> None:
     np.testing.assert_allclose([p.friction_nm for p in points], eq19(np.array(FEW_SPEEDS), *truth), atol=0.02)
     zero, _ = torsion_zero_rad(points, zero_used, k_f0, c_f, tau)
     assert zero == pytest.approx(zero_true, abs=1e-7)
+
+
+def test_a_pass_whose_speed_ripples_reads_the_friction_its_rotor_felt_on_average_in_time() -> None:
+    """The joint slows where friction is high (position-dependent friction, a closed loop that
+    does not hold the speed exactly): the friction is the pass's time average, not its average
+    over positions, which weights the fast, low-friction stretches more."""
+    kappa, v0, ripple = 60.0, 0.6, 0.3
+    f0, f1 = 3.6, 0.6  # friction f(q) = f0 + f1 sin(κq), highest where the speed is lowest
+
+    def one_pass(direction: int, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        q, qs, ts = -0.1 * direction, [], []
+        t = t0
+        while direction * q < 0.1:
+            qs.append(q)
+            ts.append(t)
+            q += direction * v0 * (1.0 - ripple * math.sin(kappa * q)) * 1e-3
+            t += 1e-3
+        return np.array(ts), np.array(qs)
+
+    tf, qf = one_pass(1, 0.0)
+    tb, qb = one_pass(-1, tf[-1] + 1.0)
+    t, q = np.concatenate([tf, tb]), np.concatenate([qf, qb])
+    direction = np.concatenate([np.ones_like(tf), -np.ones_like(tb)])
+    y = direction * (f0 + f1 * np.sin(kappa * q))
+    passes = [Pass(0, 0, 1, tf[0], tf[-1]), Pass(0, 0, -1, tb[0], tb[-1])]
+    (point,) = speed_points(passes, t, q, y)
+    trimmed = (t >= tf[0] + 0.05) & (t <= tf[-1] - 0.05)
+    felt = float(np.mean(f0 + f1 * np.sin(kappa * q[trimmed])))  # in time, over the forward pass
+    assert felt - f0 > 0.05  # the time average is above the positions' one
+    assert point.friction_nm == pytest.approx(felt, abs=0.01)
 
 
 @pytest.mark.parametrize("phase", [0.0, 1.1, 2.6])

@@ -145,15 +145,17 @@ def speed_points(
             raise ValueError(f"speed {k}: the two passes share no position")
         fwd = np.array([np.mean(binned[1][b]) for b in common])
         bwd = np.array([np.mean(binned[-1][b]) for b in common])
+        dwell = _dwell_weights([len(binned[1][b]) for b in common], [len(binned[-1][b]) for b in common])
         centres = (np.array(common) + 0.5) * bin_rad
         near = np.abs(centres) <= homing_rad
         half_diff = 0.5 * (fwd - bwd)
         half_sum = 0.5 * (fwd + bwd)
+        friction = float(np.sum(dwell * half_diff))
         out.append(
             SpeedPoint(
                 speed_rad_s=float(np.mean(speeds)),
-                friction_nm=float(np.mean(half_diff)),
-                friction_sd_nm=float(np.std(half_diff)),
+                friction_nm=friction,
+                friction_sd_nm=float(np.sqrt(np.sum(dwell * (half_diff - friction) ** 2))),
                 residual_nm=_at_homing(centres[near], half_sum[near], gear_ratio) if near.any() else math.nan,
                 residual_positions=int(near.sum()),
                 pose=pose,
@@ -161,6 +163,23 @@ def speed_points(
             )
         )
     return out
+
+
+def _dwell_weights(fwd_samples: Sequence[int], bwd_samples: Sequence[int]) -> F64:
+    """Each position bin's share of the time the two passes spent in the common bins.
+
+    WHY: the friction a pass feels is its time average (over a pass the motor's torque balances
+    friction on average in time: ∫ J q̈ dt = J Δq̇ ≈ 0), and no closed loop holds the speed
+    exactly: the joint slows where friction is high and hurries where it is low. Bins weighted
+    equally weight by position, i.e. by speed, and read the slow, high-friction stretches too
+    little (joint 1 at 0.6 rad/s, ±0.2 rad/s of speed ripple: 3.39 N·m against the 3.75 its
+    rotor felt). The half difference is still taken bin by bin, so what the torque estimate gets
+    wrong at a position cancels as before; the two passes' dwell shares are averaged so it does.
+    """
+    f = np.asarray(fwd_samples, dtype=float)
+    b = np.asarray(bwd_samples, dtype=float)
+    w: F64 = 0.5 * (f / f.sum() + b / b.sum())
+    return w
 
 
 WAVE_HARMONIC_PER_MOTOR_RAD = 2.0  # eq 9's ω_w: the wave generator bends the flexspline twice a turn
