@@ -28,7 +28,7 @@ from drivers.codec import (
     encode_nmt,
     encode_sync,
 )
-from drivers.protocol import FaultFlag, ModuleState, NmtCommand
+from drivers.protocol import FEEDBACK_BASE, SYNC_ID, FaultFlag, ModuleState, NmtCommand
 from service.config import load_config
 from service.harness.lockstep import make_emulator
 from virtual_bus.emulator import Emulator
@@ -124,6 +124,26 @@ def test_a_host_over_tcp_gets_announce_and_each_syncs_feedback(hosted: Hosted) -
         bus.shutdown()
 
 
+def test_every_member_sees_a_sync_before_the_modules_reply_to_it(hosted: Hosted) -> None:
+    """The modules answer inside the hub's fan-out of the SYNC; a tool on the bus must still see
+    the SYNC first, as on a wire (the hub's one order)."""
+    host, tool = _joined(hosted.port), _joined(hosted.port)
+    try:
+        while tool.recv(timeout=0.05) is not None:  # the ANNOUNCEs of the host's IDENTIFY
+            pass
+        _send(host, encode_sync(41))
+        seen: list[int] = []
+        deadline = time.monotonic() + 5
+        while len(seen) < 3 and time.monotonic() < deadline:
+            msg = tool.recv(timeout=0.05)
+            if msg is not None and msg.arbitration_id in (SYNC_ID, FEEDBACK_BASE + 1, FEEDBACK_BASE + 2):
+                seen.append(msg.arbitration_id)
+        assert seen[:1] == [SYNC_ID] and sorted(seen[1:3]) == [FEEDBACK_BASE + 1, FEEDBACK_BASE + 2], seen
+    finally:
+        host.shutdown()
+        tool.shutdown()
+
+
 def _commanding_host(port: int, cycles: int) -> None:
     """Another process (as a host is): join, ENABLE both modules, SYNC and a zero command for
     each at 1 kHz, DISABLE. In this test's process it would share the GIL with the hub it tests."""
@@ -161,8 +181,10 @@ def test_a_hold_up_of_the_process_does_not_trip_the_watchdogs_of_a_host_that_kep
         enabled_at = emu.stats.frames_in
         wait_until(lambda: emu.stats.frames_in >= enabled_at + 150, 10, "50 cycles enabled")
         hosted.loop.call_soon_threadsafe(time.sleep, 0.05)  # the hold-up, in the hub's thread
+        held_at = emu.stats.frames_in
         host.join(60)
         assert host.exitcode == 0
+        assert emu.stats.frames_in > held_at + 150  # the host commanded on after the hold-up
         assert emu.stats.stalls >= 1  # the hosted emulator saw its hold-up
         trips = [tr for tr in emu.transitions if tr.faults & FaultFlag.WATCHDOG]
         assert trips == [], trips
@@ -170,6 +192,7 @@ def test_a_hold_up_of_the_process_does_not_trip_the_watchdogs_of_a_host_that_kep
     finally:
         if host.is_alive():
             host.kill()
+            host.join(10)
 
 
 def test_serve_bus_refuses_what_it_cannot_serve() -> None:
@@ -213,7 +236,11 @@ def test_the_daemon_drives_the_two_process_chain(tmp_path: Path) -> None:
         assert "disabled → enabled" in out and "[fault]" not in out, out
     finally:
         emu.terminate()
-        emu.wait(20)
+        try:
+            emu.wait(20)
+        except subprocess.TimeoutExpired:
+            emu.kill()
+            raise
     text = log.read_text()
     assert "1:ENABLED 2:ENABLED" in text, text[-2000:]
     assert "hub: stopped" in text

@@ -20,6 +20,8 @@ import can
 from virtual_bus.emulator import STALL_S, Emulator, is_sync
 from virtual_bus.hub import Hub, format_ts
 
+MAX_CATCH_UP_S = 0.01  # physics per timer callback after a hold-up (~2 ms of CPU)
+
 
 class HostedEmulator:
     """A member of the hub (it receives the fan-out like a raw-mode client) and the emulator's bus.
@@ -42,6 +44,7 @@ class HostedEmulator:
         self._due_s = 0.0
         self._look_ahead_due = False
         self._deferred = False  # a held-up timer let the socket be read before catching up
+        self._in_hold_up = False
         emulator.bus = self  # type: ignore[assignment]  # its sends come back here
         hub.attach(self)
         self._arm_timer()
@@ -84,14 +87,26 @@ class HostedEmulator:
         self.hub.detach(self)
 
     # -- time ------------------------------------------------------------------------
-    def _catch_up(self) -> None:
+    def _catch_up(self, limit_s: float = math.inf) -> None:
         emu = self.emulator
-        emu.catch_up((time.monotonic() - self._wall0) - (emu.now_s - self._sim0))
+        emu.catch_up(min((time.monotonic() - self._wall0) - (emu.now_s - self._sim0), limit_s))
+
+    def _held_up(self, late_s: float) -> None:
+        """Count a hold-up of this process once, however many frames and timers see it."""
+        stats = self.emulator.stats
+        if not self._in_hold_up:
+            self._in_hold_up = True
+            stats.stalls += 1
+        stats.max_gap_s = max(stats.max_gap_s, late_s)
 
     def _on_frame(self, msg: can.Message) -> None:
         if self._look_ahead_due:  # a frame behind a SYNC in the same read: that period first
             self._after_sync()
-        if time.monotonic() - self._due_s <= STALL_S:  # not held up: the frame acts now
+        late_s = time.monotonic() - self._due_s
+        if late_s > STALL_S:  # it waited in the socket: it acts from where the physics stopped
+            self._held_up(late_s)
+        else:
+            self._in_hold_up = False
             self._catch_up()
         self.emulator.handle(msg)
         if is_sync(msg):
@@ -103,8 +118,10 @@ class HostedEmulator:
     def _after_sync(self) -> None:
         if self._look_ahead_due and not self.closed:
             self._look_ahead_due = False
-            self.emulator.look_ahead()
-            self._arm_timer()
+            try:
+                self.emulator.look_ahead()
+            finally:
+                self._arm_timer()
 
     def _arm_timer(self) -> None:
         """Wake when the next physics step is due, unless a frame comes first.
@@ -124,14 +141,19 @@ class HostedEmulator:
         if self.closed:
             return
         late_s = time.monotonic() - self._due_s
-        if late_s > STALL_S and not self._deferred:
-            # Held up (the host's FEEDBACK may be late too). The event loop runs its timers
-            # before it reads the sockets: let it read what waited there first.
-            self.emulator.stats.stalls += 1
-            self.emulator.stats.max_gap_s = max(self.emulator.stats.max_gap_s, late_s)
-            self._deferred = True
-            self._timer = self._loop.call_later(0.0, self._tick)
-            return
+        if late_s > STALL_S:
+            self._held_up(late_s)
+            if not self._deferred:
+                # Whatever waited in the sockets meanwhile must act first (`_on_frame`): give the
+                # event loop one more pass to read it, whichever of timers and sockets it serves first.
+                self._deferred = True
+                self._timer = self._loop.call_later(0.0, self._tick)
+                return
+        else:
+            self._in_hold_up = False
         self._deferred = False
-        self._catch_up()
-        self._arm_timer()
+        try:
+            # a long lag a slice at a time: the hub's other members are served in between
+            self._catch_up(MAX_CATCH_UP_S)
+        finally:
+            self._arm_timer()

@@ -35,6 +35,7 @@ Bus load: every frame is counted once with its worst-case stuffed length (driver
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import itertools
 import os
@@ -365,6 +366,8 @@ class Hub:
         self._servers: list[asyncio.AbstractServer] = []
         self._clients: set[_Client] = set()
         self._raw: dict[Member, None] = {}  # insertion-ordered set of raw-mode receivers
+        self._fanout_queue: collections.deque[tuple[Member, list[bytes]]] = collections.deque()
+        self._fanning = False
         self._frames_out = 0
         self._bad_lines = 0
         self._clients_total = 0
@@ -466,12 +469,25 @@ class Hub:
         self._raw.pop(c, None)
 
     def fanout(self, src: Member, frames: list[bytes]) -> None:
-        """Every raw-mode member but `src` gets the frame lines, in one write each."""
-        payload = frames[0] if len(frames) == 1 else b"".join(frames)
-        n = len(frames)
-        for c in tuple(self._raw):
-            if c is not src and c.deliver(payload):
-                self._frames_out += n
+        """Every raw-mode member but `src` gets the frame lines, in one write each.
+
+        A member in this process answers inside `deliver` (the hosted modules reply to a SYNC
+        there): its frames wait until every member has this one, so all see one order.
+        """
+        self._fanout_queue.append((src, frames))
+        if self._fanning:
+            return
+        self._fanning = True
+        try:
+            while self._fanout_queue:
+                src, frames = self._fanout_queue.popleft()
+                payload = frames[0] if len(frames) == 1 else b"".join(frames)
+                n = len(frames)
+                for c in tuple(self._raw):
+                    if c is not src and c.deliver(payload):
+                        self._frames_out += n
+        finally:
+            self._fanning = False
 
     def meter_frame(self, dlc: int, *, extended: bool) -> None:
         """Count a frame put on the bus (the bus-load figure) by a member."""
@@ -515,7 +531,7 @@ async def _serve(
 ) -> HubStats:
     hub = Hub(config)
     await hub.start()
-    on_stop = on_start(hub) if on_start is not None else None
+    on_stop: Callable[[], None] | None = None
     if quiet_gc is not None:
         quiet_gc()
     loop = asyncio.get_running_loop()
@@ -527,19 +543,21 @@ async def _serve(
             installed.append(sig)
         except (ValueError, RuntimeError, NotImplementedError):  # not the main thread
             pass
-    where = f"tcp {config.host}:{hub.port}" + (f" and {hub.unix_path}" if hub.unix_path else "")
-    log(
-        f"hub: socketcand raw mode on {where}, channel {config.channel} (bus load at {config.bitrate_bps}"
-        f" bit/s); joins: {config.join.describe()}; Ctrl-C to stop"
-    )
-    if config.host not in _LOOPBACK:
-        log(f"hub: WARNING: listening on {config.host}: anyone who can reach it can drive the robot")
-    if ready is not None:
-        ready(hub.port)
-    if stop_after_s is not None:
-        loop.call_later(stop_after_s, stop.set)
-    t_prev, busy_prev = time.monotonic(), 0.0
     try:
+        if on_start is not None:
+            on_stop = on_start(hub)
+        where = f"tcp {config.host}:{hub.port}" + (f" and {hub.unix_path}" if hub.unix_path else "")
+        log(
+            f"hub: socketcand raw mode on {where}, channel {config.channel} (bus load at "
+            f"{config.bitrate_bps} bit/s); joins: {config.join.describe()}; Ctrl-C to stop"
+        )
+        if config.host not in _LOOPBACK:
+            log(f"hub: WARNING: listening on {config.host}: anyone who can reach it can drive the robot")
+        if ready is not None:
+            ready(hub.port)
+        if stop_after_s is not None:
+            loop.call_later(stop_after_s, stop.set)
+        t_prev, busy_prev = time.monotonic(), 0.0
         while not stop.is_set():
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), status_interval_s)
@@ -552,9 +570,11 @@ async def _serve(
     finally:
         for sig in installed:
             loop.remove_signal_handler(sig)
-        if on_stop is not None:
-            on_stop()
-        await hub.stop()
+        try:
+            if on_stop is not None:
+                on_stop()
+        finally:
+            await hub.stop()
     final = hub.stats
     avg = final.bus_time_s / final.uptime_s if final.uptime_s > 0 else 0.0
     log("hub: stopped; " + status_line(final, avg) + " (average)")
