@@ -9,6 +9,7 @@ with its error and the steal measured while it ran, and a test that fails every 
 
 from __future__ import annotations
 
+import os
 from collections.abc import Generator, Iterator
 from pathlib import Path
 
@@ -26,7 +27,7 @@ def _steal_s() -> float:
     """Seconds the hypervisor has taken from all CPUs since boot (0 where it is not reported)."""
     try:
         fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
-        return int(fields[8]) / 100.0  # USER_HZ ticks
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
         return 0.0
 
@@ -65,10 +66,11 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
         return
     terminalreporter.section(f"wall-time reruns: {len(reruns)} (the machine's steal during each)")
     for r in reruns:
-        steal = dict(r.user_properties).get("steal_s", 0.0)
+        steal_s = dict(r.user_properties).get("steal_s")  # measured over the call only
+        steal = "n/a" if steal_s is None else f"{steal_s * 1e3:.0f} ms"
         lines = str(r.longrepr).strip().splitlines() if r.longrepr else [""]
         error = next((ln[1:].strip() for ln in lines if ln.startswith("E ")), lines[-1])
-        terminalreporter.line(f"{r.nodeid}: steal {steal * 1e3:.0f} ms: {error[:160]}")
+        terminalreporter.line(f"{r.nodeid} ({r.when}): steal {steal}: {error[:160]}")
 
 
 @pytest.fixture

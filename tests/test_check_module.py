@@ -157,6 +157,7 @@ def test_a_module_that_never_answers_fails_one_check_and_the_rest_do_not_run(fau
     assert [(r.name, r.verdict) for r in results] == [("the node answers SYNC", Verdict.FAIL)]
 
 
+@pytest.mark.wall_time  # paced against the wall clock: a stall reads as a late reply
 def test_replies_two_periods_late_fail_the_feedback_check_only() -> None:
     # paced (a SYNC per millisecond of wall time): unpaced, every SYNC would wait out its reply timeout
     fault = 'emulator.faults=["delay_feedback:node=1,at=0,duration=100,delay=0.002"]'
