@@ -45,6 +45,7 @@ class Run:
     cpu: dict[str, float] = field(default_factory=dict)  # each chain process's share of one CPU
     stalls: list[Stall] = field(default_factory=list)  # an empty FIFO-90 loop's, per CPU
     fault_times_s: list[float] = field(default_factory=list)  # CLOCK_MONOTONIC, as the log showed them
+    stalls_fifo: bool = True  # the probes ran at SCHED_FIFO (else their stalls are the chain's too)
 
 
 class FaultStamps:
@@ -67,10 +68,13 @@ class FaultStamps:
     def _run(self) -> None:
         with self.log.open() as f:
             pending = ""
-            while not self._stop.wait(0.005):  # the poll's pace
-                pending += f.read()
+            while True:
+                stopping = self._stop.wait(0.005)  # the poll's pace
+                pending += f.read()  # once more after the stop: the daemon's last lines
                 *lines, pending = pending.split("\n")
                 self.times_s += [time.monotonic() for ln in lines if ln.startswith("[fault]")]
+                if stopping:
+                    return
 
 
 def storm(port: int, rate_hz: float, seconds: float) -> None:
@@ -156,7 +160,9 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         published = int(stats.get("telemetry", {}).get("offered", 0))
         prog = wait_dashboard(dash.log, published, 30.0)
         faults = [ln for ln in daemon.log.read_text().splitlines() if ln.startswith("[fault]")]
-        return Run(floor, stats, faults, prog, 0, 0, steal.total_ms, cpu.shares(), stalls.stalls, ft.times_s)
+        run = Run(floor, stats, faults, prog, 0, 0, steal.total_ms, cpu.shares(), stalls.stalls)
+        run.fault_times_s, run.stalls_fifo = ft.times_s, stalls.fifo
+        return run
     finally:
         for h in helpers:
             if h.poll() is None:
@@ -225,6 +231,8 @@ def main() -> None:
             f"telemetry {tel.get('offered')} offered, dashboard {r.dash.get('samples')} samples, "
             f"{r.dash.get('gaps')} gaps"
         )
+        if args.stall_watch and not r.stalls_fifo:
+            print("         the stall probes got no SCHED_FIFO: their stalls include the chain's")
         long = [st for st in r.stalls if st.length_s >= STALL_S]
         print(
             "         machine: not watched (--no-stall-watch)"

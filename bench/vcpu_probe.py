@@ -16,6 +16,8 @@ Alone: sudo .venv/bin/python bench/vcpu_probe.py 60   (one JSON line per CPU at 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import json
 import math
 import os
@@ -30,6 +32,7 @@ from typing import Self
 
 PERIOD_S = 1e-3  # mean sleep; each is drawn from 0.5-1.5 of it
 PRIORITY = 90
+PR_SET_PDEATHSIG = 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,8 +42,14 @@ class Stall:
     cpu: int
 
 
-def watch(cpu: int, threshold_s: float, seconds: float = math.inf) -> None:
-    """One probe: sleep, note lateness beyond threshold, print JSON at the end or on SIGTERM."""
+def watch(cpu: int, threshold_s: float, seconds: float = math.inf, *, child: bool = False) -> None:
+    """One probe: sleep, note lateness beyond threshold, print JSON at the end or on SIGTERM.
+
+    As a `StallWatch` child it says "ready" once running and dies with its parent (a probe left
+    at FIFO 90 on every CPU would be a benchmark's worst leftover)."""
+    if child:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     os.sched_setaffinity(0, {cpu})
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(PRIORITY))
@@ -55,7 +64,8 @@ def watch(cpu: int, threshold_s: float, seconds: float = math.inf) -> None:
         running = False
 
     signal.signal(signal.SIGTERM, stop)
-    print("ready", flush=True)
+    if child:
+        print("ready", flush=True)
     rnd = random.Random(cpu)
     next_s = time.monotonic() + PERIOD_S
     end_s = next_s + seconds
@@ -90,34 +100,40 @@ class StallWatch:
         self._procs: list[subprocess.Popen[str]] = []
 
     def __enter__(self) -> Self:
-        for cpu in sorted(os.sched_getaffinity(0)) if self.enabled else ():
-            p = subprocess.Popen(
-                [sys.executable, __file__, "--child", str(cpu), str(self.threshold_s)],
-                stdout=subprocess.PIPE,
-                text=True,
-            )
-            self._procs.append(p)
-        for p in self._procs:
-            assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+        try:
+            for cpu in sorted(os.sched_getaffinity(0)) if self.enabled else ():
+                p = subprocess.Popen(
+                    [sys.executable, __file__, "--child", str(cpu), str(self.threshold_s)],
+                    stdout=subprocess.PIPE,
+                    text=True,
+                )
+                self._procs.append(p)
+            for cpu, p in enumerate(self._procs):
+                if p.stdout is None or p.stdout.readline().strip() != "ready":
+                    raise RuntimeError(f"the stall probe of CPU {cpu} did not start")
+        except BaseException:
+            self._kill()
+            raise
         return self
 
     def __exit__(self, *exc: object) -> None:
-        for p in self._procs:
-            p.send_signal(signal.SIGTERM)
-        for p in self._procs:
-            out, _ = p.communicate(timeout=10)
-            got = json.loads(out.strip().splitlines()[-1])
-            self.fifo = self.fifo and got["fifo"]
-            self.stalls += [Stall(s, n, got["cpu"]) for s, n in got["stalls"]]
+        try:
+            for p in self._procs:
+                p.send_signal(signal.SIGTERM)
+            for p in self._procs:
+                out, _ = p.communicate(timeout=10)
+                got = json.loads(out.strip().splitlines()[-1])
+                self.fifo = self.fifo and got["fifo"]
+                self.stalls += [Stall(s, n, got["cpu"]) for s, n in got["stalls"]]
+        finally:
+            self._kill()
         self.stalls.sort(key=lambda s: s.start_s)
 
-    def longer_than(self, length_s: float) -> list[Stall]:
-        return [s for s in self.stalls if s.length_s >= length_s]
-
-    def before(self, t_s: float, within_s: float) -> Stall | None:
-        """The longest stall that ended in the `within_s` before `t_s` (or spans it)."""
-        near = [s for s in self.stalls if t_s - within_s <= s.start_s + s.length_s and s.start_s <= t_s]
-        return max(near, key=lambda s: s.length_s, default=None)
+    def _kill(self) -> None:
+        for p in self._procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
 
 
 def main() -> None:
@@ -127,7 +143,7 @@ def main() -> None:
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        watch(int(args.child[0]), float(args.child[1]))
+        watch(int(args.child[0]), float(args.child[1]), child=True)
         return
     if args.seconds is None:
         ap.error("how many seconds?")
