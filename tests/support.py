@@ -38,6 +38,14 @@ def user_chain(logs: Path, *emulate_args: str, rt_priority: int | None = None) -
         wait_port(port, 20.0)
         emulate = [*CLI, "emulate", *sets, *emulate_args]
         procs.append(subprocess.Popen(emulate, stdout=files[1], stderr=subprocess.STDOUT, cwd=ROOT))
+        log = logs / "emulate.log"
+        # its modules are on the bus once it says so (pybullet takes seconds to load on a busy machine)
+        wait_until(
+            lambda: "mrm-hil emulate: nodes" in log.read_text() or procs[-1].poll() is not None,
+            60,
+            "mrm-hil emulate to start",
+        )
+        assert procs[-1].poll() is None, log.read_text()
         yield port
     finally:
         for p in reversed(procs):

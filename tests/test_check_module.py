@@ -194,8 +194,12 @@ def test_cli_through_the_hub_passes_writes_json_and_ctrl_c_leaves_the_module_dis
         assert "15/15 run checks passed" in r.stdout
         rows = json.loads(out.read_text())
         assert len(rows) == 15 and {row["verdict"] for row in rows} == {"PASS"}
-        # Ctrl-C while the motion checks run: the module must end DISABLED
-        p = subprocess.Popen(check, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+        # Ctrl-C while the motion checks run: the module must end DISABLED. At the normal priority,
+        # like this test: at SCHED_FIFO the suite could finish before this process read its line.
+        interruptible = [*check, "--rt-priority", "0"]
+        p = subprocess.Popen(
+            interruptible, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT
+        )
         assert p.stdout is not None
         for line in p.stdout:
             if "ENABLE reported at once" in line:
