@@ -197,12 +197,13 @@ def test_a_hold_up_of_the_process_does_not_trip_the_watchdogs_of_a_host_that_kep
 
 def test_serve_bus_refuses_what_it_cannot_serve() -> None:
     for extra, said in (
-        (["--time", "sync"], "wall time"),
-        (["--set", 'bus.interface="virtual"'], "mrm_socketcand"),
-        (["--set", 'bus.host="0.0.0.0"'], "0.0.0.0"),
+        (["--serve-bus", "--time", "sync"], "wall time"),
+        (["--serve-bus", "--set", 'bus.interface="virtual"'], "mrm_socketcand"),
+        (["--serve-bus", "--set", 'bus.host="0.0.0.0"'], "0.0.0.0"),
+        (["--status-interval", "2"], "needs --serve-bus"),
     ):
         r = subprocess.run(
-            [*CLI, "emulate", "--serve-bus", "--rt-priority", "0", *extra],
+            [*CLI, "emulate", "--rt-priority", "0", *extra],
             capture_output=True, text=True, cwd=ROOT, timeout=120,
         )  # fmt: skip
         assert r.returncode == 2, r.stdout + r.stderr

@@ -172,7 +172,7 @@ def _dwell_weights(fwd_samples: Sequence[int], bwd_samples: Sequence[int]) -> F6
     friction on average in time: ∫ J q̈ dt = J Δq̇ ≈ 0), and no closed loop holds the speed
     exactly: the joint slows where friction is high and hurries where it is low. Bins weighted
     equally weight by position, i.e. by speed, and read the slow, high-friction stretches too
-    little (joint 1 at 0.6 rad/s, ±0.2 rad/s of speed ripple: 3.39 N·m against the 3.75 its
+    little (joint 1 at 0.6 rad/s, ±0.2 rad/s of speed ripple: 3.39 N·m against the 3.73 its
     rotor felt). The half difference is still taken bin by bin, so what the torque estimate gets
     wrong at a position cancels as before; the two passes' dwell shares are averaged so it does.
     """

@@ -279,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--status-interval",
         type=_positive_seconds,
-        default=1.0,
+        default=None,
         metavar="S",
         help="with --serve-bus: the hub's status line period (1 s)",
     )

@@ -44,6 +44,9 @@ def main(args: argparse.Namespace) -> int:
         overrides.append(f'emulator.time_source="{args.time_source}"')
     if args.nodes is not None:
         overrides.append(f"emulator.nodes={args.nodes}")
+    if args.status_interval is not None and not args.serve_bus:
+        console(sys.stderr).print("mrm-hil emulate: --status-interval is the hub's, it needs --serve-bus")
+        return 2
     if args.serve_bus:
         if args.time_source not in (None, "wall"):
             console(sys.stderr).print(
@@ -159,7 +162,7 @@ def _serve_bus(cfg: MrmConfig, args: argparse.Namespace) -> int:
     try:
         serve(
             config,
-            status_interval_s=args.status_interval,
+            status_interval_s=args.status_interval or 1.0,
             log=out.print,
             ready=lambda port: out.print(f"mrm-hil bus: listening on {b.host}:{port}"),
             quiet_gc=quiet_gc,
