@@ -3,13 +3,15 @@
 Wall-time tests (`@pytest.mark.wall_time`) run the chain against the wall clock on a shared VM,
 where the hypervisor at times takes a vCPU away for 10-100 ms (`/proc/stat` steal; see
 docs/realtime.md). A stall like that is the machine's, not the code's, so such a test is rerun up
-to `WALL_TIME_RERUNS` times. Nothing is hidden: every rerun is listed at the end of the session
-with its error and the steal measured while it ran, and a test that fails every attempt fails.
+to `WALL_TIME_RERUNS` times, each after a calm second (a minute at most). Nothing is hidden:
+every rerun is listed at the end of the session with its error and the steal measured while it
+ran, and a test that fails every attempt fails.
 """
 
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Generator, Iterator
 from pathlib import Path
 
@@ -20,6 +22,8 @@ from service.harness.lockstep import Sim
 from service.recording import RecordingSink
 
 WALL_TIME_RERUNS = 2
+CALM_STEAL_S = 0.02  # steal per second below which a rerun starts
+CALM_MAX_WAIT_S = 60.0
 _STEAL_KEY = pytest.StashKey[float]()
 
 
@@ -38,7 +42,20 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.flaky(reruns=WALL_TIME_RERUNS))
 
 
+def _wait_for_calm(max_wait_s: float = CALM_MAX_WAIT_S) -> None:
+    """Before a rerun: wait (at most `max_wait_s`) for a second in which the hypervisor took less
+    than CALM_STEAL_S, so the rerun measures the code and not the same bad stretch again."""
+    deadline = time.monotonic() + max_wait_s
+    while time.monotonic() < deadline:
+        before = _steal_s()
+        time.sleep(1.0)  # the measuring window, not synchronisation
+        if _steal_s() - before < CALM_STEAL_S:
+            return
+
+
 def pytest_runtest_setup(item: pytest.Item) -> None:
+    if item.get_closest_marker("wall_time") is not None and getattr(item, "execution_count", 1) > 1:
+        _wait_for_calm()
     item.stash[_STEAL_KEY] = _steal_s()  # from the fixtures' start: the chain runs from there
 
 

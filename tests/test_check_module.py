@@ -184,8 +184,10 @@ def test_encoder_faults_are_the_hosts_to_find_not_the_modules() -> None:
 
 @pytest.mark.wall_time
 def test_cli_through_the_hub_passes_writes_json_and_ctrl_c_leaves_the_module_disabled(tmp_path: Path) -> None:
-    with user_chain(tmp_path) as port:  # real-time priorities where allowed, as a user starts it
+    # the normal scheduler for all (the subject is the CLI's output and its Ctrl-C, not real time)
+    with user_chain(tmp_path, rt_priority=0) as port:
         check = [*CLI, "check-module", "--node", "1", "--allow-motion", "--set", f"bus.port={port}"]
+        check += ["--rt-priority", "0"]
         out = tmp_path / "checks.json"
         r = subprocess.run(
             [*check, "--json", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=120
@@ -194,19 +196,29 @@ def test_cli_through_the_hub_passes_writes_json_and_ctrl_c_leaves_the_module_dis
         assert "15/15 run checks passed" in r.stdout
         rows = json.loads(out.read_text())
         assert len(rows) == 15 and {row["verdict"] for row in rows} == {"PASS"}
-        # Ctrl-C while the motion checks run: the module must end DISABLED. At the normal priority,
-        # like this test: at SCHED_FIFO the suite could finish before this process read its line.
-        interruptible = [*check, "--rt-priority", "0"]
-        p = subprocess.Popen(
-            interruptible, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT
-        )
-        assert p.stdout is not None
-        for line in p.stdout:
-            if "ENABLE reported at once" in line:
+        # Ctrl-C while the motion checks run: the module must end DISABLED. The interrupt goes out
+        # when the first motion check's line is read; on a loaded machine the remaining checks
+        # (a few hundred ms) can end before it lands, so the run is repeated until one is
+        # interrupted (each of them must leave the module disabled either way).
+        interrupted = 0
+        for _ in range(5):
+            p = subprocess.Popen(
+                check,
+                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+            )  # fmt: skip
+            assert p.stdout is not None
+            for line in p.stdout:
+                if "ENABLE reported at once" in line:
+                    break
+            p.send_signal(signal.SIGINT)
+            code = p.wait(30)
+            rest = p.stdout.read()
+            if code != 0:  # interrupted: nothing ran after it
+                assert sum("PASS" in line or "FAIL" in line for line in rest.splitlines()) == 0, rest
+                interrupted += 1
                 break
-        p.send_signal(signal.SIGINT)
-        assert p.wait(30) != 0  # interrupted, not finished
-        assert sum("PASS" in line or "FAIL" in line for line in p.stdout) == 0  # nothing ran after it
+            assert "15/15 run checks passed" in rest  # it finished first, and finished clean
+        assert interrupted == 1, "no run was interrupted during its motion checks in 5 tries"
         scan = [*CLI, "scan", "--set", f"bus.port={port}"]
         wide = {**os.environ, "COLUMNS": "200"}  # the table's state column in full
         seen: list[str] = []
