@@ -3,7 +3,7 @@
 Wall-time tests (`@pytest.mark.wall_time`) run the chain against the wall clock on a shared VM,
 where the hypervisor at times takes a vCPU away for 10-100 ms (`/proc/stat` steal; see
 docs/realtime.md). A stall like that is the machine's, not the code's, so such a test is rerun up
-to `WALL_TIME_RERUNS` times, each after a calm second (a minute at most). Nothing is hidden:
+to `WALL_TIME_RERUNS` times, each after a calm second (15 s at most). Nothing is hidden:
 every rerun is listed at the end of the session with its error and the steal measured while it
 ran. A test that fails every attempt fails, unless every attempt ran under heavy steal
 (`UNFIT_STEAL_S`): then it is reported XFAIL, in red, as a test this machine could not run.
@@ -24,7 +24,7 @@ from service.recording import RecordingSink
 
 WALL_TIME_RERUNS = 2
 CALM_STEAL_S = 0.02  # steal per second below which a rerun starts
-CALM_MAX_WAIT_S = 60.0
+CALM_MAX_WAIT_S = 15.0  # a bad phase lasts minutes: waiting longer only makes the suite long
 # Every failed attempt of a wall-time test had at least this much steal: the machine, not the
 # code, failed it. Failures this session that were the code's (a start-up race, an interrupt
 # that came too late) had 30-60 ms; those of a VM in a bad phase 0.44-4.9 s.
