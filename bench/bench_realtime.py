@@ -17,15 +17,14 @@ import json
 import random
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
 import can
 from chain import ROOT, Chain, daemon_stats, wait_dashboard
-from procstat import CpuWatch, StealWatch
+from procstat import CpuWatch, Sampler, StealWatch
 from vcpu_probe import Stall, StallWatch
 
 OUT = ROOT / "out" / "bench_realtime"
@@ -48,33 +47,25 @@ class Run:
     stalls_fifo: bool = True  # the probes ran at SCHED_FIFO (else their stalls are the chain's too)
 
 
-class FaultStamps:
+class FaultStamps(Sampler):
     """CLOCK_MONOTONIC of each `[fault]` line as it appears in a log (polled every 5 ms): when a
     fault happened, to set beside the machine's stalls."""
 
     def __init__(self, log: Path) -> None:
-        self.log, self.times_s = log, list[float]()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        super().__init__(0.005)
+        self.times_s: list[float] = []
+        self._file = log.open()
+        self._pending = ""
 
-    def __enter__(self) -> Self:
-        self._thread.start()
-        return self
+    def sample(self) -> None:
+        self._pending += self._file.read()
+        *lines, self._pending = self._pending.split("\n")
+        self.times_s += [time.monotonic() for ln in lines if ln.startswith("[fault]")]
 
     def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-
-    def _run(self) -> None:
-        with self.log.open() as f:
-            pending = ""
-            while True:
-                stopping = self._stop.wait(0.005)  # the poll's pace
-                pending += f.read()  # once more after the stop: the daemon's last lines
-                *lines, pending = pending.split("\n")
-                self.times_s += [time.monotonic() for ln in lines if ln.startswith("[fault]")]
-                if stopping:
-                    return
+        super().__exit__(*exc)
+        self.sample()  # once more after the stop: the daemon's last lines
+        self._file.close()
 
 
 def storm(port: int, rate_hz: float, seconds: float) -> None:
@@ -170,6 +161,12 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         chain.stop()
 
 
+def stalls_before(r: Run, fault_s: float) -> list[Stall]:
+    """The probe stalls that ended in the BLAME_WINDOW_S before a fault was logged (10 ms after
+    it too: a line can be read before the stall's end is)."""
+    return [st for st in r.stalls if fault_s - BLAME_WINDOW_S <= st.start_s + st.length_s <= fault_s + 0.01]
+
+
 def us(x: float) -> str:
     return f"{x * 1e6:.0f}"
 
@@ -242,11 +239,7 @@ def main() -> None:
             f"{len(r.stalls)} ≥ 1 ms)"
         )
         for f, t_s in zip(r.faults[:2], r.fault_times_s, strict=False):
-            near = max(
-                (st for st in r.stalls if t_s - BLAME_WINDOW_S <= st.start_s + st.length_s <= t_s + 0.01),
-                key=lambda st: st.length_s,
-                default=None,
-            )
+            near = max(stalls_before(r, t_s), key=lambda st: st.length_s, default=None)
             why = (
                 f"a {near.length_s * 1e3:.1f} ms stall of CPU {near.cpu} ended "
                 f"{(t_s - near.start_s - near.length_s) * 1e3:.0f} ms before it was logged"
@@ -259,13 +252,7 @@ def main() -> None:
         return
     faults = sum(len(r.faults) for r in ok)
     stamped = [(t, r) for r in ok for t in r.fault_times_s]
-    blamed = sum(
-        any(
-            st.length_s >= STALL_S and t - BLAME_WINDOW_S <= st.start_s + st.length_s <= t + 0.01
-            for st in r.stalls
-        )
-        for t, r in stamped
-    )
+    blamed = sum(any(st.length_s >= STALL_S for st in stalls_before(r, t)) for t, r in stamped)
     worst_miss = max(r.stats["deadline_miss_fraction"] for r in ok)
     worst_jit = max(r.stats["jitter_p99_s"] for r in ok)
     worst_ratio = max(r.stats["jitter_p99_s"] / max(r.floor["p99_s"], 1e-9) for r in ok)

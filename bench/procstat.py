@@ -32,7 +32,7 @@ def steal_ticks() -> list[int]:
     return out
 
 
-class _Sampler:
+class Sampler:
     """A thread that calls `sample()` every `every_s` while the `with` block runs."""
 
     def __init__(self, every_s: float) -> None:
@@ -57,7 +57,7 @@ class _Sampler:
             self.sample()
 
 
-class StealWatch(_Sampler):
+class StealWatch(Sampler):
     """Steal time while it runs, sampled every `every_s`: how much of a run the hypervisor took.
 
     WHY: a vCPU the host does not run freezes whatever is on it, FIFO or not; a run's faults can
@@ -80,7 +80,7 @@ class StealWatch(_Sampler):
         self._prev = cur
 
 
-class CpuWatch(_Sampler):
+class CpuWatch(Sampler):
     """Each process's share of one CPU while it runs, from its CPU time sampled every `every_s`.
 
     WHY: whether the chain fits on one vCPU (`realtime.chain_cpu`) is a sum of these; a process
