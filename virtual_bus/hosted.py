@@ -65,9 +65,6 @@ class HostedEmulator:
             self._on_frame(msg)
         return True
 
-    def drop(self) -> None:  # the hub never drops its own process's modules
-        pass
-
     # -- the emulator's bus ------------------------------------------------------------
     def send_frames(self, frames: Sequence[tuple[int, bytes]]) -> None:
         ts = format_ts(time.time())
