@@ -26,8 +26,15 @@ from service.calibration.identify import (
     torsion_zero_rad,
     zero_and_stiffness,
 )
-from service.calibration.plan import CalibrationPlan, Move, Pass, move
-from service.calibration.run import CalibrationAborted, follow_plan, identify, plan_for, start_plan
+from service.calibration.plan import DEFAULT_SPEEDS_RAD_S, CalibrationPlan, Move, Pass, move, speeds_within
+from service.calibration.run import (
+    CALIBRATION_DAMPING_PER_CYCLE,
+    CalibrationAborted,
+    follow_plan,
+    identify,
+    plan_for,
+    start_plan,
+)
 from service.config import load_config
 from service.daemon import plant_model
 from service.estimator import Estimator
@@ -76,6 +83,47 @@ def test_the_plan_stays_inside_the_limits_and_holds_the_other_joints() -> None:
     with pytest.raises(ValueError, match=r"joint 2: a pass at 0\.6 rad/s needs"):
         CalibrationPlan(2, [1], [LIMITS[0], (-0.3, 0.3)], speeds_rad_s=(0.1, 0.2, 0.3, 0.4, 0.6))
     assert isinstance(plan.segments[0].move, Move)
+
+
+def test_sweeps_alternate_up_and_down_and_the_default_speeds_shrink_to_the_limits() -> None:
+    plan = CalibrationPlan(1, [0], LIMITS[:1], speeds_rad_s=FEW_SPEEDS, sweeps=3)
+    forward = [(p.sweep, p.speed_index) for p in plan.passes if p.direction == 1]
+    up, down = list(range(5)), list(range(4, -1, -1))
+    assert forward == [(s, k) for s, order in enumerate((up, down, up)) for k in order]
+    assert len(speed_points(plan.passes, *_cruising(plan))) == 15  # a point per speed and sweep
+    with pytest.raises(ValueError, match="at least one speed sweep"):
+        CalibrationPlan(1, [0], LIMITS[:1], speeds_rad_s=FEW_SPEEDS, sweeps=0)
+    assert speeds_within(DEFAULT_SPEEDS_RAD_S, LIMITS) == DEFAULT_SPEEDS_RAD_S
+    narrow = [(-math.radians(30), math.radians(30))] * 2  # ±25° of room: up to 0.6 rad/s
+    assert speeds_within(DEFAULT_SPEEDS_RAD_S, narrow) == DEFAULT_SPEEDS_RAD_S[:-2]
+    CalibrationPlan(2, [0, 1], narrow, speeds_rad_s=speeds_within(DEFAULT_SPEEDS_RAD_S, narrow))
+
+
+def _cruising(plan: CalibrationPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, q, y) of joint 0 following `plan` exactly, with a friction-like y = sgn q̇."""
+    t = np.arange(0.0, plan.duration_s, 1e-3)
+    ref = [plan.sample(x) for x in t]
+    q, dq = np.array([r.q_rad[0] for r in ref]), np.array([r.dq_rad_s[0] for r in ref])
+    return t, q, np.sign(dq)
+
+
+def test_a_joint_that_stick_slips_is_told_apart_from_one_that_glides() -> None:
+    """Read from the angle alone (as on real modules): a pass that rests in 20 ms spells half the
+    time (moving at twice the speed between) spent half its time stuck; a gliding one none,
+    even at 0.02 rad/s where a motor count is 1.5 ms of motion."""
+    count_rad = 2 * math.pi / 2000 / 101
+    t = np.arange(0.0, 1.0, 1e-3)
+    rest = (t % 0.04) < 0.02
+    q_slip = np.cumsum(np.where(rest, 0.0, 2 * 0.05 * 1e-3)) - 0.025
+    passes = [Pass(0, 0, 1, 0.0, 1.0), Pass(0, 0, -1, 2.0, 3.0)]
+    for q_fwd, stuck in ((np.floor((0.02 * t - 0.01) / count_rad) * count_rad, False), (q_slip, True)):
+        tt = np.concatenate([t, t + 2.0])
+        qq = np.concatenate([q_fwd, q_fwd[::-1]])
+        y = np.concatenate([np.ones_like(t), -np.ones_like(t)])
+        (point,) = speed_points(passes, tt, qq, y)
+        assert point.stick_slipped is stuck
+        # of the 10 ms windows, those wholly inside a rest (1/4) or nearly (< 1/3 of the distance)
+        assert (0.25 <= point.stuck_share <= 0.5) if stuck else point.stuck_share == 0.0
 
 
 def test_synthetic_passes_give_back_friction_and_the_zero_error() -> None:
@@ -215,7 +263,10 @@ def test_on_the_emulator_friction_matches_what_its_rotors_feel_and_the_zero_is_f
     plan = plan_for(cfg, [0, 1], FEW_SPEEDS)
     sink = RecordingSink(round(plan.duration_s / 1e-3) + 2000, 2)
     true_friction: list[list[float]] = []
-    with lockstep_sim("estimator.torsion_zero_rad=[1.728e-4, 0.0]", controller="pd", sink=sink) as sim:
+    damping = f"controller.pd.damping_per_cycle={CALIBRATION_DAMPING_PER_CYCLE}"  # as calibrate runs it
+    with lockstep_sim(
+        "estimator.torsion_zero_rad=[1.728e-4, 0.0]", damping, controller="pd", sink=sink
+    ) as sim:
         start_plan(sim.loop, plan)
         follow_plan(sim.loop, plan, sink, lambda _: true_friction.append(sim.emulator.truth().friction_nm))
     results = identify(cfg, plan, sink, [0, 1])
@@ -223,6 +274,8 @@ def test_on_the_emulator_friction_matches_what_its_rotors_feel_and_the_zero_is_f
     on = sink.enabled[: sink.n]
     t, q = trace["t_s"][on], trace["q_rad"][on]
     felt = np.array(true_friction)[: sink.n][on]
+    # without the damping both joints stick-slip at 0.05 and 0.1 rad/s (20-50 % of the time)
+    assert not [(r.name, p.speed_rad_s) for r in results for p in r.points if p.stick_slipped]
     j1 = results[0]
     truth_points = speed_points([p for p in plan.passes if p.joint == 0], t, q[:, 0], felt[:, 0])
     np.testing.assert_allclose(
@@ -248,6 +301,12 @@ def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path
         base = [*CLI, "calibrate", *sets, "--node", "2", "--out", str(out)]
         refused = subprocess.run(base, capture_output=True, text=True, cwd=ROOT, timeout=60)
         assert refused.returncode == 2 and "--allow-motion" in refused.stderr and not out.exists()
+        for bad, why in (
+            (["--damping", "1"], "in [0, 1)"),
+            (["--controller", "robust", "--damping", "0.2"], "pd's"),
+        ):
+            wrong = subprocess.run([*base, "--allow-motion", *bad], capture_output=True, text=True, cwd=ROOT)
+            assert wrong.returncode == 2 and why in wrong.stderr and not out.exists(), wrong.stderr
         done = subprocess.run(
             [*base, "--allow-motion", "--speeds", speeds, "--json", str(tmp_path / "cal.json")],
             capture_output=True,
@@ -257,6 +316,7 @@ def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path
         )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "joint2 (node 2)" in done.stdout and "f_tau_s2_per_rad2" in done.stdout
+    assert "damping 0.35 per cycle" in done.stdout and "stuck for part" not in done.stderr
     cfg = load_config(out)  # the overlay extends the config it was measured with
     base_cfg = load_config(CONFIG)
     assert cfg.estimator.torsion_zero_rad[0] == base_cfg.estimator.torsion_zero_rad[0]  # not calibrated

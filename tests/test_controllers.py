@@ -116,6 +116,17 @@ def test_lambda_305_is_accepted_and_used() -> None:
     assert _mirrored(c.step(0.0, 1e-3, STATE, REF)) == pytest.approx(TAU / G + M * a + F_NOM / G, rel=1e-12)
 
 
+def test_pd_damping_removes_its_share_of_the_speed_error_per_cycle() -> None:
+    """g = 0.35 adds −g·M·ė/dt: at dt 2 ms half the torque of dt 1 ms, and 0 by default."""
+    for dt in (1e-3, 2e-3):
+        c = PdController(PdParams(damping_per_cycle=0.35), PLANT)
+        extra = -0.35 * M * DE / dt
+        got = _mirrored(c.step(0.0, dt, STATE, REF))
+        assert got == pytest.approx(PD_TORQUE + extra, rel=1e-12)
+    with pytest.raises(ValidationError):
+        PdParams(damping_per_cycle=1.0)  # a whole cycle's worth overshoots: the loop rings
+
+
 # ---------------------------------------------------------------- rbf_robust
 
 

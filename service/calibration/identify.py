@@ -20,6 +20,12 @@ from service.calibration.plan import Pass
 F64 = NDArray[np.float64]
 F_TAU_GRID_S2_PER_RAD2 = np.geomspace(1.0, 3000.0, 240)
 SPREAD_FLOOR_NM = 0.1  # no point counts more than one with this spread
+# Stick-slip, seen in the angle alone: a window of 10 ms in which the joint covered under a third
+# of the distance its pass asks is time spent stuck (10 ms: 6 motor counts at 0.02 rad/s, so the
+# count's rounding cannot fake it). Smooth passes on the emulator: 0 %; stick-slipping ones 10–50 %.
+STUCK_WINDOW_S = 0.01
+STUCK_FRACTION_OF_SPEED = 1.0 / 3.0
+STICK_SLIP_SHARE = 0.05
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,6 +39,12 @@ class SpeedPoint:
     residual_positions: int  # position bins that residual averages
     pose: int = 0  # the plan's load pose (the other joints' angle)
     tau_nm: float = math.nan  # mean τ̂ near the homing pose: the load the gear carried there
+    stuck_share: float = 0.0  # share of STUCK_WINDOW_S windows of the passes spent nearly at rest
+
+    @property
+    def stick_slipped(self) -> bool:
+        """Whether the joint stuck for part of these passes: then the mean lies below eq 19."""
+        return self.stuck_share > STICK_SLIP_SHARE
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,17 +129,18 @@ def speed_points(
     With `gear_ratio`, the residual is read at the homing pose itself, not averaged over the
     window around it: `_at_homing` separates the wave generator's ripple from the offset.
     """
-    by_speed: dict[tuple[int, int], dict[int, Pass]] = {}
+    by_speed: dict[tuple[int, int, int], dict[int, Pass]] = {}
     for p in passes:
-        by_speed.setdefault((p.pose, p.speed_index), {})[p.direction] = p
+        by_speed.setdefault((p.pose, p.sweep, p.speed_index), {})[p.direction] = p
     out = []
-    for pose, k in sorted(by_speed):
-        pair = by_speed[(pose, k)]
+    for pose, sweep, k in sorted(by_speed):
+        pair = by_speed[(pose, sweep, k)]
         if set(pair) != {1, -1}:
             continue
         binned: dict[int, dict[int, list[float]]] = {1: {}, -1: {}}
         speeds = []
         loads = []
+        stuck = []
         for direction, p in pair.items():
             sel = (t_s >= p.t0_s + trim_s) & (t_s <= p.t1_s - trim_s)
             if sel.sum() < 10:
@@ -136,6 +149,7 @@ def speed_points(
                 )
             tq, qq = t_s[sel], q_rad[sel]
             speeds.append(abs(float(np.polyfit(tq, qq, 1)[0])))
+            stuck.append(_stuck_share(tq, qq * direction, speeds[-1]))
             if tau_nm is not None and (np.abs(qq) <= homing_rad).any():
                 loads.append(float(np.mean(tau_nm[sel][np.abs(qq) <= homing_rad])))
             for b, yv in zip(np.floor(qq / bin_rad).astype(int), y_nm[sel], strict=True):
@@ -160,9 +174,20 @@ def speed_points(
                 residual_positions=int(near.sum()),
                 pose=pose,
                 tau_nm=float(np.mean(loads)) if loads else math.nan,
+                stuck_share=float(np.mean(stuck)),
             )
         )
     return out
+
+
+def _stuck_share(t_s: F64, q_forward_rad: F64, speed_rad_s: float) -> float:
+    """Share of STUCK_WINDOW_S windows in which the joint moved under a third of speed × window."""
+    dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.0
+    k = max(1, round(STUCK_WINDOW_S / dt)) if dt > 0.0 else 1
+    if len(t_s) <= k or speed_rad_s <= 0.0:
+        return 0.0
+    rate = (q_forward_rad[k:] - q_forward_rad[:-k]) / (t_s[k:] - t_s[:-k])
+    return float(np.mean(rate < STUCK_FRACTION_OF_SPEED * speed_rad_s))
 
 
 def _dwell_weights(fwd_samples: Sequence[int], bwd_samples: Sequence[int]) -> F64:

@@ -25,7 +25,28 @@ import numpy as np
 
 from service.controllers.base import Reference
 
-DEFAULT_SPEEDS_RAD_S = (0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.25, 0.4, 0.6)
+# Dense where the Stribeck term changes, and up to 1 rad/s: where f_τ is low (48 s²/rad² on one
+# emulated module) the Stribeck term is still 0.2 N·m at 0.25 rad/s, and without the fast passes
+# the fit traded it for viscous friction (b_f +23 %; with 0.8 and 1.0: +2 %).
+DEFAULT_SPEEDS_RAD_S = (0.02, 0.035, 0.05, 0.075, 0.1, 0.15, 0.25, 0.4, 0.6, 0.8, 1.0)
+CRUISE_S = 0.6
+ACCEL_RAD_S2 = 2.0
+MARGIN_RAD = math.radians(5.0)
+
+
+def pass_half_width_rad(
+    speed_rad_s: float, cruise_s: float = CRUISE_S, accel_rad_s2: float = ACCEL_RAD_S2
+) -> float:
+    """How far either side of the homing pose a pair of passes at this speed goes."""
+    return 0.5 * speed_rad_s * cruise_s + speed_rad_s * speed_rad_s / accel_rad_s2
+
+
+def speeds_within(
+    speeds_rad_s: Sequence[float], limits_rad: Sequence[tuple[float, float]], margin_rad: float = MARGIN_RAD
+) -> tuple[float, ...]:
+    """The speeds whose passes fit every joint's limits (the default list on a narrower arm)."""
+    room = min(min(-lo, hi) for lo, hi in limits_rad) - margin_rad
+    return tuple(v for v in speeds_rad_s if pass_half_width_rad(v) <= room)
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +101,7 @@ class Pass:
     t0_s: float  # plan time the cruise starts
     t1_s: float  # and ends
     pose: int = 0  # index in load_poses_rad: the angle the other joints hold
+    sweep: int = 0  # which repetition of the speed sweep (CalibrationPlan's `sweeps`)
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,18 +122,22 @@ class CalibrationPlan:
         limits_rad: Sequence[tuple[float, float]],
         *,
         speeds_rad_s: Sequence[float] = DEFAULT_SPEEDS_RAD_S,
-        cruise_s: float = 0.6,
-        accel_rad_s2: float = 2.0,
+        cruise_s: float = CRUISE_S,
+        accel_rad_s2: float = ACCEL_RAD_S2,
         settle_s: float = 1.5,
-        margin_rad: float = math.radians(5.0),
+        margin_rad: float = MARGIN_RAD,
         reposition_rad_s: float = 0.3,
         load_poses_rad: Sequence[float] = (0.0,),
         load_speed_rad_s: float = 0.25,
+        sweeps: int = 1,
     ) -> None:
         if not speeds_rad_s or min(speeds_rad_s) <= 0.0:
             raise ValueError("calibration speeds must be positive")
         if not load_poses_rad or load_poses_rad[0] != 0.0:
             raise ValueError("the first load pose is the homing pose, 0.0")
+        if sweeps < 1:
+            raise ValueError(f"at least one speed sweep, got {sweeps}")
+        self.sweeps = sweeps
         self.n = n_joints
         self.settle_s = settle_s  # the enable blend must be over by then (follow_plan checks)
         self.speeds_rad_s = tuple(float(v) for v in speeds_rad_s)
@@ -131,21 +157,33 @@ class CalibrationPlan:
                     if k != j:
                         self._check_pose(k, angle, limits_rad[k], margin_rad)
                         self._reposition_to(k, angle)
-                speeds = list(enumerate(self.speeds_rad_s)) if pose == 0 else [(-1, load_speed_rad_s)]
-                for k, v in speeds:
-                    half = 0.5 * v * cruise_s + v * v / accel_rad_s2
+                for sweep, k, v in self._speed_order(pose):
+                    half = pass_half_width_rad(v, cruise_s, accel_rad_s2)
                     if half > room:
                         raise ValueError(
                             f"joint {j + 1}: a pass at {v:g} rad/s needs ±{math.degrees(half):.1f}° around "
                             f"the homing pose, the limits leave ±{math.degrees(room):.1f}°"
                         )
-                    self._pair(j, k, v, half, pose)
+                    self._pair(j, k, v, half, pose, sweep)
             for k in range(n_joints):
                 if k != j:
                     self._reposition_to(k, 0.0)
             self._t += 0.5  # rest between joints
         self.duration_s = self._t + 0.5
         self._starts = [seg.t0_s for seg in self.segments]
+
+    def _speed_order(self, pose: int) -> list[tuple[int, int, float]]:
+        """(sweep, speed index, speed) in the order passed: up, then down, then up again …
+
+        WHY repeat: a module's friction drifts (temperature, wear; the emulator's by ±0.4 ρ on a
+        20-60 s period, f_τ by ±27 %), and one sweep reads the Stribeck part in its first seconds.
+        Sweeps alternating in direction put each speed at times whose mean is the same for all
+        speeds, so a drift that is linear over the run cancels and a periodic one averages down.
+        """
+        if pose != 0:
+            return [(0, -1, self.load_speed_rad_s)]
+        up = list(enumerate(self.speeds_rad_s))
+        return [(s, k, v) for s in range(self.sweeps) for k, v in (up if s % 2 == 0 else up[::-1])]
 
     @staticmethod
     def _check_pose(k: int, angle: float, limits: tuple[float, float], margin: float) -> None:
@@ -161,7 +199,7 @@ class CalibrationPlan:
             self._add(k, move(self._hold[k], angle, self._reposition, self._accel))
             self._hold[k] = angle
 
-    def _pair(self, j: int, k: int, v: float, half: float, pose: int) -> None:
+    def _pair(self, j: int, k: int, v: float, half: float, pose: int, sweep: int) -> None:
         """Out to −half, a forward and a backward pass at v, back to the homing pose."""
         legs = ((0.0, -half, 0), (-half, half, 1), (half, -half, -1), (-half, 0.0, 0))
         for start, end, direction in legs:
@@ -169,7 +207,8 @@ class CalibrationPlan:
             m = move(start, end, v if direction else max(v, self._reposition), self._accel)
             if direction:
                 t0 = self._t + m.ramp_s
-                self.passes.append(Pass(j, k, direction, t0, self._t + m.duration_s - m.ramp_s, pose))
+                t1 = self._t + m.duration_s - m.ramp_s
+                self.passes.append(Pass(j, k, direction, t0, t1, pose, sweep))
             self._add(j, m)
 
     def sample(self, t_s: float) -> Reference:

@@ -36,6 +36,11 @@ ZERO_SETTLED_RAD = 0.1e-6
 # error there (10 % of k_f0 at 2.5 N·m is 30 µrad), and the experiment ran worse with it (joint 1
 # at 9.3 N·m: tracking +38 %): the overlay keeps the configured zero unless k_f0 was identified too.
 ZERO_MAX_LOAD_NM = 2.5
+# pd's velocity feedback for the motions (PdParams.damping_per_cycle). Swept on the emulated arm
+# (link N·m·s/rad = g × 110): at 0 both joints stick-slip 20-50 % of the time at 0.035-0.15 rad/s
+# (joint 1: b_f -100 %, f_τ +155 %); 0.27 still 11 % on joint 1; 0.35 neither joint; 0.44 joint 2
+# again (13-25 %: the loop rings) and 0.55 worse.
+CALIBRATION_DAMPING_PER_CYCLE = 0.35
 
 
 class CalibrationAborted(RuntimeError):
@@ -62,15 +67,25 @@ class JointResult:
         return self.k_f0_nm_per_rad is not None or abs(self.homing_torque_nm) <= ZERO_MAX_LOAD_NM
 
 
+def limits_rad(cfg: MrmConfig) -> list[tuple[float, float]]:
+    """Each configured joint's (min, max) angle [rad]."""
+    return [(math.radians(m.q_min_deg), math.radians(m.q_max_deg)) for m in cfg.modules]
+
+
 def plan_for(
     cfg: MrmConfig,
     joints: Sequence[int],
     speeds_rad_s: Sequence[float],
     load_poses_rad: Sequence[float] = (0.0,),
+    sweeps: int = 1,
 ) -> CalibrationPlan:
-    limits = [(math.radians(m.q_min_deg), math.radians(m.q_max_deg)) for m in cfg.modules]
     return CalibrationPlan(
-        len(cfg.modules), joints, limits, speeds_rad_s=speeds_rad_s, load_poses_rad=load_poses_rad
+        len(cfg.modules),
+        joints,
+        limits_rad(cfg),
+        speeds_rad_s=speeds_rad_s,
+        load_poses_rad=load_poses_rad,
+        sweeps=sweeps,
     )
 
 

@@ -114,6 +114,18 @@ def _degree_list(text: str) -> list[float]:
                     "non-zero angles within ±180°")  # fmt: skip
 
 
+def _damping(text: str) -> float:
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and 0.0 <= value < 1.0):
+        raise argparse.ArgumentTypeError(f"{text}: the share removed per cycle is in [0, 1)")
+    return value
+
+
 def _existing_file(text: str) -> Path:
     path = Path(text)
     if not path.is_file():
@@ -387,6 +399,22 @@ def build_parser() -> argparse.ArgumentParser:
         default="pd",
         help="the law that drives the motions (default pd: the robust laws' switching terms put "
         "more current ripple into the measurement than friction itself)",
+    )
+    p.add_argument(
+        "--damping",
+        type=_damping,
+        default=None,
+        metavar="G",
+        help="pd's extra velocity feedback for the motions, as the share of the rotor's speed error "
+        "removed per cycle, 0 ≤ G < 1 (default 0.35: no stick-slip on the emulated joints)",
+    )
+    p.add_argument(
+        "--sweeps",
+        type=_int_in(1, 20, "sweeps"),
+        default=1,
+        metavar="N",
+        help="speed sweeps per joint, alternately up and down (default 1): more average down a "
+        "friction that drifts during the run, at N times the motion",
     )
     p.add_argument(
         "--speeds",

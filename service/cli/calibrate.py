@@ -18,14 +18,16 @@ from pathlib import Path
 from drivers.bus import open_bus
 from drivers.console import console
 from drivers.identity import IdentityMismatch
-from service.calibration.identify import FrictionFit
+from service.calibration.identify import FrictionFit, SpeedPoint
 from service.calibration.overlay import overlay_text
-from service.calibration.plan import DEFAULT_SPEEDS_RAD_S
+from service.calibration.plan import DEFAULT_SPEEDS_RAD_S, speeds_within
 from service.calibration.run import (
+    CALIBRATION_DAMPING_PER_CYCLE,
     CalibrationAborted,
     JointResult,
     follow_plan,
     identify,
+    limits_rad,
     plan_for,
     start_plan,
 )
@@ -50,19 +52,28 @@ def _joints(cfg: MrmConfig, nodes: list[int] | None) -> list[int]:
 
 def _calibrate(args: argparse.Namespace) -> int:
     out, err = console(sys.stdout), console(sys.stderr)
-    cfg = load_config(args.config, list(args.overrides))
-    speeds = args.speeds or list(DEFAULT_SPEEDS_RAD_S)
+    damping = CALIBRATION_DAMPING_PER_CYCLE if args.damping is None else args.damping
+    if args.damping is not None and args.controller != "pd":
+        err.print(f"mrm-hil calibrate: --damping is pd's; {args.controller} has its own damping")
+        return 2
+    # the motions' own damping: not part of the overlay, which extends the config as it was
+    law_sets = [f"controller.pd.damping_per_cycle={damping}"] if args.controller == "pd" else []
+    cfg = load_config(args.config, [*args.overrides, *law_sets])
     try:
+        speeds = args.speeds or list(speeds_within(DEFAULT_SPEEDS_RAD_S, limits_rad(cfg)))
         joints = _joints(cfg, args.node)
         poses = [0.0, *(math.radians(d) for d in args.load_poses_deg or [])]
-        plan = plan_for(cfg, joints, speeds, poses)
+        plan = plan_for(cfg, joints, speeds, poses, args.sweeps)
     except ValueError as exc:
         err.print(f"mrm-hil calibrate: {exc}")
         return 2
     names = ", ".join(cfg.modules[j].name for j in joints)
+    law = f"pd (damping {damping:g} per cycle)" if args.controller == "pd" else args.controller
     what = (
-        f"{names}: {len(speeds)} speeds {min(speeds):g}…{max(speeds):g} rad/s, both directions around "
-        f"the homing pose, {plan.duration_s:.0f} s of motion under {args.controller}"
+        f"{names}: {len(speeds)} speeds {min(speeds):g}…{max(speeds):g} rad/s"
+        + (f" in {args.sweeps} sweeps" if args.sweeps > 1 else "")
+        + ", both directions around "
+        f"the homing pose, {plan.duration_s:.0f} s of motion under {law}"
     )
     if not args.allow_motion:
         err.print(f"mrm-hil calibrate moves the joints ({what}): run it again with --allow-motion")
@@ -103,6 +114,9 @@ def _calibrate(args: argparse.Namespace) -> int:
         return 1
     for r in results:
         out.print(_table(r))
+        stuck = [p for p in r.points if p.stick_slipped]
+        if stuck:
+            err.print(_stick_slip_hint(r, stuck, damping if args.controller == "pd" else None))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(overlay_text(cfg, args.config, args.out, results), encoding="utf-8")
     out.print(f"overlay: {args.out} (use it with --config {args.out})")
@@ -113,6 +127,19 @@ def _calibrate(args: argparse.Namespace) -> int:
         rows = [_as_json(r) for r in results]
         args.json.write_text(json.dumps(rows, indent=1, allow_nan=False), encoding="utf-8")
     return 0
+
+
+def _stick_slip_hint(r: JointResult, stuck: list[SpeedPoint], damping: float | None) -> str:
+    where = ", ".join(f"{p.speed_rad_s:.3g} ({100 * p.stuck_share:.0f} %)" for p in stuck)
+    cure = (
+        f"raise --damping (now {damping:g}; lower it instead if the joint rings at every speed)"
+        if damping is not None
+        else "calibrate under pd (the default) with --damping"
+    )
+    return (
+        f"mrm-hil calibrate: warning: {r.name} stuck for part of its passes at {where} rad/s (share of "
+        f"the time at rest): there its friction reads below eq 19 and the fit is off; {cure}"
+    )
 
 
 def _worth_saying(event: LoopEvent) -> bool:

@@ -128,6 +128,17 @@ class RobustParams(AdaptiveFrictionParams):
 class PdParams(CommonParams):
     """PD + feed-forward baseline: τ_fc/γ + u_ic1, nothing robust or learned."""
 
+    damping_per_cycle: float = Field(
+        default=0.0,
+        ge=0.0,
+        lt=1.0,
+        description=(
+            "velocity feedback beyond the PD's 2λI_mγ², as the share of the rotor's velocity error "
+            "one cycle's torque removes: K_d = g·I_mγ²/dt at the link [-]; 0 = the paper's PD. "
+            "`calibrate` raises it so a joint's Stribeck slope cannot make it stick-slip"
+        ),
+    )
+
 
 class EstimatorParams(_Strict):
     """Harmonic-drive compliance (eqs 11-17) and the motor-encoder velocity filter."""
