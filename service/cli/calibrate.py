@@ -61,6 +61,11 @@ def _calibrate(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, [*args.overrides, *law_sets])
     try:
         speeds = args.speeds or list(speeds_within(DEFAULT_SPEEDS_RAD_S, limits_rad(cfg)))
+        if len(speeds) < 5:  # the eq 19 fit needs five; say so before anything moves
+            raise ValueError(
+                f"the joint limits leave room for {len(speeds)} of the default speeds, the fit needs 5: "
+                "name slower ones with --speeds"
+            )
         joints = _joints(cfg, args.node)
         poses = [0.0, *(math.radians(d) for d in args.load_poses_deg or [])]
         plan = plan_for(cfg, joints, speeds, poses, args.sweeps)
