@@ -182,6 +182,14 @@ def test_encoder_faults_are_the_hosts_to_find_not_the_modules() -> None:
         assert _failed(_run(emu, p)) == set()
 
 
+def _ctrl_c_deliverable() -> None:
+    """In the child: SIGINT as a terminal would deliver it. WHY: a shell starts a background job
+    (`make test &`, a CI runner's script) with SIGINT ignored, children inherit that, and Python
+    then installs no KeyboardInterrupt handler, so the Ctrl-C below never arrived: 15 of 15
+    tries ran to the end on a clean-clone CI run started that way."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.wall_time
 def test_cli_through_the_hub_passes_writes_json_and_ctrl_c_leaves_the_module_disabled(tmp_path: Path) -> None:
     # the normal scheduler for all (the subject is the CLI's output and its Ctrl-C, not real time)
@@ -204,7 +212,14 @@ def test_cli_through_the_hub_passes_writes_json_and_ctrl_c_leaves_the_module_dis
         # until one is interrupted (each must leave the module disabled either way).
         interrupted = 0
         for _ in range(5):
-            p = subprocess.Popen(check, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+            p = subprocess.Popen(
+                check,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                cwd=ROOT,
+                preexec_fn=_ctrl_c_deliverable,
+            )
             assert p.stdout is not None
             for line in p.stdout:
                 if "ENABLE reported at once" in line:
