@@ -21,6 +21,7 @@ from support import CLI, CONFIG, ROOT, lockstep_sim, user_chain
 from service.calibration.identify import (
     SpeedPoint,
     fit_friction,
+    fit_sweeps,
     speed_points,
     torque_through_gear_nm,
     torsion_zero_rad,
@@ -124,6 +125,28 @@ def test_a_joint_that_stick_slips_is_told_apart_from_one_that_glides() -> None:
         assert point.stick_slipped is stuck
         # of the 10 ms windows, those wholly inside a rest (1/4) or nearly (< 1/3 of the distance)
         assert (0.25 <= point.stuck_share <= 0.5) if stuck else point.stuck_share == 0.0
+
+
+def test_sweeps_under_a_drifting_stribeck_term_are_fitted_one_by_one_and_averaged() -> None:
+    """f_τ 26, 48, 70 in three sweeps (a module whose f_τ of 48 drifts by ±22): one fit over all
+    the points reads the mean curve's fat tail as less viscous friction; the sweeps' own fits,
+    averaged, give back every parameter."""
+    v = np.array(DEFAULT_SPEEDS_RAD_S)
+    points = [
+        SpeedPoint(float(x), float(f), 0.0, 0.0, 0, sweep=k)
+        for k, ft in enumerate((26.0, 48.0, 70.0))
+        for x, f in zip(v, eq19(v, 1.2, 3.0, 4.0, ft), strict=True)
+    ]
+    fit = fit_sweeps(points)
+    got = (fit.b_f_nms_per_rad, fit.f_c_nm, fit.f_s_nm, fit.f_tau_s2_per_rad2)
+    np.testing.assert_allclose(got, (1.2, 3.0, 4.0, 48.0), rtol=0.02)
+    assert fit.sd[3] == pytest.approx(22.0 / math.sqrt(3), rel=0.1)  # the drift, not the fit, is the spread
+    pooled = fit_friction(
+        np.array([p.speed_rad_s for p in points]), np.array([p.friction_nm for p in points])
+    )
+    assert pooled.b_f_nms_per_rad < 0.95 * 1.2
+    first = points[: len(v)]  # one sweep: its own fit, with its own uncertainties
+    assert fit_sweeps(first) == fit_friction(v, np.array([p.friction_nm for p in first]), np.zeros(len(v)))
 
 
 def test_synthetic_passes_give_back_friction_and_the_zero_error() -> None:

@@ -40,6 +40,7 @@ class SpeedPoint:
     pose: int = 0  # the plan's load pose (the other joints' angle)
     tau_nm: float = math.nan  # mean τ̂ near the homing pose: the load the gear carried there
     stuck_share: float = 0.0  # share of STUCK_WINDOW_S windows of the passes spent nearly at rest
+    sweep: int = 0  # the plan's repetition of the speed sweep this pair belongs to
 
     @property
     def stick_slipped(self) -> bool:
@@ -175,6 +176,7 @@ def speed_points(
                 pose=pose,
                 tau_nm=float(np.mean(loads)) if loads else math.nan,
                 stuck_share=float(np.mean(stuck)),
+                sweep=sweep,
             )
         )
     return out
@@ -290,6 +292,44 @@ def fit_friction(speed_rad_s: F64, friction_nm: F64, spread_nm: F64 | None = Non
         f_tau_s2_per_rad2=float(ft_best),
         sd=(float(sd3[0]), float(sd3[1]), float(sd3[2]), float(sd_ft)),
         rms_residual_nm=math.sqrt(sse_min / len(v)),
+    )
+
+
+def fit_sweeps(points: Sequence[SpeedPoint]) -> FrictionFit:
+    """Eq (19) per sweep, then each parameter's mean over the sweeps (one sweep: its fit).
+
+    WHY not one fit over every sweep's points: a module's friction drifts during the run, f_τ
+    the most (the emulator's by ±0.4 ρ, ±22 s²/rad²), and a mean of e^{−f_τ v²} over a drifting
+    f_τ is no eq 19 curve: its tail is fatter, and one fit over all points read it as viscous
+    friction (a module of f_τ 48: b_f −18 % with 3 sweeps, −25 % with 4, +4 % with 1). Each
+    sweep is a snapshot eq 19 fits; the drift averages out in the parameters. 1-σ: the
+    sweeps' scatter over √n, or the single fit's own where there is one.
+    """
+    by_sweep: dict[int, list[SpeedPoint]] = {}
+    for p in points:
+        by_sweep.setdefault(p.sweep, []).append(p)
+    fits = [
+        fit_friction(
+            np.array([p.speed_rad_s for p in ps]),
+            np.array([p.friction_nm for p in ps]),
+            np.array([p.friction_sd_nm for p in ps]),
+        )
+        for _, ps in sorted(by_sweep.items())
+    ]
+    if len(fits) == 1:
+        return fits[0]
+    values = np.array(
+        [(f.b_f_nms_per_rad, f.f_c_nm, f.f_s_nm, f.f_tau_s2_per_rad2) for f in fits], dtype=float
+    )
+    mean = values.mean(axis=0)
+    sd = values.std(axis=0, ddof=1) / math.sqrt(len(fits))
+    return FrictionFit(
+        b_f_nms_per_rad=float(mean[0]),
+        f_c_nm=float(mean[1]),
+        f_s_nm=float(mean[2]),
+        f_tau_s2_per_rad2=float(mean[3]),
+        sd=(float(sd[0]), float(sd[1]), float(sd[2]), float(sd[3])),
+        rms_residual_nm=float(np.sqrt(np.mean([f.rms_residual_nm**2 for f in fits]))),
     )
 
 

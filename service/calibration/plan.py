@@ -176,9 +176,9 @@ class CalibrationPlan:
         """(sweep, speed index, speed) in the order passed: up, then down, then up again …
 
         WHY repeat: a module's friction drifts (temperature, wear; the emulator's by ±0.4 ρ on a
-        20-60 s period, f_τ by ±27 %), and one sweep reads the Stribeck part in its first seconds.
-        Sweeps alternating in direction put each speed at times whose mean is the same for all
-        speeds, so a drift that is linear over the run cancels and a periodic one averages down.
+        20-60 s period, f_τ by ±27 %), and one sweep reads the Stribeck part in its first seconds,
+        a snapshot. Each sweep is fitted on its own and the parameters averaged (`fit_sweeps`);
+        alternating directions keep the slow speeds from always coming first.
         """
         if pose != 0:
             return [(0, -1, self.load_speed_rad_s)]

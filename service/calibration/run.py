@@ -17,7 +17,7 @@ from service.calibration.identify import (
     F64,
     FrictionFit,
     SpeedPoint,
-    fit_friction,
+    fit_sweeps,
     points_by_pose,
     speed_points,
     torque_through_gear_nm,
@@ -196,11 +196,7 @@ def identify(
             read_at = nxt
             points, (zero, zero_sd, k_f0) = _points_at(cfg, tr, tau_w_used, j, passes, zeros[j], read_at)
         sweep = [p for p in points if p.pose == 0]  # friction: the speed sweep at the homing pose
-        fit = fit_friction(
-            np.array([p.speed_rad_s for p in sweep]),
-            np.array([p.friction_nm for p in sweep]),
-            np.array([p.friction_sd_nm for p in sweep]),
-        )
+        fit = fit_sweeps(sweep)
         loads = tuple(
             round(float(np.mean([p.tau_nm for p in ps])), 2) for ps in points_by_pose(points).values()
         )
