@@ -5,7 +5,7 @@ slow variation averages out over a run) and the commissioning torsion zero of co
 (derived from the truth's kinematic error at the homing pose). Also the friction each speed's
 passes measured beside what the emulated rotor felt over the same passes.
 
-Usage: python bench/bench_calibrate.py [--seeds 1,2,3] [--constant-friction] [--zero-start 0]
+Usage: python bench/bench_calibrate.py [--seeds 1,2,3] [--sweeps 4] [--constant-friction] [--zero-start 0]
                                       [--set KEY=VALUE ...]
 
 --constant-friction runs a truth whose friction does not drift (variation_fraction 0): what is
@@ -41,7 +41,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="1", help="emulator seeds, comma separated (default 1)")
     ap.add_argument("--constant-friction", action="store_true", help="a truth without friction drift")
-    ap.add_argument("--sweeps", type=int, default=1, help="speed sweeps per joint (calibrate --sweeps)")
+    ap.add_argument("--sweeps", type=int, default=4, help="speed sweeps per joint (calibrate --sweeps)")
     ap.add_argument("--zero-start", type=float, default=None, help="start from this torsion zero (rad)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     args = ap.parse_args()

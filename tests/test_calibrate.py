@@ -315,7 +315,7 @@ def test_on_the_emulator_friction_matches_what_its_rotors_feel_and_the_zero_is_f
 
 @pytest.mark.wall_time
 def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path: Path) -> None:
-    out = tmp_path / "cal" / "calibration.toml"
+    out, json_out = tmp_path / "cal" / "calibration.toml", tmp_path / "cal.json"
     speeds = ",".join(map(str, FEW_SPEEDS))
     # The daemon's lockstep clock over the hub, the emulator in sync time: every frame crosses the
     # real bus, and a vCPU stall of this shared machine cannot stop the motion (docs/realtime.md).
@@ -324,6 +324,7 @@ def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path
         base = [*CLI, "calibrate", *sets, "--node", "2", "--out", str(out)]
         refused = subprocess.run(base, capture_output=True, text=True, cwd=ROOT, timeout=60)
         assert refused.returncode == 2 and "--allow-motion" in refused.stderr and not out.exists()
+        assert "11 speeds 0.02…1 rad/s in 4 sweeps" in refused.stderr  # the defaults, said before moving
         for bad, why in (
             (["--damping", "1"], "in [0, 1)"),
             (["--controller", "robust", "--damping", "0.2"], "pd's"),
@@ -331,7 +332,7 @@ def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path
             wrong = subprocess.run([*base, "--allow-motion", *bad], capture_output=True, text=True, cwd=ROOT)
             assert wrong.returncode == 2 and why in wrong.stderr and not out.exists(), wrong.stderr
         done = subprocess.run(
-            [*base, "--allow-motion", "--speeds", speeds, "--json", str(tmp_path / "cal.json")],
+            [*base, "--allow-motion", "--speeds", speeds, "--sweeps", "1", "--json", str(json_out)],
             capture_output=True,
             text=True,
             cwd=ROOT,
@@ -348,7 +349,7 @@ def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path
     assert cfg.controller.pd.friction == cfg.controller.robust.friction == cfg.controller.rbf_robust.friction
     png = out.parent / "calibration-joint2.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    (row,) = json.loads((tmp_path / "cal.json").read_text())
+    (row,) = json.loads(json_out.read_text())
     assert row["node"] == 2 and len(row["points"]) == len(FEW_SPEEDS)
 
 
@@ -358,7 +359,7 @@ def test_a_fault_during_the_motion_writes_nothing(tmp_path: Path) -> None:
         done = subprocess.run(
             [*CLI, "calibrate", "--set", f"bus.port={port}", "--set", 'loop.clock="lockstep"', "--node", "2",
              "--allow-motion",
-             "--speeds", ",".join(map(str, FEW_SPEEDS)), "--out", str(out)],
+             "--speeds", ",".join(map(str, FEW_SPEEDS)), "--sweeps", "1", "--out", str(out)],
             capture_output=True, text=True, cwd=ROOT, timeout=180,
         )  # fmt: skip
     assert done.returncode == 1, done.stdout + done.stderr

@@ -411,10 +411,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--sweeps",
         type=_int_in(1, 20, "sweeps"),
-        default=1,
+        default=4,
         metavar="N",
-        help="speed sweeps per joint, alternately up and down (default 1): more average down a "
-        "friction that drifts during the run, at N times the motion",
+        help="speed sweeps per joint, alternately up and down, each fitted on its own and the "
+        "parameters averaged (default 4, about 70 s of motion each): a friction that drifts during "
+        "the run averages down; 1 is a quick snapshot",
     )
     p.add_argument(
         "--speeds",
