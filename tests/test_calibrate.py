@@ -353,6 +353,24 @@ def test_calibrate_as_a_user_runs_it_writes_an_overlay_that_is_a_config(tmp_path
     assert row["node"] == 2 and len(row["points"]) == len(FEW_SPEEDS)
 
 
+def test_the_default_speeds_fit_the_joint_that_moves_and_a_set_damping_is_kept(tmp_path: Path) -> None:
+    """Joint 1 limited to ±20°: its own sweep drops to 0.4 rad/s, joint 2's keeps all 11 speeds;
+    `--set controller.pd.damping_per_cycle` wins over the calibration default. Said before moving."""
+    text = CONFIG.read_text(encoding="utf-8")
+    narrow = tmp_path / "narrow.toml"
+    narrow.write_text(text.replace("q_min_deg = -60.0", "q_min_deg = -20.0", 1).replace(
+        "q_max_deg = 60.0", "q_max_deg = 20.0", 1), encoding="utf-8")  # fmt: skip
+    cases = (
+        (["--node", "1"], "8 speeds 0.02…0.4 rad/s", "damping 0.35 per cycle"),
+        (["--node", "2"], "11 speeds 0.02…1 rad/s", "damping 0.35 per cycle"),
+        (["--node", "2", "--set", "controller.pd.damping_per_cycle=0.2"], "11 speeds", "damping 0.2 per"),
+    )
+    for args, speeds, damping in cases:
+        r = subprocess.run([*CLI, "calibrate", "--config", str(narrow), *args], capture_output=True,
+                           text=True, cwd=ROOT, timeout=60)  # fmt: skip
+        assert r.returncode == 2 and speeds in r.stderr and damping in r.stderr, r.stderr
+
+
 def test_a_fault_during_the_motion_writes_nothing(tmp_path: Path) -> None:
     out = tmp_path / "calibration.toml"
     with user_chain(tmp_path, "--time", "sync", "--fault", "unplug:node=2,at=3") as port:

@@ -123,6 +123,7 @@ def test_pd_damping_removes_its_share_of_the_speed_error_per_cycle() -> None:
         extra = -0.35 * M * DE / dt
         got = _mirrored(c.step(0.0, dt, STATE, REF))
         assert got == pytest.approx(PD_TORQUE + extra, rel=1e-12)
+    assert PdParams().damping_per_cycle == 0.0  # the paper's PD unless asked
     with pytest.raises(ValidationError):
         PdParams(damping_per_cycle=1.0)  # a whole cycle's worth overshoots: the loop rings
 

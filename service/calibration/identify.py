@@ -21,8 +21,9 @@ F64 = NDArray[np.float64]
 F_TAU_GRID_S2_PER_RAD2 = np.geomspace(1.0, 3000.0, 240)
 SPREAD_FLOOR_NM = 0.1  # no point counts more than one with this spread
 # Stick-slip, seen in the angle alone: a window of 10 ms in which the joint covered under a third
-# of the distance its pass asks is time spent stuck (10 ms: 6 motor counts at 0.02 rad/s, so the
-# count's rounding cannot fake it). Smooth passes on the emulator: 0 %; stick-slipping ones 10–50 %.
+# of what the pass's mean speed (measured, not commanded) gives is time spent stuck (10 ms: 6
+# motor counts at 0.02 rad/s, so the count's rounding cannot fake it). Smooth passes on the
+# emulator: 0-1 %; stick-slipping ones 10-50 %.
 STUCK_WINDOW_S = 0.01
 STUCK_FRACTION_OF_SPEED = 1.0 / 3.0
 STICK_SLIP_SHARE = 0.05
@@ -303,7 +304,7 @@ def fit_sweeps(points: Sequence[SpeedPoint]) -> FrictionFit:
     f_τ is no eq 19 curve: its tail is fatter, and one fit over all points read it as viscous
     friction (a module of f_τ 48: b_f −18 % with 3 sweeps, −25 % with 4, +4 % with 1). Each
     sweep is a snapshot eq 19 fits; the drift averages out in the parameters. 1-σ: the
-    sweeps' scatter over √n, or the single fit's own where there is one.
+    sweeps' scatter (or, if larger, one fit's own) over √n; with one sweep, that fit's own.
     """
     by_sweep: dict[int, list[SpeedPoint]] = {}
     for p in points:
@@ -316,13 +317,18 @@ def fit_sweeps(points: Sequence[SpeedPoint]) -> FrictionFit:
         )
         for _, ps in sorted(by_sweep.items())
     ]
+    if not fits:
+        raise ValueError("no speed sweep to fit")
     if len(fits) == 1:
         return fits[0]
     values = np.array(
         [(f.b_f_nms_per_rad, f.f_c_nm, f.f_s_nm, f.f_tau_s2_per_rad2) for f in fits], dtype=float
     )
     mean = values.mean(axis=0)
-    sd = values.std(axis=0, ddof=1) / math.sqrt(len(fits))
+    # the scatter of a few sweeps can agree by chance (or be 0 where each clamps a parameter to
+    # the same value): never below what one fit's own uncertainty says
+    own = np.mean(np.array([f.sd for f in fits], dtype=float) ** 2, axis=0)
+    sd = np.sqrt(np.maximum(values.var(axis=0, ddof=1), own) / len(fits))
     return FrictionFit(
         b_f_nms_per_rad=float(mean[0]),
         f_c_nm=float(mean[1]),

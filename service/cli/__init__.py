@@ -414,15 +414,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=4,
         metavar="N",
         help="speed sweeps per joint, alternately up and down, each fitted on its own and the "
-        "parameters averaged (default 4, about 70 s of motion each): a friction that drifts during "
-        "the run averages down; 1 is a quick snapshot",
+        "parameters averaged (default 4, about 35 s of motion per joint and sweep): a friction that "
+        "drifts during the run averages down; 1 is a quick snapshot",
     )
     p.add_argument(
         "--speeds",
         type=_speed_list,
         default=None,
         metavar="V1,V2,…",
-        help="pass speeds in rad/s, at least 5 (default 0.02 … 0.6)",
+        help="pass speeds in rad/s, at least 5 (default 0.02 … 1, those the joints' limits leave room for)",
     )
     p.add_argument(
         "--load-poses",

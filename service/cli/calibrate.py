@@ -52,21 +52,26 @@ def _joints(cfg: MrmConfig, nodes: list[int] | None) -> list[int]:
 
 def _calibrate(args: argparse.Namespace) -> int:
     out, err = console(sys.stdout), console(sys.stderr)
-    damping = CALIBRATION_DAMPING_PER_CYCLE if args.damping is None else args.damping
     if args.damping is not None and args.controller != "pd":
         err.print(f"mrm-hil calibrate: --damping is pd's; {args.controller} has its own damping")
         return 2
-    # the motions' own damping: not part of the overlay, which extends the config as it was
-    law_sets = [f"controller.pd.damping_per_cycle={damping}"] if args.controller == "pd" else []
-    cfg = load_config(args.config, [*args.overrides, *law_sets])
+    # The motions' own damping, whatever the config runs with (its pd default is the paper's, 0):
+    # --damping, else a --set of it, else the calibration default. Not part of the overlay, which
+    # extends the config file as it is.
+    law_sets = [f"controller.pd.damping_per_cycle={CALIBRATION_DAMPING_PER_CYCLE}"]
+    if args.damping is not None:
+        law_sets.append(f"controller.pd.damping_per_cycle={args.damping}")
+    cfg = load_config(args.config, [law_sets[0], *args.overrides, *law_sets[1:]])
+    damping = cfg.controller.pd.damping_per_cycle
     try:
-        speeds = args.speeds or list(speeds_within(DEFAULT_SPEEDS_RAD_S, limits_rad(cfg)))
+        joints = _joints(cfg, args.node)
+        room = [limits_rad(cfg)[j] for j in joints]  # only the joints that move
+        speeds = args.speeds or list(speeds_within(DEFAULT_SPEEDS_RAD_S, room))
         if len(speeds) < 5:  # the eq 19 fit needs five; say so before anything moves
             raise ValueError(
                 f"the joint limits leave room for {len(speeds)} of the default speeds, the fit needs 5: "
                 "name slower ones with --speeds"
             )
-        joints = _joints(cfg, args.node)
         poses = [0.0, *(math.radians(d) for d in args.load_poses_deg or [])]
         plan = plan_for(cfg, joints, speeds, poses, args.sweeps)
     except ValueError as exc:
@@ -134,8 +139,21 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _speeds_and_sweeps(points: list[SpeedPoint]) -> str:
+    sweeps = len({p.sweep for p in points})
+    if sweeps == 1:
+        return f"{len(points)} speeds"
+    return f"{len(points) // sweeps} speeds × {sweeps} sweeps (each sweep's own fit)"
+
+
 def _stick_slip_hint(r: JointResult, stuck: list[SpeedPoint], damping: float | None) -> str:
-    where = ", ".join(f"{p.speed_rad_s:.3g} ({100 * p.stuck_share:.0f} %)" for p in stuck)
+    worst: dict[float, list[float]] = {}  # per commanded speed: the sweeps' stuck shares
+    for p in stuck:
+        worst.setdefault(round(p.speed_rad_s, 3), []).append(p.stuck_share)
+    where = ", ".join(
+        f"{v:.3g} ({100 * max(s):.0f} %" + (f", {len(s)} sweeps)" if len(s) > 1 else ")")
+        for v, s in sorted(worst.items())
+    )
     cure = (
         f"raise --damping (now {damping:g}; lower it instead if the joint rings at every speed)"
         if damping is not None
@@ -181,7 +199,7 @@ def _table(r: JointResult) -> str:
         f"  f_c_nm             {f.f_c_nm:10.4g} ± {sd[1]:.2g}",
         f"  f_s_nm             {f.f_s_nm:10.4g} ± {sd[2]:.2g}",
         f"  f_tau_s2_per_rad2  {f.f_tau_s2_per_rad2:10.4g} ± {sd[3]:.2g}",
-        f"  fit rms residual   {f.rms_residual_nm:.3g} N·m over {len(r.points)} speeds",
+        f"  fit rms residual   {f.rms_residual_nm:.3g} N·m over {_speeds_and_sweeps(r.points)}",
     ]
     return "\n".join(rows)
 

@@ -7,7 +7,7 @@ gains 2λM and λ²M plus acceleration and nominal-friction feed-forward.
 velocity error per cycle. WHY: the Stribeck slope of eq 19 (−29.5 link N·m·s/rad for Table 1) is
 negative damping that beats the PD's own 2λMγ (22 at λ = 100), so at 0.03–0.15 rad/s a joint
 stick-slips instead of moving at the speed asked; `calibrate` needs exactly that speed held. The
-one cycle of delay bounds g well below 1 (the loop rings from about 0.5 on the emulated arm).
+one cycle of delay bounds g well below 1 (on the emulated arm joint 2 rings from about 0.44).
 """
 
 from __future__ import annotations
