@@ -474,20 +474,23 @@ class Hub:
         A member in this process answers inside `deliver` (the hosted modules reply to a SYNC
         there): its frames wait until every member has this one, so all see one order.
         """
-        self._fanout_queue.append((src, frames))
-        if self._fanning:
+        if self._fanning:  # called from inside a `deliver`: after the frames being delivered
+            self._fanout_queue.append((src, frames))
             return
         self._fanning = True
         try:
-            while self._fanout_queue:
-                src, frames = self._fanout_queue.popleft()
-                payload = frames[0] if len(frames) == 1 else b"".join(frames)
-                n = len(frames)
-                for c in tuple(self._raw):
-                    if c is not src and c.deliver(payload):
-                        self._frames_out += n
+            self._deliver(src, frames)
+            while self._fanout_queue:  # empty unless a member in this process answered
+                self._deliver(*self._fanout_queue.popleft())
         finally:
             self._fanning = False
+
+    def _deliver(self, src: Member, frames: list[bytes]) -> None:
+        payload = frames[0] if len(frames) == 1 else b"".join(frames)
+        n = len(frames)
+        for c in tuple(self._raw):
+            if c is not src and c.deliver(payload):
+                self._frames_out += n
 
     def meter_frame(self, dlc: int, *, extended: bool) -> None:
         """Count a frame put on the bus (the bus-load figure) by a member."""

@@ -58,10 +58,10 @@ def _calibrate(args: argparse.Namespace) -> int:
     # The motions' own damping, whatever the config runs with (its pd default is the paper's, 0):
     # --damping, else a --set of it, else the calibration default. Not part of the overlay, which
     # extends the config file as it is.
-    law_sets = [f"controller.pd.damping_per_cycle={CALIBRATION_DAMPING_PER_CYCLE}"]
+    sets = [f"controller.pd.damping_per_cycle={CALIBRATION_DAMPING_PER_CYCLE}", *args.overrides]
     if args.damping is not None:
-        law_sets.append(f"controller.pd.damping_per_cycle={args.damping}")
-    cfg = load_config(args.config, [law_sets[0], *args.overrides, *law_sets[1:]])
+        sets.append(f"controller.pd.damping_per_cycle={args.damping}")
+    cfg = load_config(args.config, sets)
     damping = cfg.controller.pd.damping_per_cycle
     try:
         joints = _joints(cfg, args.node)
