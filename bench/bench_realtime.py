@@ -27,7 +27,11 @@ from chain import ROOT, Chain, daemon_stats, wait_dashboard
 from procstat import CpuWatch, Sampler, StealWatch
 from vcpu_probe import Stall, StallWatch
 
+from drivers.traffic_log import logged_files, read_frames
+from drivers.wire_timing import wire_timing
+
 OUT = ROOT / "out" / "bench_realtime"
+PERIOD_S = 1e-3  # the default config's control period
 STALL_S = 3e-3  # three periods: what the 3-cycle FEEDBACK rule cannot ride out
 BLAME_WINDOW_S = 0.1  # a fault is logged within this of the stall that caused it
 
@@ -121,7 +125,9 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         chain.start_emulator(serve_bus=args.serve_bus)
         dash = chain.start_dashboard(chain.out / "hil.rrd")
         floor = chain.floor(args.floor_s)
-        daemon = chain.start_daemon(args.seconds)
+        daemon = chain.start_daemon(
+            args.seconds, extra=["--bus-log", str(chain.out / "traffic.log")] if args.bus_log else None
+        )
         me = [sys.executable, __file__]
         if args.storm_hz > 0:
             helpers.append(
@@ -194,6 +200,12 @@ def main() -> None:
         action="store_true",
         help="two processes: `emulate --serve-bus` instead of `bus` + `emulate --time wall`",
     )
+    ap.add_argument(
+        "--bus-log",
+        action="store_true",
+        help="the daemon logs its traffic (`run --bus-log`, as `make demo` does); each run then prints "
+        "where SYNC → last command went: the modules' side and the host's (drivers/wire_timing.py)",
+    )
     ap.add_argument("--storm-child", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--status-child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -228,6 +240,10 @@ def main() -> None:
             f"telemetry {tel.get('offered')} offered, dashboard {r.dash.get('samples')} samples, "
             f"{r.dash.get('gaps')} gaps"
         )
+        if args.bus_log:
+            log = OUT / f"run-{i:02d}" / "traffic.log"
+            for line in wire_timing(read_frames(logged_files(log)), PERIOD_S).lines():
+                print(f"         wire: {line.strip()}")
         if args.stall_watch and not r.stalls_fifo:
             print("         the stall probes got no SCHED_FIFO: their stalls include the chain's")
         long = [st for st in r.stalls if st.length_s >= STALL_S]
@@ -257,7 +273,7 @@ def main() -> None:
     worst_jit = max(r.stats["jitter_p99_s"] for r in ok)
     worst_ratio = max(r.stats["jitter_p99_s"] / max(r.floor["p99_s"], 1e-9) for r in ok)
     worst_lat = max(r.stats["latency_p99_s"] for r in ok)
-    period = 1.0 / 1000.0
+    period = PERIOD_S
     goals = [
         ("0 faults", faults == 0, f"{faults}"),
         ("misses < 0.1 %", worst_miss < 1e-3, f"worst {worst_miss:.3%}"),
