@@ -170,6 +170,12 @@ class JointBus:
         self.counters.consecutive_send_errors = 0
         return True
 
+    def after_cycle(self) -> None:
+        """Work the bus may do once a cycle's commands are out (the traffic log writes its frames)."""
+        hook = getattr(self.bus, "after_cycle", None)
+        if hook is not None:
+            hook()
+
     def replace_bus(self, bus: can.BusABC) -> None:
         """Swap in a reopened bus (after bus-off); unwrapping restarts from the next sample."""
         self.bus = bus

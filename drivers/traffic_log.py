@@ -7,6 +7,13 @@ format comes from the suffix (`.log` candump, `.blf`, `.asc`, …: `can.Logger`)
 `max_bytes > 0` the files rotate (`can.SizedRotatingLogger`). Direction is `is_rx` (candump
 `R`/`T`, ASC `Rx`/`Tx`, BLF's direction flag).
 
+Frames are written after the cycle, not as they cross: `send`/`recv` only note them, and
+`after_cycle()` (the loop calls it once its commands are out) or `flush`/`close` writes them, in
+order. WHY: the path from a cycle's FEEDBACK to its commands is the loop's deadline, and a candump
+line costs 2.5 µs hot (python-can's writer plus the copy), several times that with the caches
+other processes emptied; five of them sat on that path. A caller that never calls `after_cycle`
+still gets every frame: past `PENDING_MAX` they are written at once.
+
 A writer that fails (disk full, file gone) never breaks the control loop: the error is
 counted, the frame is lost from the log (and counted), the bus keeps working.
 """
@@ -28,6 +35,7 @@ from can.io.generic import MessageWriter
 from drivers.bus import BusConfig, open_bus
 
 __all__ = [
+    "PENDING_MAX",
     "ROLLOVER_CHECK_EVERY",
     "LoggingBus",
     "TrafficLogCounters",
@@ -38,6 +46,11 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
+
+PENDING_MAX = 1024  # frames noted but not yet written: past this they are written at once
+
+# A noted frame: (timestamp_s, arbitration_id, extended, remote, error, fd, brs, esi, dlc, data, is_rx)
+_Noted = tuple[float, int, bool, bool, bool, bool, bool, bool, int, bytearray, bool]
 
 ROLLOVER_CHECK_EVERY = 32
 """Frames between file-size checks: a text file's tell() costs more than writing a frame."""
@@ -71,11 +84,12 @@ class TrafficLogCounters:
 class LoggingBus(can.BusABC):
     """A python-can bus that logs every frame sent or received through it.
 
-    `send`/`recv` go straight to the wrapped bus; each frame that crossed is then written
-    once (a failed send did not cross and is not logged). Sent frames get `is_rx=False`
-    and the host time of the send; received frames keep the interface's timestamp. The
-    caller's Message objects are never modified: the writer sees a reused scratch copy
-    (python-can writers format a frame at once and keep no reference to it). All frames
+    `send`/`recv` go straight to the wrapped bus; each frame that crossed is noted, and written
+    once at `after_cycle`, `flush` or `close` (a failed send did not cross and is not logged).
+    Sent frames get `is_rx=False` and the host time of the send; received frames keep the
+    interface's timestamp. The caller's Message objects are never modified: their fields are
+    noted at once, and the writer sees a reused scratch copy (python-can writers format a frame
+    at once and keep no reference to it). All frames
     are logged under one channel name so a candump file stays one bus.
     Anything else (`state`, `fileno`, interface-specific attributes) passes through.
     """
@@ -114,8 +128,8 @@ class LoggingBus(can.BusABC):
         else:
             self._writer = can.Logger(self.log_path, **writer_kwargs)
         self._scratch = can.Message(channel=channel)
-        self._sent = can.Message(is_extended_id=False)  # send_frames' frames, one at a time
         self._next_flush_s = time.monotonic() + flush_period_s
+        self._pending: list[_Noted] = []
         self._is_shutdown = False
 
     # -- the wrapped bus -------------------------------------------------------------------
@@ -168,7 +182,7 @@ class LoggingBus(can.BusABC):
     # -- traffic ---------------------------------------------------------------------------
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._inner.send(msg, timeout)
-        self._log(msg, False, time.time())
+        self._note(msg, False, time.time())
 
     def send_frames(self, frames: Iterable[tuple[int, bytes]]) -> None:
         """A cycle's 11-bit data frames: in one write where the inner bus can, each one logged."""
@@ -176,10 +190,13 @@ class LoggingBus(can.BusABC):
         batch = getattr(self._inner, "send_frames", None)
         if batch is not None:
             batch(frames)
-            now, sent = time.time(), self._sent  # one message object, refilled per frame
-            for sent.arbitration_id, data in frames:
-                sent.data, sent.dlc = bytearray(data), len(data)
-                self._log(sent, False, now)
+            now = time.time()
+            with self._lock:
+                self._pending.extend(
+                    (now, i, False, False, False, False, False, False, len(d), bytearray(d), False)
+                    for i, d in frames
+                )
+            self._write_if_full()
             return
         for arbitration_id, data in frames:
             self.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
@@ -187,46 +204,78 @@ class LoggingBus(can.BusABC):
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self._inner.recv(timeout)
         if msg is not None:
-            self._log(msg, True, msg.timestamp or time.time())
+            self._note(msg, True, msg.timestamp or time.time())
         return msg
 
-    def _log(self, msg: can.Message, is_rx: bool, timestamp_s: float) -> None:
+    def after_cycle(self) -> None:
+        """Write the frames noted since the last call: the control loop calls it after its commands."""
         with self._lock:
-            writer = self._writer
-            if writer is None:
-                return
-            s = self._scratch
-            s.timestamp = timestamp_s
-            s.arbitration_id = msg.arbitration_id
-            s.is_extended_id = msg.is_extended_id
-            s.is_remote_frame = msg.is_remote_frame
-            s.is_error_frame = msg.is_error_frame
-            s.is_fd = msg.is_fd
-            s.bitrate_switch = msg.bitrate_switch
-            s.error_state_indicator = msg.error_state_indicator
-            s.dlc = msg.dlc
-            s.data = msg.data
-            s.is_rx = is_rx
-            c = self.counters
-            try:
-                writer.on_message_received(s)
-            except Exception as exc:  # the log must never stop the loop
-                c.write_errors += 1
-                if self.last_error is None:
-                    _log.error(
-                        "traffic log %s: writer failed (%s); counting and continuing", self.log_path, exc
-                    )
-                self.last_error = exc
-                return
-            c.frames_logged += 1
-            if is_rx:
-                c.frames_rx += 1
-            else:
-                c.frames_tx += 1
-            now = time.monotonic()
-            if now >= self._next_flush_s:
-                self._next_flush_s = now + self.flush_period_s
-                self._flush_locked()
+            self._write_pending_locked()
+
+    def _note(self, msg: can.Message, is_rx: bool, timestamp_s: float) -> None:
+        noted = (
+            timestamp_s,
+            msg.arbitration_id,
+            msg.is_extended_id,
+            msg.is_remote_frame,
+            msg.is_error_frame,
+            msg.is_fd,
+            msg.bitrate_switch,
+            msg.error_state_indicator,
+            msg.dlc,
+            bytearray(msg.data),
+            is_rx,
+        )
+        with self._lock:
+            self._pending.append(noted)
+        self._write_if_full()
+
+    def _write_if_full(self) -> None:
+        if len(self._pending) > PENDING_MAX:
+            with self._lock:
+                self._write_pending_locked()
+
+    def _write_pending_locked(self) -> None:
+        pending, self._pending = self._pending, []
+        for noted in pending:
+            self._log_locked(noted)
+
+    def _log_locked(self, noted: _Noted) -> None:
+        writer = self._writer
+        if writer is None:
+            return
+        s = self._scratch
+        (
+            s.timestamp,
+            s.arbitration_id,
+            s.is_extended_id,
+            s.is_remote_frame,
+            s.is_error_frame,
+            s.is_fd,
+            s.bitrate_switch,
+            s.error_state_indicator,
+            s.dlc,
+            s.data,
+            s.is_rx,
+        ) = noted
+        c = self.counters
+        try:
+            writer.on_message_received(s)
+        except Exception as exc:  # the log must never stop the loop
+            c.write_errors += 1
+            if self.last_error is None:
+                _log.error("traffic log %s: writer failed (%s); counting and continuing", self.log_path, exc)
+            self.last_error = exc
+            return
+        c.frames_logged += 1
+        if s.is_rx:
+            c.frames_rx += 1
+        else:
+            c.frames_tx += 1
+        now = time.monotonic()
+        if now >= self._next_flush_s:
+            self._next_flush_s = now + self.flush_period_s
+            self._flush_locked()
 
     # -- files -----------------------------------------------------------------------------
     def _flush_locked(self) -> None:
@@ -246,13 +295,15 @@ class LoggingBus(can.BusABC):
             self.last_error = exc
 
     def flush(self) -> None:
-        """Push buffered frames to the OS (also done every `flush_period_s` while logging)."""
+        """Write the noted frames and push them to the OS (also done every `flush_period_s`)."""
         with self._lock:
+            self._write_pending_locked()
             self._flush_locked()
 
     def close(self) -> None:
         """Flush and close the log (the bus stays open; later frames are not logged)."""
         with self._lock:
+            self._write_pending_locked()
             writer, self._writer = self._writer, None
             if writer is None:
                 return

@@ -421,6 +421,7 @@ class ControlLoop:
             self.enabled_cycles += 1
         self.cycle += 1
         self.sink.offer(sample)
+        self.bus.after_cycle()  # the traffic log writes now, off the path from FEEDBACK to commands
         return sample
 
     def _compute(self, readout: CycleReadout, violations: list[Violation], plan: Plan) -> CycleSample:

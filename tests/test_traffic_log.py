@@ -20,6 +20,7 @@ from drivers.identity import ModuleIdentity
 from drivers.joint_bus import JointBus, ModuleSpec
 from drivers.protocol import CURRENT_CMD_BASE, FEEDBACK_BASE, NMT_ID, SYNC_ID, NmtCommand
 from drivers.traffic_log import (
+    PENDING_MAX,
     ROLLOVER_CHECK_EVERY,
     LoggingBus,
     count_frames,
@@ -64,6 +65,7 @@ class Rig:
             readout = self.joint_bus.cycle_read(deadline_s=0.0)
             assert readout.complete
             self.joint_bus.write_currents([0.01 * (k % 7)] * len(NODES))
+            self.joint_bus.after_cycle()  # as the control loop does once its commands are out
         self.joint_bus.nmt(NmtCommand.DISABLE)
         self.joint_bus.drain()
 
@@ -171,6 +173,43 @@ def test_a_failing_writer_never_breaks_the_bus(tmp_path: Path) -> None:
     finally:
         rig.close()  # closing a writer on a full disk is counted too, not raised
     assert len(crossed) > 50 * 7
+
+
+def test_frames_are_written_after_the_cycle_not_between_feedback_and_commands(tmp_path: Path) -> None:
+    """Between the FEEDBACK and the commands nothing is formatted; after_cycle writes it all, in order."""
+    log = tmp_path / "later.log"
+    rig = make_rig(log)
+    try:
+        rig.joint_bus.discover(timeout_s=0.0)
+        rig.joint_bus.after_cycle()
+        before = rig.host.counters.frames_logged
+        readout = rig.joint_bus.cycle_read(deadline_s=0.0)
+        assert readout.complete
+        rig.joint_bus.write_currents([0.02] * len(NODES))
+        assert rig.host.counters.frames_logged == before  # SYNC, FEEDBACK, commands: only noted
+        rig.joint_bus.after_cycle()
+        written = rig.host.counters.frames_logged - before
+        assert written >= 1 + 2 * len(NODES)  # and whatever else the twins said (STATUS)
+        rig.host.flush()
+        ids = [m.arbitration_id for m in list(read_frames(log))[-written:]]
+        timed = [i for i in ids if i == 0x080 or 0x180 < i <= 0x1FF or 0x200 < i <= 0x27F]
+        assert timed == [0x080, *(0x180 + n for n in NODES), *(0x200 + n for n in NODES)]
+    finally:
+        rig.close()
+
+
+def test_a_caller_that_never_ends_a_cycle_still_gets_its_frames(tmp_path: Path) -> None:
+    channel = f"tl-nocycle-{os.getpid()}-{next(_chan)}"
+    inner, peer = open_bus(BusConfig("virtual", channel)), open_bus(BusConfig("virtual", channel))
+    bus = LoggingBus(inner, tmp_path / "n.log")
+    try:
+        for k in range(PENDING_MAX + 1):
+            bus.send(can.Message(arbitration_id=0x123, data=k.to_bytes(2, "little"), is_extended_id=False))
+        assert bus.counters.frames_logged == PENDING_MAX + 1  # past the bound: written at once
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+    assert len(list(read_frames(tmp_path / "n.log"))) == PENDING_MAX + 1
 
 
 def test_wrapper_passes_through_and_leaves_messages_alone(tmp_path: Path) -> None:
