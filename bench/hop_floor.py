@@ -1,0 +1,74 @@
+"""The process-hop floor of this machine: a frame-sized message round a ring of processes.
+
+WHY: the chain's SYNC → FEEDBACK crosses four process hops (daemon → hub → emulator → hub →
+daemon). This measures the same number of hops with no work at each: what the round trip would
+cost if every stage were free. Each member is a forked process at SCHED_FIFO (where allowed)
+blocked in recv on a Unix socket, as the chain's processes are.
+
+Usage: python bench/hop_floor.py [--hops 4] [--rounds 5000] [--priority 70]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import socket
+import time
+
+import numpy as np
+
+
+def _fifo(priority: int) -> None:
+    if priority > 0:  # refused: the normal scheduler, and the figure says so by itself
+        with contextlib.suppress(PermissionError):
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
+def ring_round_trips_s(hops: int, rounds: int, priority: int) -> np.ndarray:
+    links = [socket.socketpair() for _ in range(hops)]  # link i: member i → member i+1 (mod hops)
+    children = []
+    for i in range(1, hops):
+        pid = os.fork()
+        if pid == 0:  # a member: pass on whatever comes, until the ring closes
+            _fifo(priority)
+            rx, tx = links[i - 1][1], links[i][0]
+            while data := rx.recv(64):
+                tx.send(data)
+            os._exit(0)
+        children.append(pid)
+    _fifo(priority + 1 if priority > 0 else 0)
+    tx, rx = links[0][0], links[hops - 1][1]
+    out = np.empty(rounds)
+    try:
+        for k in range(rounds):
+            t = time.perf_counter()
+            tx.send(b"< frame 181 0 00 >")
+            rx.recv(64)
+            out[k] = time.perf_counter() - t
+            time.sleep(0.0005)  # let every member block again, as between the chain's cycles
+    finally:
+        for a, b in links:
+            a.close()
+            b.close()
+        for pid in children:
+            os.waitpid(pid, 0)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hops", type=int, default=4)
+    ap.add_argument("--rounds", type=int, default=5000)
+    ap.add_argument("--priority", type=int, default=70, help="SCHED_FIFO priority (0: normal scheduler)")
+    args = ap.parse_args()
+    rtt = ring_round_trips_s(args.hops, args.rounds, args.priority)
+    p50, p99 = np.percentile(rtt, [50.0, 99.0]) * 1e6
+    print(
+        f"{args.hops} hops, FIFO {args.priority}: round trip p50 {p50:.0f} µs, p99 {p99:.0f} µs, "
+        f"max {rtt.max() * 1e6:.0f} µs; per hop p50 {p50 / args.hops:.0f} µs"
+    )
+
+
+if __name__ == "__main__":
+    main()
