@@ -33,6 +33,8 @@ def ring_round_trips_s(hops: int, rounds: int, priority: int) -> np.ndarray:
         if pid == 0:  # a member: pass on whatever comes, until the ring closes
             _fifo(priority)
             rx, tx = links[i - 1][1], links[i][0]
+            for sock in (s for pair in links for s in pair if s is not rx and s is not tx):
+                sock.close()  # so that the parent's close reaches every member as end of file
             while data := rx.recv(64):
                 tx.send(data)
             os._exit(0)
