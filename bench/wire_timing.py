@@ -2,7 +2,8 @@
 
 Usage: python bench/wire_timing.py out/demo/bus.log [--period-s 0.001]
 The log is a daemon's `--bus-log` (candump .log, .blf or .asc; rotated parts are read too). On
-the userspace bus the FEEDBACK times are the hub's read times; on SocketCAN the kernel's.
+the userspace bus the FEEDBACK times are the hub's read times (with `emulate --serve-bus` the hosted
+modules' send times); on SocketCAN the kernel's. The commands' are the daemon's, after its write.
 """
 
 from __future__ import annotations
