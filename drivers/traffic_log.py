@@ -190,6 +190,8 @@ class LoggingBus(can.BusABC):
         batch = getattr(self._inner, "send_frames", None)
         if batch is not None:
             batch(frames)
+            if self._writer is None:  # closed: later frames are not logged
+                return
             now = time.time()
             with self._lock:
                 self._pending.extend(
@@ -211,8 +213,28 @@ class LoggingBus(can.BusABC):
         """Write the frames noted since the last call: the control loop calls it after its commands."""
         with self._lock:
             self._write_pending_locked()
+        inner = getattr(self._inner, "after_cycle", None)  # a log of a log writes its own too
+        if inner is not None:
+            inner()
+
+    def release_inner(self) -> None:
+        """The wrapped bus is lost: write what it carried, shut it down, keep the log open.
+
+        WHY: the loop reopens a lost bus (hub restarted, bus-off); a new logger on the same path
+        would start the file again and lose everything before the loss. `replace_inner` then
+        continues this log with the reopened bus."""
+        with self._lock:
+            self._write_pending_locked()
+            self._flush_locked()
+        self._inner.shutdown()
+
+    def replace_inner(self, bus: can.BusABC) -> None:
+        """Continue logging on a reopened bus (after `release_inner`)."""
+        self._inner = bus
 
     def _note(self, msg: can.Message, is_rx: bool, timestamp_s: float) -> None:
+        if self._writer is None:  # closed: later frames are not logged
+            return
         noted = (
             timestamp_s,
             msg.arbitration_id,

@@ -323,8 +323,14 @@ class ControlLoop:
         now = time.monotonic()
         if self.reopen_bus is None or now < self._reopen_next_s:
             return
-        with contextlib.suppress(Exception):  # the old bus is already broken; nothing to save
-            self.bus.bus.shutdown()
+        old = self.bus.bus
+        # the old bus is already broken; a traffic log around it stays open for the reopened one
+        with contextlib.suppress(Exception):
+            release = getattr(old, "release_inner", None)
+            if release is not None:
+                release()
+            else:
+                old.shutdown()
         try:
             self.bus.replace_bus(self.reopen_bus())
         except Exception as exc:

@@ -13,10 +13,13 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
 from support import free_port, wait_until
+
+from drivers.traffic_log import logged_files, read_frames
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ROOT / "config" / "mrm2.toml"
@@ -101,12 +104,14 @@ def test_hub_killed_and_restarted_under_the_daemon(tmp_path: Path, enabled: bool
         if telemetry:
             peer, client = _zenoh(tmp_path)
             extra += ["--telemetry", "--set", f"telemetry.zenoh_config={peer}"]
-        run = Proc(["run", *on_port, *CALM, *extra])
+        log = tmp_path / "run.log"
+        run = Proc(["run", *on_port, *CALM, *extra, "--bus-log", str(log)])
         procs.append(run)
         run.wait_for("modules OK", 30)
         if enabled:
             run.wait_for("disabled → enabled", 10)
 
+        killed_s = time.time()
         bus.stop(signal.SIGKILL)
         run.wait_for("bus_lost", 10)
         assert run.popen.poll() is None, "the daemon died with its bus"
@@ -119,6 +124,7 @@ def test_hub_killed_and_restarted_under_the_daemon(tmp_path: Path, enabled: bool
         bus = Proc(["bus", *on_port])
         procs.append(bus)
         run.wait_for("bus reopened", 20)
+        back_s = time.time()
         emu.wait_for("bus back", 20)
         assert run.popen.poll() is None and emu.popen.poll() is None
         if telemetry:
@@ -134,6 +140,11 @@ def test_hub_killed_and_restarted_under_the_daemon(tmp_path: Path, enabled: bool
             assert not run.said("→ enabled: bus") and run.lines.count("[state] disabled → enabled") <= 1
         assert run.stop() == 0, "\n".join(run.lines[-30:])
         assert not any("Traceback" in line for p in procs for line in p.lines)
+        # one traffic log across the loss: what crossed before it (discovery at least) is still
+        # there, followed by the SYNCs after the reopen (a second logger used to start the file again)
+        frames = list(read_frames(logged_files(log)))
+        assert any(m.timestamp < killed_s for m in frames)
+        assert any(m.arbitration_id == 0x080 and not m.is_rx and m.timestamp > back_s for m in frames)
     finally:
         for p in reversed(procs):
             p.stop()

@@ -212,6 +212,20 @@ def test_a_caller_that_never_ends_a_cycle_still_gets_its_frames(tmp_path: Path) 
     assert len(list(read_frames(tmp_path / "n.log"))) == PENDING_MAX + 1
 
 
+def test_a_reopened_bus_continues_the_same_log(tmp_path: Path) -> None:
+    """What the loop does after a bus loss: the frames before it stay, those after follow them."""
+    channel = f"tl-reopen-{os.getpid()}-{next(_chan)}"
+    bus = LoggingBus(open_bus(BusConfig("virtual", channel)), tmp_path / "r.log")
+    try:
+        bus.send(can.Message(arbitration_id=0x101, data=b"\x01", is_extended_id=False))
+        bus.release_inner()
+        bus.replace_inner(open_bus(BusConfig("virtual", channel)))
+        bus.send(can.Message(arbitration_id=0x102, data=b"\x02", is_extended_id=False))
+    finally:
+        bus.shutdown()
+    assert [m.arbitration_id for m in read_frames(tmp_path / "r.log")] == [0x101, 0x102]
+
+
 def test_wrapper_passes_through_and_leaves_messages_alone(tmp_path: Path) -> None:
     channel = f"tl-pass-{os.getpid()}-{next(_chan)}"
     inner = open_bus(BusConfig("virtual", channel))

@@ -17,7 +17,7 @@ import can
 from drivers.bus import open_bus
 from drivers.console import console
 from drivers.identity import IdentityMismatch
-from drivers.traffic_log import open_logged_bus
+from drivers.traffic_log import LoggingBus, open_logged_bus
 from service.cli import enter_realtime, with_consoles
 from service.config import load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
@@ -51,10 +51,16 @@ def _run(args: argparse.Namespace) -> int:
             return 2
         sink = telemetry.sink
 
+    logged: list[LoggingBus] = []  # one traffic log for the whole run, across bus reopens
+
     def make_bus() -> can.BusABC:
-        if args.bus_log is not None:
-            return open_logged_bus(cfg.bus.to_bus_config(), args.bus_log, args.bus_log_max_bytes)
-        return open_bus(cfg.bus.to_bus_config())
+        if args.bus_log is None:
+            return open_bus(cfg.bus.to_bus_config())
+        if logged:  # a reopen after a loss: the same log goes on
+            logged[0].replace_inner(open_bus(cfg.bus.to_bus_config()))
+            return logged[0]
+        logged.append(open_logged_bus(cfg.bus.to_bus_config(), args.bus_log, args.bus_log_max_bytes))
+        return logged[0]
 
     def on_event(event: LoopEvent) -> None:
         err.print(f"[{event.kind}] {event.message}")
