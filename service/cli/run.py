@@ -106,10 +106,12 @@ def _run(args: argparse.Namespace) -> int:
         with StopOnSignal(loop):
             loop.run(args.duration)
     finally:
-        loop.shutdown()
-        if telemetry is not None:
-            telemetry.close()
-        loop.bus.bus.shutdown()
+        try:
+            loop.shutdown()
+            if telemetry is not None:
+                telemetry.close()
+        finally:  # whatever failed above, the bus is shut and its traffic log written to the end
+            loop.bus.bus.shutdown()
     stats: dict[str, object] = dict(loop.stats.summary(cfg.loop.period_s))
     stats.update(state=loop.state.value, **loop.tracking_summary(), **asdict(loop.bus.counters))
     if telemetry is not None:
