@@ -18,6 +18,8 @@ import time
 
 import numpy as np
 
+FRAME = b"< frame 181 0 00 >"  # a socketcand line's size
+
 
 def _fifo(priority: int) -> None:
     if priority > 0:  # refused: the normal scheduler, and the figure says so by itself
@@ -31,28 +33,33 @@ def ring_round_trips_s(hops: int, rounds: int, priority: int) -> np.ndarray:
     for i in range(1, hops):
         pid = os.fork()
         if pid == 0:  # a member: pass on whatever comes, until the ring closes
-            _fifo(priority)
-            rx, tx = links[i - 1][1], links[i][0]
-            for sock in (s for pair in links for s in pair if s is not rx and s is not tx):
-                sock.close()  # so that the parent's close reaches every member as end of file
-            while data := rx.recv(64):
-                tx.send(data)
-            os._exit(0)
+            try:
+                _fifo(priority)
+                rx, tx = links[i - 1][1], links[i][0]
+                for sock in (s for pair in links for s in pair if s is not rx and s is not tx):
+                    sock.close()  # so that the parent's close reaches every member as end of file
+                while data := rx.recv(64):
+                    tx.send(data)
+            finally:
+                os._exit(0)
         children.append(pid)
     _fifo(priority + 1 if priority > 0 else 0)
     tx, rx = links[0][0], links[hops - 1][1]
+    for sock in (s for pair in links for s in pair if s is not rx and s is not tx):
+        sock.close()  # a member that dies then ends the ring instead of hanging the parent
+    rx.settimeout(1.0)
     out = np.empty(rounds)
     try:
         for k in range(rounds):
             t = time.perf_counter()
-            tx.send(b"< frame 181 0 00 >")
-            rx.recv(64)
+            tx.send(FRAME)
+            if rx.recv(64) != FRAME:
+                raise RuntimeError("the ring returned something else: a member failed")
             out[k] = time.perf_counter() - t
             time.sleep(0.0005)  # let every member block again, as between the chain's cycles
     finally:
-        for a, b in links:
-            a.close()
-            b.close()
+        tx.close()
+        rx.close()
         for pid in children:
             os.waitpid(pid, 0)
     return out
@@ -66,8 +73,9 @@ def main() -> None:
     args = ap.parse_args()
     rtt = ring_round_trips_s(args.hops, args.rounds, args.priority)
     p50, p99 = np.percentile(rtt, [50.0, 99.0]) * 1e6
+    sched = f"FIFO {args.priority}" if os.sched_getscheduler(0) == os.SCHED_FIFO else "normal scheduler"
     print(
-        f"{args.hops} hops, FIFO {args.priority}: round trip p50 {p50:.0f} µs, p99 {p99:.0f} µs, "
+        f"{args.hops} hops, {sched}: round trip p50 {p50:.0f} µs, p99 {p99:.0f} µs, "
         f"max {rtt.max() * 1e6:.0f} µs; per hop p50 {p50 / args.hops:.0f} µs"
     )
 
