@@ -124,7 +124,6 @@ def test_hub_killed_and_restarted_under_the_daemon(tmp_path: Path, enabled: bool
         bus = Proc(["bus", *on_port])
         procs.append(bus)
         run.wait_for("bus reopened", 20)
-        back_s = time.time()
         emu.wait_for("bus back", 20)
         assert run.popen.poll() is None and emu.popen.poll() is None
         if telemetry:
@@ -141,10 +140,11 @@ def test_hub_killed_and_restarted_under_the_daemon(tmp_path: Path, enabled: bool
         assert run.stop() == 0, "\n".join(run.lines[-30:])
         assert not any("Traceback" in line for p in procs for line in p.lines)
         # one traffic log across the loss: what crossed before it (discovery at least) is still
-        # there, followed by the SYNCs after the reopen (a second logger used to start the file again)
+        # there, followed by the SYNCs after the reopen, the only ones after the kill (a second
+        # logger used to start the file again at the reopen)
         frames = list(read_frames(logged_files(log)))
         assert any(m.timestamp < killed_s for m in frames)
-        assert any(m.arbitration_id == 0x080 and not m.is_rx and m.timestamp > back_s for m in frames)
+        assert any(m.arbitration_id == 0x080 and not m.is_rx and m.timestamp > killed_s for m in frames)
     finally:
         for p in reversed(procs):
             p.stop()
