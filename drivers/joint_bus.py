@@ -35,7 +35,7 @@ from drivers.codec import (
     encode_sync,
 )
 from drivers.identity import ModuleIdentity, check_identity
-from drivers.protocol import CURRENT_CMD_BASE, MAX_NODE_ID, NMT_ID, SEQ_MODULO, SYNC_ID, NmtCommand
+from drivers.protocol import SEQ_MODULO, NmtCommand, is_host_id
 from drivers.unwrap import Unwrapper
 
 
@@ -114,6 +114,15 @@ class JointBus:
         self.failure: str | None = None  # why the bus stopped working (OSError, EOF); reset on replace_bus
 
     @property
+    def bus(self) -> can.BusABC:
+        return self._bus
+
+    @bus.setter
+    def bus(self, bus: can.BusABC) -> None:
+        self._bus = bus
+        self._after_cycle: Callable[[], None] | None = getattr(bus, "after_cycle", None)
+
+    @property
     def seq(self) -> int:
         """Sequence of the last SYNC sent."""
         return self._seq
@@ -172,9 +181,8 @@ class JointBus:
 
     def after_cycle(self) -> None:
         """Work the bus may do once a cycle's commands are out (the traffic log writes its frames)."""
-        hook = getattr(self.bus, "after_cycle", None)
-        if hook is not None:
-            hook()
+        if self._after_cycle is not None:
+            self._after_cycle()
 
     def replace_bus(self, bus: can.BusABC) -> None:
         """Swap in a reopened bus (after bus-off); unwrapping restarts from the next sample."""
@@ -217,7 +225,7 @@ class JointBus:
         """A frame our modules would act on (a valid SYNC, an NMT for all or one of them, a
         CURRENT_CMD for one of them) that we did not send: another master. Malformed host frames,
         and commands for nodes we do not drive, are counted as foreign and left alone."""
-        if not _is_host_id(arbitration_id):
+        if not is_host_id(arbitration_id):
             return False
         try:
             frame = decode_host_frame(arbitration_id, data)
@@ -345,12 +353,6 @@ class JointBus:
     def reset_unwrapping(self) -> None:
         for u in (*self._motor, *self._link):
             u.reset()
-
-
-def _is_host_id(arbitration_id: int) -> bool:
-    return arbitration_id in (NMT_ID, SYNC_ID) or (
-        CURRENT_CMD_BASE < arbitration_id <= CURRENT_CMD_BASE + MAX_NODE_ID
-    )
 
 
 def describe_host_frame(arbitration_id: int, data: bytes) -> str:

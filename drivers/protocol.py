@@ -28,6 +28,15 @@ CURRENT_SCALE_A = 1e-4  # i16 current in 0.1 mA
 GEAR_RATIO_SCALE = 100  # u16 gear ratio x 100
 TORQUE_CONSTANT_SCALE_NM_PER_A = 1e-4  # u16 in 1e-4 Nm/A
 SEQ_MODULO = 1 << 16
+
+
+def is_host_id(arbitration_id: int) -> bool:
+    """An identifier only the host sends: NMT, SYNC or a CURRENT_CMD to a node."""
+    return arbitration_id in (NMT_ID, SYNC_ID) or (
+        CURRENT_CMD_BASE < arbitration_id <= CURRENT_CMD_BASE + MAX_NODE_ID
+    )
+
+
 STATUS_EVERY_SYNCS = 10  # a module's STATUS cadence unless configured (`loop.status_every`)
 
 

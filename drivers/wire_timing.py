@@ -27,7 +27,7 @@ import can
 import numpy as np
 
 from drivers.codec import CurrentCmd, Feedback, ProtocolError, Sync, decode_device_frame, decode_host_frame
-from drivers.protocol import CURRENT_CMD_BASE, MAX_NODE_ID, NMT_ID, SYNC_ID
+from drivers.protocol import NMT_ID, is_host_id
 
 OPEN_CYCLES = 64  # cycles a late FEEDBACK may still reach; older ones are settled (memory stays flat)
 
@@ -102,10 +102,6 @@ class _Settled:
         self.rows.append((c.sync_s, max(c.feedback_s.values()), max(c.command_s.values())))
 
 
-def _is_host_id(can_id: int) -> bool:
-    return can_id in (NMT_ID, SYNC_ID) or CURRENT_CMD_BASE < can_id <= CURRENT_CMD_BASE + MAX_NODE_ID
-
-
 def wire_timing(frames: Iterable[can.Message], period_s: float) -> WireTiming:
     """Frames of a daemon's bus log, in file order (`drivers.traffic_log.read_frames`)."""
     open_cycles: deque[_Cycle] = deque()
@@ -120,7 +116,7 @@ def wire_timing(frames: Iterable[can.Message], period_s: float) -> WireTiming:
         marked = marked or not msg.is_rx
         can_id, data = msg.arbitration_id, bytes(msg.data)
         try:
-            if _is_host_id(can_id):
+            if is_host_id(can_id):
                 if msg.is_rx and marked:
                     continue  # another master's frame: not ours to time
                 if can_id == NMT_ID:
