@@ -195,6 +195,27 @@ def test_the_kernel_is_compiled_and_shares_the_models_newton_constants() -> None
     )
 
 
+def test_warm_up_loads_the_signature_an_arm_calls_with() -> None:
+    """The fork server's warm-up is useless if an Arm's first step needs another signature."""
+    import subprocess
+    import sys
+
+    code = (
+        "from virtual_bus import drive_kernel as k\n"
+        "from virtual_bus.arm import Arm\n"
+        "from virtual_bus.truth import DEFAULT_TRUTH_PATH, load_truth\n"
+        "k.warm_up()\n"
+        "warmed = list(k.drive_step.signatures)\n"
+        "with Arm(load_truth(DEFAULT_TRUTH_PATH), seed=1) as arm:\n"
+        "    arm.advance([0.1] * arm.n_joints, 0.002)\n"
+        "print(len(warmed), len(k.drive_step.signatures))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.split() == ["1", "1"], out.stdout + out.stderr
+
+
 def test_arm_advance_is_the_python_models_step_by_step() -> None:
     """Arm.advance (kernel) against the loop it replaced, over ragged durations and brake changes."""
     truth = load_truth(DEFAULT_TRUTH_PATH)

@@ -253,3 +253,15 @@ class DriveTrains:
             a.drive._u_prev = s[S_U_PREV]
             a.last_link_torque_nm = s[S_LINK_NM]
             a.last_viscous_motor_nm = s[S_VISCOUS_NM]
+
+
+def warm_up() -> None:
+    """Load `drive_step`'s machine code from numba's cache now, without running it.
+
+    WHY: the first call of a cached kernel costs 0.5–0.6 s of CPU in every process (numba builds
+    its type registries, then reads the cache). The experiment's fork server calls this once, so
+    the workers it forks start with the kernel loaded instead of each paying for it."""
+    from numba import types
+
+    matrix, vector = types.float64[:, ::1], types.float64[::1]
+    drive_step.compile((matrix, matrix, vector, vector, vector, vector))

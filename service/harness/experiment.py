@@ -67,13 +67,14 @@ def worker_context() -> mp.context.BaseContext:
     """Workers forked from a server that imported the simulation once, never copies of this process.
 
     WHY: this process may hold threads and a pybullet client; a fresh interpreter per worker
-    (spawn) is safe but imports numpy, pybullet, numba and the project again: ~0.9 s of CPU per
-    worker, a tenth of a 36 s run. The fork server is a clean process that imports them once.
+    (spawn) is safe but imports numpy, pybullet, numba and the project again and loads the compiled
+    drive-train kernel: ~1.5 s of CPU per worker, a tenth of a 36 s run. The fork server is a
+    clean process that does all that once (service.harness.forkserver_warm).
     """
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["service.harness.experiment", "virtual_bus.drive_kernel", "pybullet"])
+    ctx.set_forkserver_preload(["service.harness.forkserver_warm"])
     return ctx
 
 

@@ -1,0 +1,16 @@
+"""Imported by the experiment's fork server only: everything a simulation worker needs, loaded once.
+
+WHY a module whose import does the work: a fork server's only hook is the list of modules it
+imports before it forks (`set_forkserver_preload`). Importing this one there loads the drive-train
+kernel's machine code too (`drive_kernel.warm_up`, 0.3–0.6 s of CPU), so each forked worker starts
+with it instead of loading it again.
+"""
+
+from __future__ import annotations
+
+import pybullet  # noqa: F401  (imported for the workers that fork from here)
+
+import service.harness.experiment  # noqa: F401
+from virtual_bus import drive_kernel
+
+drive_kernel.warm_up()
