@@ -58,8 +58,10 @@ class RecordingSink(TelemetrySink):
         return out
 
     def save(self, path: Path) -> None:
+        """Uncompressed: the traces are noisy floats that deflate by 11 % (10.5 MB for 11.8 MB of
+        rbf_robust's 36 s) at 0.7 s of CPU, where writing them plain takes 13 ms."""
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, **self.trace())  # type: ignore[arg-type]
+        np.savez(path, **self.trace())  # type: ignore[arg-type]
 
 
 def joint_metrics(trace: dict[str, np.ndarray], names: list[str]) -> list[dict[str, Any]]:
