@@ -8,6 +8,7 @@ import math
 import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor, wait
+from multiprocessing import forkserver
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,6 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from service.config import MrmConfig
-from service.harness.lockstep import Sim
 from service.recording import RecordingSink, joint_metrics
 
 
@@ -25,6 +25,10 @@ def default_duration_s(cfg: MrmConfig) -> float:
 
 
 def run_one(cfg: MrmConfig, controller: str, duration_s: float, progress: Any = None) -> RecordingSink:
+    # imported here: the parent of a parallel run never simulates, and pybullet and numba are
+    # 0.4 s of its start-up, before the workers can start
+    from service.harness.lockstep import Sim
+
     n = round(duration_s / cfg.loop.period_s) + 10
     sink = RecordingSink(n, len(cfg.modules))
     with Sim(cfg, controller=controller, sink=sink) as sim:
@@ -75,6 +79,7 @@ def worker_context() -> mp.context.BaseContext:
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload(["service.harness.forkserver_warm"])
+    forkserver.ensure_running()  # now: it preloads while this process does its own work
     return ctx
 
 
