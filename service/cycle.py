@@ -159,8 +159,11 @@ class CycleCore:
         enabled: bool,
     ) -> CycleSample:
         """The cycle for telemetry: fresh arrays, SI units; timing fields are the loop's to fill."""
-        nan = np.full(self.n, math.nan)
-        q = est.q_rad.copy() if est is not None else nan
+        if est is not None:
+            q, tau_est = est.q_rad.copy(), est.tau_fc_nm.copy()
+        else:  # no estimate yet: NaN, which telemetry shows as a gap
+            q = np.full(self.n, math.nan)
+            tau_est = q.copy()
         ints = self.controller.internals
         return CycleSample(
             seq=cycle,
@@ -170,7 +173,7 @@ class CycleCore:
             e_rad=q - ref.q_rad,
             r_rad_s=ints.r_rad_s.copy(),
             tau_cmd_nm=np.array(tau, dtype=float),
-            tau_est_nm=est.tau_fc_nm.copy() if est is not None else nan,
+            tau_est_nm=tau_est,
             current_cmd_a=np.array(current, dtype=float),
             period_s=0.0,
             compute_latency_s=0.0,
