@@ -5,7 +5,9 @@ daemon). This measures the same number of hops with no work at each: what the ro
 cost if every stage were free. Each member is a forked process at SCHED_FIFO (where allowed)
 blocked in recv on a Unix socket, as the chain's processes are.
 
-Usage: python bench/hop_floor.py [--hops 4] [--rounds 5000] [--priority 70]
+Usage: python bench/hop_floor.py [--hops 4] [--rounds 5000] [--priority 70] [--keep-awake | --pairs N]
+--keep-awake runs it as the daemon does by default where no cpuidle driver exists: PM QoS 0 µs and an
+idle-class poller on every CPU (service/keep_awake.py); --pairs N alternates without and with, N times.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import socket
 import time
 
 import numpy as np
+
+from service.keep_awake import KeepAwake, Plan
 
 FRAME = b"< frame 181 0 00 >"  # a socketcand line's size
 
@@ -65,19 +69,35 @@ def ring_round_trips_s(hops: int, rounds: int, priority: int) -> np.ndarray:
     return out
 
 
+def measure(hops: int, rounds: int, priority: int, keep_awake: bool) -> str:
+    with KeepAwake() as awake:
+        if keep_awake:
+            awake.start(Plan(pm_qos=True, pollers=True))
+        rtt = ring_round_trips_s(hops, rounds, priority)
+    p50, p99 = np.percentile(rtt, [50.0, 99.0]) * 1e6
+    sched = f"FIFO {priority}" if os.sched_getscheduler(0) == os.SCHED_FIFO else "normal scheduler"
+    how = "CPUs kept awake" if keep_awake else "CPUs may sleep"
+    return (
+        f"{hops} hops, {sched}, {how}: round trip p50 {p50:.0f} µs, p99 {p99:.0f} µs, "
+        f"max {rtt.max() * 1e6:.0f} µs; per hop p50 {p50 / hops:.0f} µs"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hops", type=int, default=4)
     ap.add_argument("--rounds", type=int, default=5000)
     ap.add_argument("--priority", type=int, default=70, help="SCHED_FIFO priority (0: normal scheduler)")
+    how = ap.add_mutually_exclusive_group()
+    how.add_argument("--keep-awake", action="store_true", help="an idle-class poller per CPU, PM QoS 0 µs")
+    how.add_argument("--pairs", type=int, default=0, help="alternate without / with --keep-awake N times")
     args = ap.parse_args()
-    rtt = ring_round_trips_s(args.hops, args.rounds, args.priority)
-    p50, p99 = np.percentile(rtt, [50.0, 99.0]) * 1e6
-    sched = f"FIFO {args.priority}" if os.sched_getscheduler(0) == os.SCHED_FIFO else "normal scheduler"
-    print(
-        f"{args.hops} hops, {sched}: round trip p50 {p50:.0f} µs, p99 {p99:.0f} µs, "
-        f"max {rtt.max() * 1e6:.0f} µs; per hop p50 {p50 / args.hops:.0f} µs"
-    )
+    if args.pairs:
+        for _ in range(args.pairs):
+            for keep in (False, True):
+                print(measure(args.hops, args.rounds, args.priority, keep), flush=True)
+    else:
+        print(measure(args.hops, args.rounds, args.priority, args.keep_awake))
 
 
 if __name__ == "__main__":

@@ -168,6 +168,16 @@ class RealtimeSection(Strict):
         ),
     )
 
+    keep_cpus_awake: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description=(
+            "while the daemon runs: 'auto' = under SCHED_FIFO, a PM QoS request of 0 µs and, "
+            "where there is no cpuidle driver to honour it (a VM halts idle vCPUs), one "
+            "idle-class process spinning per CPU, so no hop of the chain waits for a CPU to wake "
+            "(service/keep_awake.py); 'on' = both, always; 'off' = neither"
+        ),
+    )
+
     @field_validator("chain_cpu")
     @classmethod
     def _cpu_exists(cls, v: int | str) -> int | str:

@@ -19,13 +19,14 @@ import os
 import resource
 import socket
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from service.clock import RealtimeClock
+from service.keep_awake import KeepAwake, Setting, cpuidle_driver, plan
 from service.rtsched import RealtimeUnavailable, apply_realtime, leave_realtime, lock_memory, unlock_memory
 
 # A wake-up this late is a stall: with the FEEDBACK window it can take a whole cycle's reply.
@@ -60,9 +61,20 @@ class Floor:
         )
 
 
-def measure_floor(period_s: float, seconds: float, priority: int = 0) -> Floor:
+def measure_floor(
+    period_s: float, seconds: float, priority: int = 0, keep_cpus_awake: Setting = "off"
+) -> Floor:
     """An empty loop on RealtimeClock for `seconds`; SCHED_FIFO at `priority` (0: normal, with the
-    clock's spin as the daemon uses it). Raises RealtimeUnavailable if FIFO is refused."""
+    clock's spin as the daemon uses it), the CPUs kept awake as `realtime.keep_cpus_awake` would
+    keep them for a daemon so scheduled. Raises RealtimeUnavailable if FIFO is refused."""
+    fifo = priority > 0
+    with KeepAwake() as awake:
+        awake.start(plan(keep_cpus_awake, fifo=fifo, driver=cpuidle_driver()))
+        fl = _empty_loop(period_s, seconds, priority)
+    return replace(fl, scheduling=fl.scheduling + " + pollers") if awake.pollers_started else fl
+
+
+def _empty_loop(period_s: float, seconds: float, priority: int) -> Floor:
     fifo = priority > 0
     if fifo:
         apply_realtime(priority)
@@ -100,6 +112,8 @@ class Facts:
     thp: str  # transparent_hugepage/enabled: always | madvise | never | unknown
     bus: str  # "ok ..." or why not
     floors: list[Floor] = field(default_factory=list)
+    cpuidle: str = "unknown"  # the kernel's cpuidle driver; "none": an idle CPU halts
+    keep_cpus_awake: str = "auto"  # realtime.keep_cpus_awake; the real-time floor was measured so
 
 
 @dataclass(frozen=True)
@@ -164,6 +178,19 @@ def verdict(f: Facts) -> tuple[bool, list[Finding]]:
                 "(mrm-hil opts its own processes out)",
                 "echo madvise | sudo tee /sys/kernel/mm/transparent_hugepage/enabled",
             )
+        )
+    if f.cpuidle == "none" and f.keep_cpus_awake == "off":
+        out.append(
+            Finding(
+                "warn",
+                "no cpuidle driver: an idle CPU halts, and waking a halted vCPU goes through the "
+                "hypervisor (4 hops p99 ~1 ms instead of ~0.15 ms on the reference VM)",
+                'realtime.keep_cpus_awake = "auto" (idle-class pollers while the daemon runs)',
+            )
+        )
+    elif f.cpuidle == "none":
+        out.append(
+            Finding("ok", "no cpuidle driver; the daemon keeps the CPUs awake with idle-class pollers")
         )
     out.append(Finding("ok", f"bus: {f.bus}") if f.bus.startswith("ok") else Finding("warn", f"bus: {f.bus}"))
     rt_floor = next((fl for fl in f.floors if fl.scheduling.startswith("SCHED_FIFO")), None)
@@ -265,7 +292,13 @@ def probe_bus(host: str, port: int, interface: str) -> str:
 
 
 def gather(
-    *, rate_hz: float, missing_cycles_limit: int, priority: int, seconds: float, bus: tuple[str, int, str]
+    *,
+    rate_hz: float,
+    missing_cycles_limit: int,
+    priority: int,
+    seconds: float,
+    bus: tuple[str, int, str],
+    keep_cpus_awake: Setting = "auto",
 ) -> Facts:
     fifo, fifo_err = probe_fifo(priority)
     mem_ok, mem_err = probe_memlock()
@@ -283,11 +316,13 @@ def gather(
         preemption=preemption_model(),
         thp=thp_mode(),
         bus=probe_bus(*bus),
+        cpuidle=cpuidle_driver(),
+        keep_cpus_awake=keep_cpus_awake,
     )
     period = 1.0 / rate_hz
     facts.floors.append(measure_floor(period, seconds / 2, 0))
-    if fifo:
-        facts.floors.append(measure_floor(period, seconds / 2, priority))
+    if fifo:  # as the daemon runs: with the CPUs kept awake where its setting says so
+        facts.floors.append(measure_floor(period, seconds / 2, priority, keep_cpus_awake))
     return facts
 
 
@@ -318,8 +353,8 @@ def facts_json(facts: Facts, hold: bool, findings: list[Finding]) -> dict[str, A
     return {"hold": hold, "facts": asdict(facts), "findings": [asdict(f) for f in findings]}
 
 
-def floor_json(period_s: float, seconds: float, priority: int) -> str:
+def floor_json(period_s: float, seconds: float, priority: int, keep_cpus_awake: Setting = "off") -> str:
     """One floor measurement as JSON (the bench runs this in a process of its own)."""
     t0 = time.monotonic()
-    fl = measure_floor(period_s, seconds, priority)
+    fl = measure_floor(period_s, seconds, priority, keep_cpus_awake)
     return json.dumps({**asdict(fl), "wall_s": time.monotonic() - t0})

@@ -55,6 +55,16 @@ def test_a_good_machine_holds() -> None:
     assert all(f.level == "ok" for f in findings)
 
 
+def test_a_cpu_that_halts_when_idle_is_said_and_the_setting_named() -> None:
+    hold, findings = verdict(good_machine(cpuidle="none", keep_cpus_awake="off"))
+    warned = [f for f in findings if f.level == "warn" and "cpuidle" in f.what]
+    assert hold and len(warned) == 1 and "keep_cpus_awake" in warned[0].fix
+    _, findings = verdict(good_machine(cpuidle="none", keep_cpus_awake="auto"))
+    assert any(f.level == "ok" and "pollers" in f.what for f in findings)
+    _, findings = verdict(good_machine(cpuidle="intel_idle", keep_cpus_awake="off"))
+    assert not any("cpuidle" in f.what for f in findings)
+
+
 def test_no_real_time_priority_fails_and_says_how_to_grant_it() -> None:
     hold, findings = verdict(good_machine(fifo_allowed=False, fifo_error="Operation not permitted",
                                           floors=[floor("normal", 4e-4, 3e-3)]))  # fmt: skip

@@ -14,7 +14,8 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
     priority = cfg.realtime.daemon_priority if args.rt_priority is None else args.rt_priority
     if args.floor_only is not None:  # the bench's floor, in a process of its own
-        print(floor_json(cfg.loop.period_s, args.floor_only, priority), flush=True)
+        awake = cfg.realtime.keep_cpus_awake
+        print(floor_json(cfg.loop.period_s, args.floor_only, priority, awake), flush=True)
         return 0
     facts = gather(
         rate_hz=cfg.loop.rate_hz,
@@ -22,6 +23,7 @@ def main(args: argparse.Namespace) -> int:
         priority=priority or 80,
         seconds=args.seconds,
         bus=(cfg.bus.host, cfg.bus.port, cfg.bus.interface),
+        keep_cpus_awake=cfg.realtime.keep_cpus_awake,
     )
     hold, findings = verdict(facts)
     for line in report(facts, hold, findings):

@@ -18,6 +18,7 @@ from drivers.bus import open_bus
 from drivers.console import console
 from drivers.identity import IdentityMismatch
 from drivers.traffic_log import LoggingBus, open_logged_bus
+from service import keep_awake
 from service.cli import enter_realtime, with_consoles
 from service.config import load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
@@ -81,6 +82,7 @@ def _run(args: argparse.Namespace) -> int:
         reopen_bus=make_bus,
         commands=commands,
     )
+    awake = keep_awake.KeepAwake()
     try:
         try:
             check_modules(loop, timeout_s=1.5)
@@ -102,10 +104,16 @@ def _run(args: argparse.Namespace) -> int:
         # Real time only now that start-up (imports, allocations, discovery) is done: at FIFO 80
         # that work held a CPU for 30 ms and starved the emulator (traced with perf sched).
         rt = cfg.realtime
-        enter_realtime("mrm-hil run", args.rt_priority, rt.daemon_priority, rt.lock_memory, rt.chain_cpu)
+        fifo = enter_realtime(
+            "mrm-hil run", args.rt_priority, rt.daemon_priority, rt.lock_memory, rt.chain_cpu
+        )
+        awake.start(keep_awake.plan(rt.keep_cpus_awake, fifo=fifo, driver=keep_awake.cpuidle_driver()))
+        if awake.said:
+            out.print(f"mrm-hil run: CPUs kept awake: {awake.said} (realtime.keep_cpus_awake)")
         with StopOnSignal(loop):
             loop.run(args.duration)
     finally:
+        awake.stop()
         try:
             loop.shutdown()
             if telemetry is not None:
