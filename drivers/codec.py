@@ -207,6 +207,8 @@ def wrap_count(count: int) -> int:
 def fault_names(faults: int) -> str:
     """`OVERTEMPERATURE+ESTOP`, reserved bits as `bit8`; `none` for 0 (for messages and logs)."""
     raw = int(faults)
+    if not raw:
+        return "none"
     names = [f.name for f in FaultFlag if f.value and raw & f.value and f.name]
     names += [f"bit{b}" for b in range(16) if raw >> b & 1 and not (1 << b) & _FAULT_MASK]
     return "+".join(names) if names else "none"

@@ -261,13 +261,10 @@ class ControlLoop:
             self.module_state[ev.node] = ev.state
             if not isinstance(ev, Announce):
                 self.module_faults[ev.node] = ev.faults
-            known = self.module_faults.get(ev.node)  # an ANNOUNCE carries the state, not the faults
-            faults = "not yet reported" if known is None else fault_names(known)
-            what = f"{state_name(ev.state, ev.state_raw)}, faults {faults}"
             if ev.state is ModuleState.FAULT or ev.state is None:
                 # a state this protocol version does not define is a fault too: the module may not be safe
                 if enabled or settled:
-                    out.append(Violation(ev.node, Cause.MODULE_FAULT, f"module reports {what}"))
+                    out.append(Violation(ev.node, Cause.MODULE_FAULT, f"module reports {self._what(ev)}"))
             elif ev.state is ModuleState.ENABLED:
                 if enabled:
                     self.unconfirmed.discard(ev.node)
@@ -277,11 +274,18 @@ class ControlLoop:
                     )
             elif enabled and ev.state is ModuleState.BOOT:
                 # a rebooted (or replugged) module announces itself in BOOT
-                out.append(Violation(ev.node, Cause.MODULE_RESET, f"module reports {what}"))
+                out.append(Violation(ev.node, Cause.MODULE_RESET, f"module reports {self._what(ev)}"))
             elif enabled and ev.node not in self.unconfirmed and not isinstance(ev, Announce):
                 # DISABLED after it had confirmed ENABLED (an ANNOUNCE may have left before our ENABLE)
-                out.append(Violation(ev.node, Cause.MODULE_RESET, f"module left ENABLED ({what})"))
+                out.append(Violation(ev.node, Cause.MODULE_RESET, f"module left ENABLED ({self._what(ev)})"))
         return out
+
+    def _what(self, ev: Status | Emcy | Announce) -> str:
+        """A module's report in words, only for a violation: naming the fault bits costs 12 µs a
+        report, and every module reports every 10 cycles (it was a third of those cycles' compute)."""
+        known = self.module_faults.get(ev.node)  # an ANNOUNCE carries the state, not the faults
+        faults = "not yet reported" if known is None else fault_names(known)
+        return f"{state_name(ev.state, ev.state_raw)}, faults {faults}"
 
     def _unconfirmed_enable(self) -> list[Violation]:
         if not self.unconfirmed or self.state is not RobotState.ENABLED or self.cycle < self._confirm_by:
