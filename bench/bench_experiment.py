@@ -54,7 +54,8 @@ def main() -> None:
                 experiment_s(tree, args.config, Path(tmp) / f"warm-{name}")
             times: dict[str, list[float]] = {name: [] for name in sides}
             for k in range(args.pairs):
-                for name, tree in sides.items():
+                order = list(sides.items())
+                for name, tree in order if k % 2 == 0 else reversed(order):  # neither always first
                     s = experiment_s(tree, args.config, Path(tmp) / f"{name}-{k}")
                     times[name].append(s)
                     print(f"pair {k + 1}: {name:>8s} {s:6.1f} s", flush=True)

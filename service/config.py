@@ -173,7 +173,8 @@ class RealtimeSection(Strict):
         description=(
             "while the daemon runs: 'auto' = under SCHED_FIFO, a PM QoS request of 0 µs and, "
             "where there is no cpuidle driver to honour it (a VM halts idle vCPUs), one "
-            "idle-class process spinning per CPU, so no hop of the chain waits for a CPU to wake "
+            "idle-class process spinning per CPU the daemon may run on (with chain_cpu, the "
+            "chain's only), so no hop of the chain waits for a CPU to wake "
             "(service/keep_awake.py); 'on' = both, always; 'off' = neither"
         ),
     )

@@ -188,7 +188,7 @@ def verdict(f: Facts) -> tuple[bool, list[Finding]]:
                 'realtime.keep_cpus_awake = "auto" (idle-class pollers while the daemon runs)',
             )
         )
-    elif f.cpuidle == "none":
+    elif f.cpuidle == "none" and f.fifo_allowed:  # the daemon keeps them awake only under FIFO
         out.append(
             Finding("ok", "no cpuidle driver; the daemon keeps the CPUs awake with idle-class pollers")
         )

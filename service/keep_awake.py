@@ -5,8 +5,8 @@ that went to sleep between two of them has to be woken first. On bare metal that
 which a PM QoS request of 0 µs forbids (cyclictest does the same: it writes 0 to
 /dev/cpu_dma_latency and keeps the file open). A virtual machine without a cpuidle driver halts an
 idle vCPU whatever PM QoS says, and waking a halted vCPU goes through the hypervisor. On the
-project's 2-vCPU reference VM a 4-hop round trip took p50 135–152 µs and p99 1.1–1.6 ms that way,
-and 79–89 µs / 132–138 µs with one idle-class process spinning on each vCPU (`bench/hop_floor.py
+project's 2-vCPU reference VM a 4-hop round trip took p50 127–142 µs and p99 0.8–1.1 ms that way,
+and 82–103 µs / 137–158 µs with one idle-class process spinning on each vCPU (`bench/hop_floor.py
 [--keep-awake]`), which is what the kernel's `idle=poll` would do. So where PM QoS cannot work, the
 daemon runs one such poller per CPU:
 - at SCHED_IDLE: it gets a CPU only when nothing else wants it, so it never delays a process of
@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import struct
-import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +45,24 @@ os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 while True:
     pass
 """
+
+
+def _spawn_poller(cpu: int) -> int:
+    """One poller, under the normal scheduler from its first instruction, with nothing of ours open.
+
+    posix_spawn sets the policy before exec: a parent at SCHED_FIFO without SCHED_RESET_ON_FORK
+    (under systemd's CPUSchedulingPolicy=fifo with `--rt-priority 0`, say) would otherwise start
+    it at FIFO for the interpreter's start-up. It moves itself to SCHED_IDLE (glibc's spawn
+    attributes take only OTHER, FIFO and RR)."""
+    devnull = [(os.POSIX_SPAWN_OPEN, fd, os.devnull, os.O_RDWR, 0) for fd in (0, 1, 2)]
+    argv = [sys.executable, "-S", "-E", "-c", POLLER, str(cpu), str(os.getpid())]
+    return os.posix_spawn(
+        sys.executable,
+        argv,
+        os.environ,
+        file_actions=devnull,
+        scheduler=(os.SCHED_OTHER, os.sched_param(0)),
+    )
 
 
 def cpuidle_driver() -> str:
@@ -79,31 +97,30 @@ class KeepAwake:
 
     def __init__(self) -> None:
         self._qos_fd: int | None = None
-        self.pollers: list[subprocess.Popen[bytes]] = []
+        self.pollers: list[int] = []  # pids, until `stop`
         self.said = ""  # what `start` did, for the log
-        self.pollers_started = 0  # how many `start` ran (they stay counted after `stop`)
+        self.pollers_started = 0  # how many `start` began (they stay counted after `stop`)
 
     def start(self, p: Plan, cpus: set[int] | None = None) -> str:
-        """Do what `p` says on `cpus` (default: every CPU this process may use); returns what was
-        done, for the log ('' when nothing was asked)."""
+        """Do what `p` says on `cpus` (default: every CPU this thread may use, so with
+        `realtime.chain_cpu` only the chain's); returns what was done, for the log ('' when nothing
+        was asked). A poller that cannot be started is said, never raised: the daemon runs on."""
         said: list[str] = []
         if p.pm_qos:
             said.append(self._request_zero_latency())
         if p.pollers:
             where = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
+            started: list[int] = []
             for cpu in where:
-                self.pollers.append(
-                    subprocess.Popen(
-                        [sys.executable, "-S", "-E", "-c", POLLER, str(cpu), str(os.getpid())],
-                        stdin=subprocess.DEVNULL,
-                        stdout=subprocess.DEVNULL,
-                        stderr=subprocess.DEVNULL,
-                        close_fds=True,
-                    )
-                )
-            said.append(
-                f"an idle-class poller on CPU {', '.join(map(str, where))} (their idle time is burnt)"
-            )
+                try:
+                    self.pollers.append(_spawn_poller(cpu))
+                    started.append(cpu)
+                except OSError as exc:
+                    said.append(f"no poller on CPU {cpu} ({exc.strerror or exc})")
+            self.pollers_started += len(started)
+            if started:
+                cpus_said = ", ".join(map(str, started))
+                said.append(f"an idle-class poller on CPU {cpus_said} (their idle time is burnt)")
         self.said = "; ".join(said)
         return self.said
 
@@ -121,10 +138,11 @@ class KeepAwake:
         return "PM QoS 0 µs"
 
     def stop(self) -> None:
-        for poller in self.pollers:
+        for pid in self.pollers:
             with contextlib.suppress(ProcessLookupError):
-                poller.kill()
-            poller.wait()
+                os.kill(pid, signal.SIGKILL)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, 0)
         self.pollers.clear()
         if self._qos_fd is not None:
             os.close(self._qos_fd)

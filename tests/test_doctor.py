@@ -123,6 +123,12 @@ def test_doctor_command_prints_a_verdict_and_writes_json(tmp_path: Path) -> None
     assert data["facts"]["cpus"] >= 1 and data["findings"]
 
 
+def test_the_floor_is_measured_with_the_cpus_kept_awake_as_asked() -> None:
+    kept = measure_floor(PERIOD, 0.05, 0, keep_cpus_awake="on")
+    assert kept.scheduling == "normal + pollers"
+    assert measure_floor(PERIOD, 0.05, 0, keep_cpus_awake="off").scheduling == "normal"
+
+
 def test_floor_only_prints_json_for_the_bench() -> None:
     r = subprocess.run(
         [sys.executable, "-m", "service.cli", "doctor", "--floor-only", "0.2", "--rt-priority", "0"],

@@ -63,14 +63,34 @@ def test_a_poller_spins_at_idle_priority_on_its_cpu_and_ends_with_stop() -> None
     awake = KeepAwake()
     try:
         said = awake.start(Plan(pm_qos=False, pollers=True), cpus={cpu})
-        assert f"poller on CPU {cpu}" in said
+        assert f"poller on CPU {cpu}" in said and awake.pollers_started == 1
         (poller,) = awake.pollers
-        wait_until(lambda: os.sched_getscheduler(poller.pid) == os.SCHED_IDLE, 20, "the poller at SCHED_IDLE")
-        assert os.sched_getaffinity(poller.pid) == {cpu}
-        assert poller.poll() is None
+        wait_until(lambda: _idle(poller), 20, "the poller at SCHED_IDLE")
+        assert os.sched_getaffinity(poller) == {cpu}
     finally:
         awake.stop()
-    assert poller.returncode is not None and not awake.pollers
+    assert gone(poller) and not awake.pollers and awake.pollers_started == 1
+
+
+def test_a_poller_never_runs_at_its_parents_real_time_priority() -> None:
+    """A parent at SCHED_FIFO without SCHED_RESET_ON_FORK (systemd's CPUSchedulingPolicy=fifo with
+    `--rt-priority 0`): its children inherit FIFO unless spawned otherwise."""
+    code = (
+        "import os\n"
+        "from service.keep_awake import KeepAwake, Plan\n"
+        "try:\n"
+        "    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))\n"
+        "except PermissionError:\n"
+        "    print('refused'); raise SystemExit\n"
+        "with KeepAwake() as a:\n"
+        "    a.start(Plan(pm_qos=False, pollers=True))\n"
+        "    print(*[os.sched_getscheduler(p) for p in a.pollers])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    if out.stdout.strip() == "refused":
+        pytest.skip("SCHED_FIFO not granted here")
+    policies = [int(p) for p in out.stdout.split()]
+    assert policies and all(p in (os.SCHED_OTHER, os.SCHED_IDLE) for p in policies), out.stdout + out.stderr
 
 
 def test_the_pollers_die_with_their_parent_however_it_ends() -> None:
@@ -79,7 +99,7 @@ def test_the_pollers_die_with_their_parent_however_it_ends() -> None:
         "import sys\n"
         "from service.keep_awake import KeepAwake, Plan\n"
         "a = KeepAwake(); a.start(Plan(pm_qos=False, pollers=True))\n"
-        "print(' '.join(str(p.pid) for p in a.pollers), flush=True)\n"
+        "print(' '.join(map(str, a.pollers)), flush=True)\n"
         "sys.stdin.read()\n"
     )
     parent = subprocess.Popen(
@@ -88,7 +108,7 @@ def test_the_pollers_die_with_their_parent_however_it_ends() -> None:
     assert parent.stdout is not None
     pids = [int(p) for p in parent.stdout.readline().split()]
     assert len(pids) == len(os.sched_getaffinity(0))
-    wait_until(lambda: all(os.sched_getscheduler(p) == os.SCHED_IDLE for p in pids), 20, "pollers running")
+    wait_until(lambda: all(_idle(p) for p in pids), 20, "pollers running")
     parent.send_signal(signal.SIGKILL)
     parent.wait(10)
     wait_until(lambda: all(gone(p) for p in pids), 20, "the pollers to die with their parent")
@@ -124,7 +144,10 @@ def test_the_daemon_keeps_the_cpus_awake_under_fifo_and_leaves_nothing(tmp_path:
                 lines.append(line)
             if "refused" in lines[-1] or "normal scheduler" in lines[-1]:
                 pytest.skip(f"real time not granted here, so nothing to keep awake: {lines[-1].strip()}")
-            said = run.stdout.readline()
+            said = ""  # the daemon's next line of its own (events go to stderr, merged here)
+            while not said.startswith(("mrm-hil run:", "cycle statistics")):
+                said = run.stdout.readline()
+                assert said, "".join(lines)
             expected = plan("auto", fifo=True, driver=keep_awake.cpuidle_driver())
             assert ("CPUs kept awake" in said) == (expected.pm_qos or expected.pollers), said
             want = len(os.sched_getaffinity(0)) if expected.pollers else 0

@@ -113,13 +113,15 @@ def _run(args: argparse.Namespace) -> int:
         with StopOnSignal(loop):
             loop.run(args.duration)
     finally:
-        awake.stop()
         try:
-            loop.shutdown()
+            loop.shutdown()  # zero current and DISABLE first: nothing else may delay them
             if telemetry is not None:
                 telemetry.close()
         finally:  # whatever failed above, the bus is shut and its traffic log written to the end
-            loop.bus.bus.shutdown()
+            try:
+                loop.bus.bus.shutdown()
+            finally:
+                awake.stop()
     stats: dict[str, object] = dict(loop.stats.summary(cfg.loop.period_s))
     stats.update(state=loop.state.value, **loop.tracking_summary(), **asdict(loop.bus.counters))
     if telemetry is not None:

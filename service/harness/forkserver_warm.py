@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import pybullet  # noqa: F401  (imported for the workers that fork from here)
 
-import service.harness.experiment  # noqa: F401
+import service.harness.experiment
+import service.harness.lockstep  # noqa: F401  (the daemon, the emulator, the controllers: run_one's)
 from virtual_bus import drive_kernel
 
 drive_kernel.warm_up()
