@@ -15,6 +15,7 @@ Wire format (socketcand raw mode, the same as python-can 4.6 speaks): `< hi >`, 
 
 from __future__ import annotations
 
+import binascii
 import collections
 import math
 import re
@@ -22,6 +23,7 @@ import select
 import socket
 import tempfile
 import time
+from binascii import unhexlify
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -78,6 +80,7 @@ class SocketcandBus(can.BusABC):
         self.channel_info = f"socketcand {host}:{port} {channel}"
         self._buf = b""
         self._queue: collections.deque[can.Message] = collections.deque()
+        self.malformed_lines = 0  # `< frame >` lines whose data is no whole number of bytes: skipped
         path = unix_socket_path(port)
         local = prefer_unix and host in _LOOPBACK and path.exists()
         try:
@@ -165,12 +168,17 @@ class SocketcandBus(can.BusABC):
             return
         for m in _FRAME_RE.finditer(complete):
             ident, stamp, data = m.groups()
+            try:
+                payload = unhexlify(data)  # bytes in, bytes out: a third of fromhex(data.decode())
+            except binascii.Error:  # an odd number of digits: no frame a server should send
+                self.malformed_lines += 1
+                continue
             self._queue.append(
                 can.Message(
                     timestamp=float(stamp),
                     arbitration_id=int(ident, 16),
                     is_extended_id=len(ident) != 3,
-                    data=bytes.fromhex(data.decode("ascii")),
+                    data=payload,
                     channel=self.channel,
                     is_rx=True,
                 )
