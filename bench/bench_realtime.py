@@ -233,7 +233,10 @@ def main() -> None:
             f"run {i:2d}: floor p99 {us(fl['p99_s'])} µs max {fl['max_s'] * 1e3:.2f} ms | jitter p99 "
             f"{us(s['jitter_p99_s'])} µs, wake p99 {us(s['wake_late_p99_s'])} µs | SYNC→last command p50 "
             f"{us(s['latency_p50_s'])} p99 {us(s['latency_p99_s'])} max {us(s['latency_max_s'])} µs | misses "
-            f"{s['deadline_misses']} ({s['deadline_miss_fraction']:.3%}) | missing {s['missing_replies']}, "
+            f"{s['deadline_misses']} ({s['deadline_miss_fraction']:.3%}; enabled "
+            f"{s.get('cycles_enabled', 0) * PERIOD_S:.1f} s, "
+            f"{s.get('deadline_miss_fraction_enabled', 0.0):.3%}) | "
+            f"missing {s['missing_replies']}, "
             f"streak max {s['missing_streak_max']} | faults {len(r.faults)} | steal {r.steal_ms:.0f} ms | "
             f"CPU {' '.join(f'{name} {share:.0%}' for name, share in r.cpu.items())} | "
             f"tracking {s['tracking_rms_deg']} ° | "
@@ -269,7 +272,10 @@ def main() -> None:
     faults = sum(len(r.faults) for r in ok)
     stamped = [(t, r) for r in ok for t in r.fault_times_s]
     blamed = sum(any(st.length_s >= STALL_S for st in stalls_before(r, t)) for t, r in stamped)
-    worst_miss = max(r.stats["deadline_miss_fraction"] for r in ok)
+    # the stricter of the whole run and its enabled part: a run that faulted early cycled on disabled
+    worst_miss = max(
+        max(r.stats["deadline_miss_fraction"], r.stats.get("deadline_miss_fraction_enabled", 0.0)) for r in ok
+    )
     worst_jit = max(r.stats["jitter_p99_s"] for r in ok)
     worst_ratio = max(r.stats["jitter_p99_s"] / max(r.floor["p99_s"], 1e-9) for r in ok)
     worst_lat = max(r.stats["latency_p99_s"] for r in ok)

@@ -421,7 +421,13 @@ class ControlLoop:
         latency_s = done_s - readout.sync_sent_s
         missed = done_s > self.clock.deadline_s()
         period_s = self.stats.record(
-            start_s, late_s, latency_s, missed, len(readout.missing_nodes), compute_s=done_s - fed_s
+            start_s,
+            late_s,
+            latency_s,
+            missed,
+            len(readout.missing_nodes),
+            compute_s=done_s - fed_s,
+            enabled=sample.enabled,
         )
         sample.period_s, sample.compute_latency_s, sample.deadline_missed = period_s, latency_s, missed
         sample.wake_late_s, sample.compute_s = late_s, done_s - fed_s

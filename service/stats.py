@@ -38,6 +38,10 @@ class CycleStats:
         self.deadline_misses = 0
         self.missing_replies = 0
         self.cycles = 0
+        # WHY apart: after a fault the chain cycles on disabled, without the law or commands; a
+        # run that stopped early would otherwise report the misses of a lighter load
+        self.cycles_enabled = 0
+        self.deadline_misses_enabled = 0
         self._streak = 0  # consecutive cycles with a reply missing (any node)
         self.missing_streak_max = 0
         self.missing_streaks_3 = 0  # times a streak reached 3: the FEEDBACK rule's fault threshold
@@ -51,12 +55,16 @@ class CycleStats:
         missed: bool,
         missing: int,
         compute_s: float = 0.0,
+        enabled: bool = False,
     ) -> float:
-        """Add one cycle; returns its period (0 for the first)."""
+        """Add one cycle (`enabled`: the robot was enabled in it); returns its period (0 for the first)."""
         period = 0.0 if self._last_start is None else start_s - self._last_start
         self._last_start = start_s
         self.cycles += 1
         self.deadline_misses += missed
+        if enabled:
+            self.cycles_enabled += 1
+            self.deadline_misses_enabled += missed
         self.missing_replies += missing
         if missing:
             self._streak += 1
@@ -99,6 +107,9 @@ class CycleStats:
             "compute_max_s": comp.max,
             "deadline_misses": self.deadline_misses,
             "deadline_miss_fraction": self.deadline_misses / max(self.cycles, 1),
+            "cycles_enabled": self.cycles_enabled,
+            "deadline_misses_enabled": self.deadline_misses_enabled,
+            "deadline_miss_fraction_enabled": self.deadline_misses_enabled / max(self.cycles_enabled, 1),
             "missing_replies": self.missing_replies,
             "missing_streak_max": self.missing_streak_max,
             "missing_streaks_3": self.missing_streaks_3,
