@@ -8,6 +8,7 @@ Optional: a storm of random frames from another process (`--storm-hz`), status q
 viewer (`--status-hz`). Prints each run and whether the issue's goals hold over all runs.
 
 Usage: python bench/bench_realtime.py [--runs 10] [--seconds 60] [--storm-hz 10000] [--status-hz 100]
+                                     [--stall-watch]
 """
 
 from __future__ import annotations
@@ -190,10 +191,12 @@ def main() -> None:
         "--set", dest="overrides", action="append", default=[], help="config override for the chain"
     )
     ap.add_argument(
-        "--no-stall-watch",
-        dest="stall_watch",
-        action="store_false",
-        help="no empty FIFO-90 loop per CPU beside the chain (its wake-ups cost ~1 %% of each CPU)",
+        "--stall-watch",
+        action="store_true",
+        help="an empty FIFO-90 loop per CPU beside the chain, to tell the machine's stalls from the "
+        "chain's; off by default because it disturbs what it watches: waking above the chain about "
+        "1000 times a second on each CPU, it took the misses of a running robot from 0.003 %% to "
+        "0.85-1.6 %% (docs/realtime.md)",
     )
     ap.add_argument(
         "--serve-bus",
@@ -251,7 +254,7 @@ def main() -> None:
             print("         the stall probes got no SCHED_FIFO: their stalls include the chain's")
         long = [st for st in r.stalls if st.length_s >= STALL_S]
         print(
-            "         machine: not watched (--no-stall-watch)"
+            "         machine: not watched (--stall-watch to watch it)"
             if not args.stall_watch
             else f"         machine: {len(long)} stalls ≥ {STALL_S * 1e3:.0f} ms of an empty FIFO-90 loop "
             f"(longest {max((st.length_s for st in r.stalls), default=0) * 1e3:.1f} ms, "
