@@ -8,13 +8,15 @@ Optional: a storm of random frames from another process (`--storm-hz`), status q
 viewer (`--status-hz`). Prints each run and whether the issue's goals hold over all runs.
 
 Usage: python bench/bench_realtime.py [--runs 10] [--seconds 60] [--storm-hz 10000] [--status-hz 100]
-                                     [--stall-watch]
+                                     [--stall-watch] [--sched-trace]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import random
 import subprocess
 import sys
@@ -26,6 +28,7 @@ from typing import Any
 import can
 from chain import ROOT, Chain, daemon_stats, wait_dashboard
 from procstat import CpuWatch, Sampler, StealWatch
+from sched_trace import SchedTrace, Wait, describe, summary, waits
 from vcpu_probe import Stall, StallWatch
 
 from drivers.traffic_log import logged_files, read_frames
@@ -35,6 +38,9 @@ OUT = ROOT / "out" / "bench_realtime"
 PERIOD_S = 1e-3  # the default config's control period
 STALL_S = 3e-3  # three periods: what the 3-cycle FEEDBACK rule cannot ride out
 BLAME_WINDOW_S = 0.1  # a fault is logged within this of the stall that caused it
+WAIT_S = 1e-3  # a wake-up of the chain this late: a whole FEEDBACK window gone (--sched-trace)
+REAL_TIME = ("bus", "emulate", "run")  # the chain's SCHED_FIFO processes (the dashboard is not one)
+FAULT_LOOKBACK_S = 0.03  # the 3-cycle rule and the log line: a fault's cause lies this far before it
 
 
 @dataclass
@@ -50,6 +56,9 @@ class Run:
     stalls: list[Stall] = field(default_factory=list)  # an empty FIFO-90 loop's, per CPU
     fault_times_s: list[float] = field(default_factory=list)  # CLOCK_MONOTONIC, as the log showed them
     stalls_fifo: bool = True  # the probes ran at SCHED_FIFO (else their stalls are the chain's too)
+    waits: list[Wait] = field(default_factory=list)  # wake-ups of the chain that waited (--sched-trace)
+    names: dict[int, str] = field(default_factory=dict)  # pid → chain process
+    trace_note: str = ""  # why there is no trace, or what it lost
 
 
 class FaultStamps(Sampler):
@@ -149,6 +158,7 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
             StealWatch() as steal,
             CpuWatch(pids) as cpu,
             StallWatch(enabled=args.stall_watch) as stalls,
+            SchedTrace(enabled=args.sched_trace) as trace,
             FaultStamps(daemon.log) as ft,
         ):
             daemon.popen.wait(args.seconds + 120)
@@ -160,6 +170,23 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         faults = [ln for ln in daemon.log.read_text().splitlines() if ln.startswith("[fault]")]
         run = Run(floor, stats, faults, prog, 0, 0, steal.total_ms, cpu.shares(), stalls.stalls)
         run.fault_times_s, run.stalls_fifo = ft.times_s, stalls.fifo
+        if trace.available:
+            run.names = {pid: name for name, pid in pids.items()}
+            chain_pids = {pid for name, pid in pids.items() if name in REAL_TIME}
+            run.waits = waits(trace.events(), chain_pids, min_s=WAIT_S / 4)
+            rows = [
+                {
+                    "who": run.names.get(w.pid),
+                    **dataclasses.asdict(w),
+                    "guest_s": None if math.isnan(w.guest_s) else w.guest_s,
+                }
+                for w in run.waits
+            ]  # strict JSON: an unknown account is null
+            (chain.out / "sched_waits.json").write_text(json.dumps(rows, indent=0))
+            if trace.lost:
+                run.trace_note = f" ({trace.lost} events lost: the trace buffer was too small)"
+        elif args.sched_trace:
+            run.trace_note = trace.why
         return run
     finally:
         for h in helpers:
@@ -172,6 +199,20 @@ def stalls_before(r: Run, fault_s: float) -> list[Stall]:
     """The probe stalls that ended in the BLAME_WINDOW_S before a fault was logged (10 ms after
     it too: a line can be read before the stall's end is)."""
     return [st for st in r.stalls if fault_s - BLAME_WINDOW_S <= st.start_s + st.length_s <= fault_s + 0.01]
+
+
+def print_sched(r: Run) -> None:
+    """The run's wake-ups that waited ≥ WAIT_S, and for each fault the longest of those that overlap
+    the FAULT_LOOKBACK_S before it was logged."""
+    if not r.names:
+        print(f"         sched: no trace: {r.trace_note}")
+        return
+    print(f"         sched: {summary(r.waits, r.names, WAIT_S)}{r.trace_note}")
+    for t_s in sorted({round(t, 3) for t in r.fault_times_s})[:2]:  # the nodes' lines of one fault: once
+        near = [w for w in r.waits if w.woken_s <= t_s and w.ran_s >= t_s - FAULT_LOOKBACK_S]
+        worst = max(near, key=lambda w: w.length_s, default=None)
+        where = f"the longest wake-up before it: {describe(worst, r.names)}" if worst else "no wake-up waited"
+        print(f"         sched: fault logged at {t_s:.3f}: {where} ({FAULT_LOOKBACK_S * 1e3:.0f} ms before)")
 
 
 def us(x: float) -> str:
@@ -208,6 +249,13 @@ def main() -> None:
         action="store_true",
         help="the daemon logs its traffic (`run --bus-log`, as `make demo` does); each run then prints "
         "where SYNC → last command went: the modules' side and the host's (drivers/wire_timing.py)",
+    )
+    ap.add_argument(
+        "--sched-trace",
+        action="store_true",
+        help="trace the kernel scheduler (ftrace, needs root) and say, for each fault, which wake-up of "
+        "the chain waited and why: its CPU held by the host (the vCPU did not run), held in a kernel "
+        "path that cannot be preempted, or queued behind something more urgent (bench/sched_trace.py)",
     )
     ap.add_argument("--storm-child", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--status-child", nargs=3, help=argparse.SUPPRESS)
@@ -269,6 +317,8 @@ def main() -> None:
                 else f"no stall ≥ 1 ms in the {BLAME_WINDOW_S * 1e3:.0f} ms before"
             )
             print(f"         {f}: {why}" if args.stall_watch else f"         {f}")
+        if args.sched_trace:
+            print_sched(r)
     ok = [r for r in runs if r.stats]
     if not ok:
         return

@@ -1,0 +1,275 @@
+"""Who held a hop of the chain: the kernel's scheduler events (ftrace) beside a benchmark run.
+
+WHY: a reply of the emulator or the hub that comes milliseconds late has a few possible causes:
+something of higher priority ran on its CPU (the chain's own doing, fixable here), the kernel's RT
+throttling stopped every real-time task of the CPU for the rest of its second, the hypervisor had
+taken the vCPU away (steal), or a kernel path that cannot be preempted held the CPU. The FIFO-90
+stall probe (`vcpu_probe.py`) tells them apart only by disturbing the chain it watches. The
+scheduler's own trace costs well under a microsecond per event and says, for every wake-up of a
+chain process, how long it waited and what its CPU did meanwhile (`Wait.kind`): a wake-up onto a
+CPU that runs something of *lower* priority must run at once (the kernel preempts for it), so when
+it waits a millisecond there, that CPU did not switch, and the CPU time the kernel accounted to
+its tasks meanwhile says why (paravirt time accounting leaves out the time the hypervisor held the
+vCPU).
+
+Needs root (tracefs). It uses its own trace instance (`instances/mrm-hil-<pid>`), so the global
+trace and anyone else's tracing are left alone, and removes it at the end.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import re
+import subprocess
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Self
+
+TRACEFS = Path("/sys/kernel/tracing")
+EVENTS = ("sched/sched_switch", "sched/sched_wakeup", "sched/sched_stat_runtime")
+BUFFER_KB_PER_CPU = 65536  # 60 s of the chain is ~1.2 M events, ~30 MB per CPU
+
+# `          python-10647   [001] d..2. 25866.916088: sched_switch: prev_comm=python ...`
+# (a task's name may hold spaces and dashes: the pid is the last `-digits` before the CPU field)
+_LINE = re.compile(r"^\s*(?P<comm>.*)-(?P<pid>\d+)\s+(?:\(\s*[-\d]+\)\s+)?\[(?P<cpu>\d+)\]\s+\S+\s+"
+                   r"(?P<ts>\d+\.\d+): (?P<event>\w+): (?P<body>.*)$")  # fmt: skip
+_FIELD = re.compile(r"(\w+)=(\S+)")
+_NEXT_COMM = re.compile(r"next_comm=(.*?) next_pid=")
+
+
+@dataclass(frozen=True, slots=True)
+class Switch:
+    """CPU `cpu` went from `prev_pid` to `next_pid` (kernel priorities: lower number = more urgent;
+    SCHED_FIFO p is 99 - p, a normal task 100-139)."""
+
+    ts_s: float
+    cpu: int
+    prev_pid: int
+    prev_prio: int
+    next_pid: int
+    next_prio: int
+    next_comm: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Wakeup:
+    ts_s: float
+    cpu: int  # where the waker ran
+    pid: int
+    prio: int
+    target_cpu: int
+
+
+@dataclass(frozen=True, slots=True)
+class Runtime:
+    """CPU time the kernel accounted to `pid` since its last account. With paravirt time accounting
+    (CONFIG_PARAVIRT_TIME_ACCOUNTING) the time the hypervisor held the vCPU is not in it."""
+
+    ts_s: float
+    cpu: int
+    pid: int
+    runtime_s: float
+
+
+Event = Switch | Wakeup | Runtime
+
+
+def parse(lines: Iterable[str]) -> Iterator[Event]:
+    """The sched_switch and sched_wakeup events of a trace, in order; other lines are skipped."""
+    for line in lines:
+        if line.startswith("#"):
+            continue
+        m = _LINE.match(line)
+        if m is None:
+            continue
+        kind = m["event"]
+        if kind not in ("sched_switch", "sched_wakeup", "sched_stat_runtime"):
+            continue
+        f = dict(_FIELD.findall(m["body"]))
+        try:
+            ts_s, cpu = float(m["ts"]), int(m["cpu"])
+            if kind == "sched_switch":
+                comm = _NEXT_COMM.search(m["body"])
+                prev = int(f["prev_pid"]), int(f["prev_prio"])
+                nxt = int(f["next_pid"]), int(f["next_prio"])
+                yield Switch(ts_s, cpu, *prev, *nxt, comm[1] if comm else "")
+            elif kind == "sched_wakeup":
+                yield Wakeup(ts_s, cpu, int(f["pid"]), int(f["prio"]), int(f["target_cpu"]))
+            else:
+                yield Runtime(ts_s, cpu, int(f["pid"]), int(f["runtime"]) * 1e-9)
+        except (KeyError, ValueError):  # a format this kernel does not have: skip, never guess
+            continue
+
+
+Kind = Literal["host", "kernel", "throttled", "held", "queued"]
+
+
+@dataclass(frozen=True, slots=True)
+class Wait:
+    """A chain process woken at `woken_s` that ran only at `ran_s`.
+
+    kind: `queued` behind something at least as urgent; `throttled` when its CPU switched to
+    something less urgent while it waited (the kernel's RT throttling, sched_rt_runtime_us, stopping
+    every real-time task of that CPU for the rest of its second); otherwise its CPU ran something
+    less urgent and did not switch, and what that CPU's tasks were accounted meanwhile says why:
+    `host` (under half the wait: the hypervisor held the vCPU), `kernel` (the guest ran, in a kernel
+    path that cannot be preempted: this kernel is built preempt=none), `held` (it ran elsewhere)."""
+
+    pid: int
+    woken_s: float
+    ran_s: float
+    target_cpu: int
+    ran_cpu: int
+    running_pid: int  # what the target CPU was running when the wake-up came
+    running_prio: int
+    running_comm: str
+    kind: Kind
+    guest_s: float = math.nan  # CPU time the target CPU accounted to its tasks during the wait
+
+    @property
+    def length_s(self) -> float:
+        return self.ran_s - self.woken_s
+
+
+def waits(events: Iterable[Event], pids: set[int], *, min_s: float = 0.0) -> list[Wait]:
+    """Every wake-up of a task in `pids` that took at least `min_s` to run, with why."""
+    current: dict[int, tuple[int, int, str]] = {}  # cpu → (pid, prio, name) running there
+    accounted: dict[int, float] = {}  # cpu → CPU time accounted to its tasks so far [s]
+    pending: dict[int, tuple[Wakeup, tuple[int, int, str] | None, float]] = {}
+    passed_over: set[int] = set()  # pending pids whose CPU chose something less urgent meanwhile
+    out: list[Wait] = []
+    for e in events:
+        if isinstance(e, Runtime):
+            accounted[e.cpu] = accounted.get(e.cpu, 0.0) + e.runtime_s
+            continue
+        if isinstance(e, Wakeup):
+            running = current.get(e.target_cpu)
+            # a wake-up of a task still on its CPU (it was just going to sleep) is no wait
+            if e.pid in pids and e.pid not in pending and (running is None or running[0] != e.pid):
+                pending[e.pid] = (e, running, accounted.get(e.target_cpu, 0.0))
+            continue
+        current[e.cpu] = (e.next_pid, e.next_prio, e.next_comm)
+        for pid, (w, _, _) in pending.items():
+            if w.target_cpu == e.cpu and e.next_prio > w.prio and e.next_pid != pid:
+                passed_over.add(pid)
+        woke = pending.pop(e.next_pid, None)
+        if woke is None:
+            continue
+        w, running, before_s = woke
+        skipped = e.next_pid in passed_over
+        passed_over.discard(e.next_pid)
+        length_s = e.ts_s - w.ts_s
+        if length_s < min_s or running is None:
+            continue
+        kind: Kind = "queued"
+        guest_s = math.nan
+        if skipped:
+            kind = "throttled"
+        elif running[1] > w.prio:
+            kind = "held"
+            if e.cpu == w.target_cpu:  # its switch-out closed the running task's account
+                guest_s = accounted.get(e.cpu, 0.0) - before_s
+                kind = "kernel" if guest_s >= length_s / 2 else "host"
+        out.append(Wait(w.pid, w.ts_s, e.ts_s, w.target_cpu, e.cpu, *running, kind, guest_s))
+    return out
+
+
+@dataclass
+class SchedTrace:
+    """`with SchedTrace() as t:` traces the scheduler for the block; then `t.events()`.
+
+    `available` is False (and `why` says why) where tracefs cannot be had: not root, no tracefs."""
+
+    enabled: bool = True
+    buffer_kb: int = BUFFER_KB_PER_CPU
+    available: bool = False
+    why: str = ""
+    lost: int = 0  # events the ring buffer overwrote (it was too small for the run)
+    _dir: Path | None = None
+    _text: str = field(default="", repr=False)
+
+    def __enter__(self) -> Self:
+        if not self.enabled:
+            self.why = "not asked for"
+            return self
+        if not (TRACEFS / "instances").is_dir():
+            with contextlib.suppress(OSError, subprocess.SubprocessError):
+                subprocess.run(["mount", "-t", "tracefs", "nodev", str(TRACEFS)], check=True,
+                               capture_output=True, timeout=10)  # fmt: skip
+        inst = TRACEFS / "instances" / f"mrm-hil-{os.getpid()}"
+        try:
+            inst.mkdir()
+        except OSError as exc:
+            self.why = f"no trace instance at {inst} ({exc.strerror}; needs root and tracefs)"
+            return self
+        self._dir = inst
+        try:
+            (inst / "trace_clock").write_text("mono")  # CLOCK_MONOTONIC: time.monotonic() of every process
+            (inst / "buffer_size_kb").write_text(str(self.buffer_kb))
+            for ev in EVENTS:
+                (inst / "events" / ev / "enable").write_text("1")
+            (inst / "tracing_on").write_text("1")
+        except OSError as exc:
+            self.why = f"tracing refused: {exc}"
+            self._remove()
+            return self
+        self.available = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._dir is None:
+            return
+        try:
+            (self._dir / "tracing_on").write_text("0")
+            self._text = (self._dir / "trace").read_text()
+            head = re.search(r"entries-in-buffer/entries-written: (\d+)/(\d+)", self._text[:2000])
+            if head:
+                self.lost = int(head[2]) - int(head[1])
+        finally:
+            self._remove()
+
+    def _remove(self) -> None:
+        if self._dir is not None:
+            with contextlib.suppress(OSError):
+                self._dir.rmdir()  # tracefs frees the instance and its buffer
+            self._dir = None
+
+    def events(self) -> list[Event]:
+        return list(parse(self._text.splitlines()))
+
+
+def summary(found: list[Wait], names: dict[int, str], threshold_s: float) -> str:
+    """One line: how many wake-ups of the chain waited ≥ threshold, by kind, and the longest."""
+    long = [w for w in found if w.length_s >= threshold_s]
+    counts = {k: sum(w.kind == k for w in long) for k in KIND_WORDS}
+    worst = max(long, key=lambda w: w.length_s, default=None)
+    text = f"{len(long)} wake-ups of the chain waited ≥ {threshold_s * 1e3:.1f} ms: " + ", ".join(
+        f"{n} {KIND_WORDS[k]}" for k, n in counts.items() if n
+    )
+    if worst is not None:
+        text += f"; longest: {describe(worst, names)}"
+    return text
+
+
+KIND_WORDS = {
+    "host": "held by the host (the vCPU did not run)",
+    "kernel": "held in the guest's kernel (not preemptible)",
+    "throttled": "passed over for a less urgent task (RT throttling)",
+    "held": "held (it ran elsewhere)",
+    "queued": "queued behind a more urgent task",
+}
+
+
+def describe(w: Wait, names: dict[int, str]) -> str:
+    who = names.get(w.pid, str(w.pid))
+    running = names.get(w.running_pid) or f"{w.running_comm or '?'} (pid {w.running_pid})"
+    if w.running_pid == 0:
+        running = "nothing (idle)"
+    account = "" if math.isnan(w.guest_s) else f", {w.guest_s * 1e3:.2f} ms of it accounted to the guest"
+    return (
+        f"{who} {w.length_s * 1e3:.2f} ms, woken onto CPU {w.target_cpu} while it ran {running} "
+        f"(prio {w.running_prio}), ran on CPU {w.ran_cpu}: {w.kind}{account}"
+    )
