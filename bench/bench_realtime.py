@@ -28,7 +28,7 @@ from typing import Any
 import can
 from chain import ROOT, Chain, daemon_stats, wait_dashboard
 from procstat import CpuWatch, Sampler, StealWatch
-from sched_trace import SchedTrace, Wait, describe, summary, waits
+from sched_trace import Hold, SchedTrace, Wait, describe, holds, summary, waits
 from vcpu_probe import Stall, StallWatch
 
 from drivers.traffic_log import logged_files, read_frames
@@ -57,6 +57,7 @@ class Run:
     fault_times_s: list[float] = field(default_factory=list)  # CLOCK_MONOTONIC, as the log showed them
     stalls_fifo: bool = True  # the probes ran at SCHED_FIFO (else their stalls are the chain's too)
     waits: list[Wait] = field(default_factory=list)  # wake-ups of the chain that waited (--sched-trace)
+    holds: list[Hold] = field(default_factory=list)  # its stretches of running that lost CPU time
     names: dict[int, str] = field(default_factory=dict)  # pid → chain process
     trace_note: str = ""  # why there is no trace, or what it lost
 
@@ -173,7 +174,9 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         if trace.available:
             run.names = {pid: name for name, pid in pids.items()}
             chain_pids = {pid for name, pid in pids.items() if name in REAL_TIME}
-            run.waits = waits(trace.events(), chain_pids, min_s=WAIT_S / 4)
+            events = trace.events()
+            run.waits = waits(events, chain_pids, min_s=WAIT_S / 4)
+            run.holds = holds(events, chain_pids, min_s=WAIT_S / 4)
             rows = [
                 {
                     "who": run.names.get(w.pid),
@@ -183,6 +186,8 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
                 for w in run.waits
             ]  # strict JSON: an unknown account is null
             (chain.out / "sched_waits.json").write_text(json.dumps(rows, indent=0))
+            held = [{"who": run.names.get(h.pid), **dataclasses.asdict(h)} for h in run.holds]
+            (chain.out / "sched_holds.json").write_text(json.dumps(held, indent=0))
             if trace.lost:
                 run.trace_note = f" ({trace.lost} events lost: the trace buffer was too small)"
         elif args.sched_trace:
@@ -202,17 +207,43 @@ def stalls_before(r: Run, fault_s: float) -> list[Stall]:
 
 
 def print_sched(r: Run) -> None:
-    """The run's wake-ups that waited ≥ WAIT_S, and for each fault the longest of those that overlap
-    the FAULT_LOOKBACK_S before it was logged."""
+    """The run's wake-ups that waited ≥ WAIT_S and its stretches of running that lost as much, and for
+    each fault the longest of either that overlaps the FAULT_LOOKBACK_S before it was logged."""
     if not r.names:
         print(f"         sched: no trace: {r.trace_note}")
         return
     print(f"         sched: {summary(r.waits, r.names, WAIT_S)}{r.trace_note}")
+    long = [h for h in r.holds if h.lost_s >= WAIT_S]
+    worst = max(long, key=lambda h: h.lost_s, default=None)
+    print(
+        f"         sched: {len(long)} stretches of the chain running lost ≥ {WAIT_S * 1e3:.1f} ms to the "
+        "host (its vCPU held while it ran)" + (f"; longest: {held(worst, r.names)}" if worst else "")
+    )
     for t_s in sorted({round(t, 3) for t in r.fault_times_s})[:2]:  # the nodes' lines of one fault: once
-        near = [w for w in r.waits if w.woken_s <= t_s and w.ran_s >= t_s - FAULT_LOOKBACK_S]
-        worst = max(near, key=lambda w: w.length_s, default=None)
-        where = f"the longest wake-up before it: {describe(worst, r.names)}" if worst else "no wake-up waited"
-        print(f"         sched: fault logged at {t_s:.3f}: {where} ({FAULT_LOOKBACK_S * 1e3:.0f} ms before)")
+        since = t_s - FAULT_LOOKBACK_S
+        w = max(
+            (w for w in r.waits if w.woken_s <= t_s and w.ran_s >= since),
+            key=lambda w: w.length_s,
+            default=None,
+        )
+        h = max(
+            (h for h in r.holds if h.start_s <= t_s and h.end_s >= since),
+            key=lambda h: h.lost_s,
+            default=None,
+        )
+        waited = describe(w, r.names) if w else "none"
+        lost = held(h, r.names) if h else "none"
+        print(
+            f"         sched: fault logged at {t_s:.3f}; in the {FAULT_LOOKBACK_S * 1e3:.0f} ms before, "
+            f"the longest wait: {waited}; the longest hold: {lost}"
+        )
+
+
+def held(h: Hold, names: dict[int, str]) -> str:
+    return (
+        f"{names.get(h.pid, h.pid)} on CPU {h.cpu} lost {h.lost_s * 1e3:.2f} ms of "
+        f"{(h.end_s - h.start_s) * 1e3:.2f} ms running"
+    )
 
 
 def us(x: float) -> str:

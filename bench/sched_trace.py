@@ -30,7 +30,8 @@ from typing import Literal, Self
 
 TRACEFS = Path("/sys/kernel/tracing")
 EVENTS = ("sched/sched_switch", "sched/sched_wakeup", "sched/sched_stat_runtime")
-BUFFER_KB_PER_CPU = 65536  # 60 s of the chain is ~1.2 M events, ~30 MB per CPU
+OPTIONAL_EVENTS = ("irq_vectors/reschedule_entry",)  # x86: when a CPU took the IPI that asks it to switch
+BUFFER_KB_PER_CPU = 131072  # 60 s of the chain is ~1.8 M events: 64 MB per CPU lost a few thousand
 
 # `          python-10647   [001] d..2. 25866.916088: sched_switch: prev_comm=python ...`
 # (a task's name may hold spaces and dashes: the pid is the last `-digits` before the CPU field)
@@ -74,11 +75,19 @@ class Runtime:
     runtime_s: float
 
 
-Event = Switch | Wakeup | Runtime
+@dataclass(frozen=True, slots=True)
+class Resched:
+    """CPU `cpu` took a reschedule interrupt: another CPU asked it to switch (a wake-up for it)."""
+
+    ts_s: float
+    cpu: int
+
+
+Event = Switch | Wakeup | Runtime | Resched
 
 
 def parse(lines: Iterable[str]) -> Iterator[Event]:
-    """The sched_switch and sched_wakeup events of a trace, in order; other lines are skipped."""
+    """The scheduler events of a trace (EVENTS, OPTIONAL_EVENTS), in order; other lines are skipped."""
     for line in lines:
         if line.startswith("#"):
             continue
@@ -86,7 +95,7 @@ def parse(lines: Iterable[str]) -> Iterator[Event]:
         if m is None:
             continue
         kind = m["event"]
-        if kind not in ("sched_switch", "sched_wakeup", "sched_stat_runtime"):
+        if kind not in ("sched_switch", "sched_wakeup", "sched_stat_runtime", "reschedule_entry"):
             continue
         f = dict(_FIELD.findall(m["body"]))
         try:
@@ -98,13 +107,15 @@ def parse(lines: Iterable[str]) -> Iterator[Event]:
                 yield Switch(ts_s, cpu, *prev, *nxt, comm[1] if comm else "")
             elif kind == "sched_wakeup":
                 yield Wakeup(ts_s, cpu, int(f["pid"]), int(f["prio"]), int(f["target_cpu"]))
+            elif kind == "reschedule_entry":
+                yield Resched(ts_s, cpu)
             else:
                 yield Runtime(ts_s, cpu, int(f["pid"]), int(f["runtime"]) * 1e-9)
         except (KeyError, ValueError):  # a format this kernel does not have: skip, never guess
             continue
 
 
-Kind = Literal["host", "kernel", "throttled", "held", "queued"]
+Kind = Literal["host", "ipi", "kernel", "throttled", "held", "queued"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,8 +126,11 @@ class Wait:
     something less urgent while it waited (the kernel's RT throttling, sched_rt_runtime_us, stopping
     every real-time task of that CPU for the rest of its second); otherwise its CPU ran something
     less urgent and did not switch, and what that CPU's tasks were accounted meanwhile says why:
-    `host` (under half the wait: the hypervisor held the vCPU), `kernel` (the guest ran, in a kernel
-    path that cannot be preempted: this kernel is built preempt=none), `held` (it ran elsewhere)."""
+    `host` (under half the wait: the hypervisor held the vCPU); `ipi` (the guest ran, but the
+    interrupt that asks the CPU to switch reached it only late: the hypervisor delivered it late,
+    or the guest ran with interrupts off);
+    `kernel` (it came in time, the guest ran on in a kernel path that cannot be preempted: this
+    kernel is built preempt=none); `held` (it ran elsewhere, no account)."""
 
     pid: int
     woken_s: float
@@ -140,8 +154,14 @@ def waits(events: Iterable[Event], pids: set[int], *, min_s: float = 0.0) -> lis
     accounted: dict[int, float] = {}  # cpu → CPU time accounted to its tasks so far [s]
     pending: dict[int, tuple[Wakeup, tuple[int, int, str] | None, float]] = {}
     passed_over: set[int] = set()  # pending pids whose CPU chose something less urgent meanwhile
+    ipi_s: dict[int, float] = {}  # pending pid → when its target CPU first took a reschedule IPI
     out: list[Wait] = []
     for e in events:
+        if isinstance(e, Resched):
+            for pid, (w, _, _) in pending.items():
+                if w.target_cpu == e.cpu and pid not in ipi_s:
+                    ipi_s[pid] = e.ts_s
+            continue
         if isinstance(e, Runtime):
             accounted[e.cpu] = accounted.get(e.cpu, 0.0) + e.runtime_s
             continue
@@ -161,19 +181,57 @@ def waits(events: Iterable[Event], pids: set[int], *, min_s: float = 0.0) -> lis
         w, running, before_s = woke
         skipped = e.next_pid in passed_over
         passed_over.discard(e.next_pid)
+        ipi = ipi_s.pop(e.next_pid, None)
         length_s = e.ts_s - w.ts_s
         if length_s < min_s or running is None:
             continue
         kind: Kind = "queued"
         guest_s = math.nan
-        if skipped:
+        if skipped and e.cpu == w.target_cpu:  # not merely moved to another CPU meanwhile
             kind = "throttled"
         elif running[1] > w.prio:
             kind = "held"
             if e.cpu == w.target_cpu:  # its switch-out closed the running task's account
                 guest_s = accounted.get(e.cpu, 0.0) - before_s
-                kind = "kernel" if guest_s >= length_s / 2 else "host"
+                if guest_s < length_s / 2:
+                    kind = "host"
+                elif w.cpu != w.target_cpu and (ipi is None or ipi - w.ts_s >= length_s / 2):
+                    kind = "ipi"  # a remote wake-up: the target switches when its IPI comes
+                else:
+                    kind = "kernel"
         out.append(Wait(w.pid, w.ts_s, e.ts_s, w.target_cpu, e.cpu, *running, kind, guest_s))
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class Hold:
+    """A chain process that ran on `cpu` from `start_s` to `end_s` but was accounted `lost_s` less
+    CPU time than that: the hypervisor held its vCPU while it ran (a reply stuck half-way)."""
+
+    pid: int
+    cpu: int
+    start_s: float
+    end_s: float
+    lost_s: float
+
+
+def holds(events: Iterable[Event], pids: set[int], *, min_s: float = 0.0) -> list[Hold]:
+    """Every stretch a task in `pids` ran without switching, whose CPU lost at least `min_s` of it."""
+    running: dict[int, tuple[int, float, float]] = {}  # cpu → (pid, since, accounted since then)
+    out: list[Hold] = []
+    for e in events:
+        if isinstance(e, Runtime):
+            r = running.get(e.cpu)
+            if r is not None and r[0] == e.pid:
+                running[e.cpu] = (r[0], r[1], r[2] + e.runtime_s)
+        elif isinstance(e, Switch):
+            r = running.pop(e.cpu, None)
+            if r is not None and r[0] == e.prev_pid:
+                lost_s = (e.ts_s - r[1]) - r[2]
+                if lost_s >= min_s:
+                    out.append(Hold(r[0], e.cpu, r[1], e.ts_s, lost_s))
+            if e.next_pid in pids:
+                running[e.cpu] = (e.next_pid, e.ts_s, 0.0)
     return out
 
 
@@ -211,6 +269,9 @@ class SchedTrace:
             (inst / "buffer_size_kb").write_text(str(self.buffer_kb))
             for ev in EVENTS:
                 (inst / "events" / ev / "enable").write_text("1")
+            for ev in OPTIONAL_EVENTS:
+                with contextlib.suppress(FileNotFoundError):  # not every architecture has it
+                    (inst / "events" / ev / "enable").write_text("1")
             (inst / "tracing_on").write_text("1")
         except OSError as exc:
             self.why = f"tracing refused: {exc}"
@@ -256,6 +317,7 @@ def summary(found: list[Wait], names: dict[int, str], threshold_s: float) -> str
 
 KIND_WORDS = {
     "host": "held by the host (the vCPU did not run)",
+    "ipi": "held by a late wake-up interrupt (delivered late by the host, or interrupts off)",
     "kernel": "held in the guest's kernel (not preemptible)",
     "throttled": "passed over for a less urgent task (RT throttling)",
     "held": "held (it ran elsewhere)",

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
-from sched_trace import Event, Runtime, SchedTrace, Switch, Wakeup, parse, summary, waits
+from sched_trace import Event, Resched, Runtime, SchedTrace, Switch, Wakeup, holds, parse, summary, waits
 
 REAL = "\n".join([
     "# tracer: nop",
@@ -37,6 +37,7 @@ REAL = "\n".join([
     "prev_prio=120 prev_state=R ==> next_comm=tokio-rt-worker next_pid=341 next_prio=110",
     "              sh-14458   [000] d.h1. 27914.971616: sched_stat_runtime: comm=sh pid=14458 "
     "runtime=3997355 [ns]",
+    "          python-16985   [001] d.h1. 29016.401200: reschedule_entry: vector=253",
 ])  # fmt: skip
 
 
@@ -48,6 +49,7 @@ def test_real_lines_parse_and_the_rest_is_skipped() -> None:
         Switch(25864.663878, 0, 0, 120, 10639, 29, "python"),
         Switch(25871.749310, 0, 10668, 120, 341, 110, "tokio-rt-worker"),
         Runtime(27914.971616, 0, 14458, 3997355e-9),
+        Resched(29016.401200, 1),
     ]
 
 
@@ -108,6 +110,7 @@ def test_why_a_wakeup_waited_host_kernel_held_or_queued() -> None:
         # all of the 1.3 ms: a kernel path of the dashboard that does not let go (preempt=none)
         _sw(3.0, 1, dashboard, 120, "dashboard"),
         Wakeup(3.0, 0, daemon, 19, 1),
+        Resched(3.00001, 1),  # CPU 1 took the wake-up's interrupt at once
         Runtime(3.0013, 1, dashboard, 0.0013),
         _sw(3.0013, 1, daemon, 19),
         # the hub woken onto CPU 0 again but pulled to CPU 1: CPU 0's account is not closed
@@ -149,7 +152,32 @@ def test_a_cpu_that_runs_something_less_urgent_while_a_real_time_task_waits_was_
     ]
     (w,) = waits(events, {hub, emulator})
     assert w.kind == "throttled" and round(w.length_s, 3) == 0.05
+    moved = [*events[:-1], _sw(1.05, 0, hub, 24)]  # it ran on the other CPU: not throttled there
+    assert waits(moved, {hub})[0].kind != "throttled"
     assert "passed over for a less urgent task (RT throttling)" in summary([w], {}, 1e-3)
+
+
+def test_a_remote_wakeup_whose_interrupt_came_late_is_ipi_and_in_time_is_kernel() -> None:
+    """The guest ran on (accounted) while the wake-up waited: late IPI = the host's, prompt = its kernel."""
+    hub, poller = 11, 15
+    base: list[Event] = [_sw(0.0, 1, poller, 120), Wakeup(1.0, 0, hub, 24, 1)]
+    late = [*base, Resched(1.0018, 1), Runtime(1.002, 1, poller, 0.002), _sw(1.002, 1, hub, 24)]
+    prompt = [*base, Resched(1.00001, 1), Runtime(1.002, 1, poller, 0.002), _sw(1.002, 1, hub, 24)]
+    assert waits(late, {hub})[0].kind == "ipi"
+    assert waits(prompt, {hub})[0].kind == "kernel"
+
+
+def test_a_chain_process_whose_vcpu_is_held_while_it_runs_loses_accounted_time() -> None:
+    emulator, hub = 12, 11
+    events: list[Event] = [
+        Switch(1.0, 0, 0, 120, emulator, 29),
+        Runtime(1.0035, 0, emulator, 0.0005),  # 3.5 ms on the CPU, 0.5 ms of it accounted
+        Switch(1.0035, 0, emulator, 29, hub, 24),
+        Runtime(1.0036, 0, hub, 0.0001),
+        Switch(1.0036, 0, hub, 24, 0, 120),  # the hub ran its whole stretch: no hold
+    ]
+    (h,) = holds(events, {emulator, hub}, min_s=0.5e-3)
+    assert h.pid == emulator and h.cpu == 0 and round(h.lost_s, 4) == 0.003
 
 
 def test_a_wakeup_of_a_task_still_running_is_no_wait() -> None:
