@@ -124,7 +124,8 @@ class Wait:
 
     kind: `queued` behind something at least as urgent; `throttled` when its CPU switched to
     something less urgent while it waited (the kernel's RT throttling, sched_rt_runtime_us, stopping
-    every real-time task of that CPU for the rest of its second); otherwise its CPU ran something
+    every real-time task of that CPU for the rest of its second; or the task was pushed to another
+    CPU and came back); otherwise its CPU ran something
     less urgent and did not switch, and what that CPU's tasks were accounted meanwhile says why:
     `host` (under half the wait: the hypervisor held the vCPU); `ipi` (the guest ran, but the
     interrupt that asks the CPU to switch reached it only late: the hypervisor delivered it late,
@@ -319,7 +320,7 @@ KIND_WORDS = {
     "host": "held by the host (the vCPU did not run)",
     "ipi": "held by a late wake-up interrupt (delivered late by the host, or interrupts off)",
     "kernel": "held in the guest's kernel (not preemptible)",
-    "throttled": "passed over for a less urgent task (RT throttling)",
+    "throttled": "passed over for a less urgent task (RT throttling, or moved away and back)",
     "held": "held (it ran elsewhere)",
     "queued": "queued behind a more urgent task",
 }

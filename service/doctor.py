@@ -114,6 +114,7 @@ class Facts:
     floors: list[Floor] = field(default_factory=list)
     cpuidle: str = "unknown"  # the kernel's cpuidle driver; "none": an idle CPU halts
     keep_cpus_awake: str = "auto"  # realtime.keep_cpus_awake; the real-time floor was measured so
+    chain_cpu: str = "off"  # realtime.chain_cpu: "off", "auto" or a CPU number
 
 
 @dataclass(frozen=True)
@@ -154,14 +155,19 @@ def verdict(f: Facts) -> tuple[bool, list[Finding]]:
         out.append(Finding("ok", f"{f.cpus} CPUs"))
     if f.rt_runtime_us is not None and f.rt_period_us and f.rt_runtime_us >= 0:
         share = f.rt_runtime_us / f.rt_period_us
-        level = "ok" if share >= 0.9 else "warn"
-        out.append(
-            Finding(
-                level,
-                f"RT throttling lets real-time tasks use {share:.0%} of each second",
-                "" if level == "ok" else "raise /proc/sys/kernel/sched_rt_runtime_us",
+        pinned = f.chain_cpu != "off"
+        level = "ok" if share >= 0.9 and not pinned else "warn"
+        # WHY pinned: the throttle counts per CPU; the chain on one CPU reaches it in a catch-up, and
+        # then every process of the chain stops for the rest of the second (traced: 22 and 52 ms)
+        gap_ms = (f.rt_period_us - f.rt_runtime_us) / 1000
+        what = f"RT throttling lets real-time tasks use {share:.0%} of each second"
+        if pinned:
+            what += (
+                f", per CPU: with realtime.chain_cpu the whole chain stops up to {gap_ms:.0f} ms "
+                "once it uses that much"
             )
-        )
+        fix = "" if level == "ok" else "raise /proc/sys/kernel/sched_rt_runtime_us (-1: no throttling)"
+        out.append(Finding(level, what, fix))
     if f.preemption in ("none", "voluntary"):
         out.append(
             Finding(
@@ -299,6 +305,7 @@ def gather(
     seconds: float,
     bus: tuple[str, int, str],
     keep_cpus_awake: Setting = "auto",
+    chain_cpu: int | str = "off",
 ) -> Facts:
     fifo, fifo_err = probe_fifo(priority)
     mem_ok, mem_err = probe_memlock()
@@ -318,6 +325,7 @@ def gather(
         bus=probe_bus(*bus),
         cpuidle=cpuidle_driver(),
         keep_cpus_awake=keep_cpus_awake,
+        chain_cpu=str(chain_cpu),
     )
     period = 1.0 / rate_hz
     facts.floors.append(measure_floor(period, seconds / 2, 0))

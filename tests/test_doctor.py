@@ -96,6 +96,15 @@ def test_rt_throttling_below_90_percent_warns() -> None:
     assert next(f for f in findings if "RT throttling" in f.what).level == "warn"
 
 
+def test_rt_throttling_warns_when_the_chain_shares_one_cpu() -> None:
+    """Per CPU, the throttle stops the whole pinned chain for the rest of the second (traced: 52 ms)."""
+    _, findings = verdict(good_machine(chain_cpu="auto"))
+    throttle = next(f for f in findings if "RT throttling" in f.what)
+    assert throttle.level == "warn" and "stops up to 50 ms" in throttle.what and "-1" in throttle.fix
+    _, findings = verdict(good_machine(chain_cpu="auto", rt_runtime_us=-1))
+    assert not any("RT throttling" in f.what for f in findings)
+
+
 def test_the_floor_measures_a_real_clock() -> None:
     fl = measure_floor(PERIOD, 0.2, 0)
     assert fl.scheduling == "normal" and fl.seconds == pytest.approx(0.2)

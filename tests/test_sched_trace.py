@@ -56,7 +56,9 @@ def test_real_lines_parse_and_the_rest_is_skipped() -> None:
 _comm = st.text(
     st.characters(min_codepoint=33, max_codepoint=126, exclude_characters="="), min_size=1, max_size=15
 )
-_comm_spaced = st.builds(lambda a, b: f"{a} {b}", _comm, _comm) | _comm
+# a kernel task name is at most 15 characters (TASK_COMM_LEN), so the trace's 16-wide field always
+# starts with a space: a line never begins with the header's '#'
+_comm_spaced = (st.builds(lambda a, b: f"{a} {b}", _comm, _comm) | _comm).filter(lambda c: len(c) <= 15)
 _pid = st.integers(0, 4_000_000)
 _prio = st.integers(0, 139)
 _cpu = st.integers(0, 511)
@@ -154,7 +156,7 @@ def test_a_cpu_that_runs_something_less_urgent_while_a_real_time_task_waits_was_
     assert w.kind == "throttled" and round(w.length_s, 3) == 0.05
     moved = [*events[:-1], _sw(1.05, 0, hub, 24)]  # it ran on the other CPU: not throttled there
     assert waits(moved, {hub})[0].kind != "throttled"
-    assert "passed over for a less urgent task (RT throttling)" in summary([w], {}, 1e-3)
+    assert "passed over for a less urgent task (RT throttling" in summary([w], {}, 1e-3)
 
 
 def test_a_remote_wakeup_whose_interrupt_came_late_is_ipi_and_in_time_is_kernel() -> None:

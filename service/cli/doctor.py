@@ -24,6 +24,7 @@ def main(args: argparse.Namespace) -> int:
         seconds=args.seconds,
         bus=(cfg.bus.host, cfg.bus.port, cfg.bus.interface),
         keep_cpus_awake=cfg.realtime.keep_cpus_awake,
+        chain_cpu=cfg.realtime.chain_cpu,
     )
     hold, findings = verdict(facts)
     for line in report(facts, hold, findings):
