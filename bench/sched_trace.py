@@ -308,6 +308,8 @@ def summary(found: list[Wait], names: dict[int, str], threshold_s: float) -> str
     long = [w for w in found if w.length_s >= threshold_s]
     counts = {k: sum(w.kind == k for w in long) for k in KIND_WORDS}
     worst = max(long, key=lambda w: w.length_s, default=None)
+    if not long:
+        return f"no wake-up of the chain waited ≥ {threshold_s * 1e3:.1f} ms"
     text = f"{len(long)} wake-ups of the chain waited ≥ {threshold_s * 1e3:.1f} ms: " + ", ".join(
         f"{n} {KIND_WORDS[k]}" for k, n in counts.items() if n
     )

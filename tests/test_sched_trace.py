@@ -207,6 +207,10 @@ def test_only_the_first_wakeup_of_a_sleep_counts() -> None:
     assert w.woken_s == 1.0 and round(w.length_s, 4) == 0.002
 
 
+def test_a_calm_run_says_so() -> None:
+    assert summary([], {}, 1e-3) == "no wake-up of the chain waited ≥ 1.0 ms"
+
+
 def test_switched_off_says_so() -> None:
     with SchedTrace(enabled=False) as t:
         pass
