@@ -81,6 +81,8 @@ class SocketcandBus(can.BusABC):
         self._buf = b""
         self._queue: collections.deque[can.Message] = collections.deque()
         self.malformed_lines = 0  # `< frame >` lines whose data is no whole number of bytes: skipped
+        self._accept: tuple[tuple[int, int, bool | None], ...] | None = None  # (id, mask, extended)
+        self.filtered_frames = 0  # frames no acceptance filter took: dropped before they were parsed
         path = unix_socket_path(port)
         local = prefer_unix and host in _LOOPBACK and path.exists()
         try:
@@ -131,9 +133,27 @@ class SocketcandBus(can.BusABC):
             raise can.CanInitializationError(f"socketcand: expected < {word.decode()} >, got {line + b'>'!r}")
 
     # ------------------------------------------------------------------ receiving
+    def _apply_filters(self, filters: Any) -> None:
+        """python-can's `can_filters`, applied here as a CAN controller's acceptance filter does:
+        a frame no filter takes is dropped before a Message is made for it. WHY: the emulated
+        modules listen to three identifiers, and a storm of 5 k foreign frames a second cost the
+        emulator a tenth of a CPU in parsing and dispatch alone. Error frames always pass."""
+        if not filters:
+            self._accept = None
+            return
+        self._accept = tuple((int(f["can_id"]), int(f["can_mask"]), f.get("extended")) for f in filters)
+
+    def _accepts(self, can_id: int, extended: bool) -> bool:
+        assert self._accept is not None
+        return any(
+            (can_id & mask) == (want & mask) and (ext is None or ext == extended)
+            for want, mask, ext in self._accept
+        )
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        filtered = self._accept is not None  # then python-can need not filter again
         if self._queue:
-            return self._queue.popleft(), False
+            return self._queue.popleft(), filtered
         # an infinite timeout (a lockstep cycle's deadline) blocks, as None does: select refuses inf
         deadline = None if timeout is None or not math.isfinite(timeout) else time.monotonic() + timeout
         while True:
@@ -154,7 +174,7 @@ class SocketcandBus(can.BusABC):
                 raise can.CanOperationError("socketcand server closed the connection")
             self._parse(chunk)
             if self._queue:
-                return self._queue.popleft(), False
+                return self._queue.popleft(), filtered
             if deadline is not None and time.monotonic() >= deadline:
                 return None, False
 
@@ -168,6 +188,10 @@ class SocketcandBus(can.BusABC):
             return
         for m in _FRAME_RE.finditer(complete):
             ident, stamp, data = m.groups()
+            can_id, extended = int(ident, 16), len(ident) != 3
+            if self._accept is not None and not self._accepts(can_id, extended):
+                self.filtered_frames += 1
+                continue
             try:
                 payload = unhexlify(data)  # bytes in, bytes out: a third of fromhex(data.decode())
             except binascii.Error:  # an odd number of digits: no frame a server should send
@@ -176,8 +200,8 @@ class SocketcandBus(can.BusABC):
             self._queue.append(
                 can.Message(
                     timestamp=float(stamp),
-                    arbitration_id=int(ident, 16),
-                    is_extended_id=len(ident) != 3,
+                    arbitration_id=can_id,
+                    is_extended_id=extended,
                     data=payload,
                     channel=self.channel,
                     is_rx=True,

@@ -314,3 +314,35 @@ def test_a_late_sync_is_answered_with_its_own_sequence() -> None:
         emu.arm.close()
         emu_bus.shutdown()
         host.shutdown()
+
+
+def test_the_modules_acceptance_filter_takes_nmt_sync_and_their_own_commands_only() -> None:
+    """Set on a real python-can bus, as `mrm-hil emulate` does: another node's command, a FEEDBACK and a
+    foreign frame never reach the firmware; what the modules need all does."""
+    cfg = _cfg()
+    emu_bus = open_bus(BusConfig("virtual", "emu-filter-test"))
+    host_bus = open_bus(BusConfig("virtual", "emu-filter-test"))
+    emu = make_emulator(cfg, emu_bus)
+    try:
+        emu_bus.set_filters(emu.acceptance_filters())
+        nodes = [m.node for m in emu.modules]
+        stranger = max(nodes) + 1
+        sent = [
+            encode_sync(7),
+            encode_nmt(NmtCommand.ENABLE),
+            *(encode_current_cmd(n, 0.1, 7) for n in nodes),
+            encode_current_cmd(stranger, 0.1, 7),
+            (0x180 + nodes[0], bytes(8)),  # a module's FEEDBACK
+            (0x123, b"\x00"),
+        ]
+        for arbitration_id, data in sent:
+            host_bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        host_bus.send(can.Message(arbitration_id=0x080, data=b"\x08\x00", is_extended_id=True))  # 29-bit
+        got = []
+        while (msg := emu_bus.recv(timeout=0.2)) is not None:
+            got.append(msg.arbitration_id)
+        assert got == [0x080, 0x000, *(0x200 + n for n in nodes)]
+    finally:
+        emu.arm.close()
+        emu_bus.shutdown()
+        host_bus.shutdown()

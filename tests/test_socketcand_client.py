@@ -39,10 +39,15 @@ def listener() -> Iterator[socket.socket]:
         yield s
 
 
-def client_reading(listener: socket.socket, lines: bytes) -> tuple[SocketcandBus, threading.Event]:
+def client_reading(
+    listener: socket.socket, lines: bytes, can_filters: list[dict[str, int | bool]] | None = None
+) -> tuple[SocketcandBus, threading.Event]:
     done = threading.Event()
     threading.Thread(target=_serve_once, args=(listener, lines, done), daemon=True).start()
-    bus = SocketcandBus(channel="vcan0", host="127.0.0.1", port=listener.getsockname()[1], prefer_unix=False)
+    port = listener.getsockname()[1]
+    bus = SocketcandBus(
+        channel="vcan0", host="127.0.0.1", port=port, prefer_unix=False, can_filters=can_filters
+    )
     return bus, done
 
 
@@ -82,3 +87,74 @@ def test_no_line_makes_recv_raise(junk: bytes, digits: str) -> None:
         finally:
             done.set()
             bus.shutdown()
+
+
+def test_an_acceptance_filter_drops_foreign_frames_before_parsing_and_lets_errors_through(
+    listener: socket.socket,
+) -> None:
+    """As a CAN controller's filter: only what it takes becomes a Message; bus errors always come."""
+    takes = [{"can_id": 0x080, "can_mask": 0x7FF, "extended": False}, {"can_id": 0x200, "can_mask": 0x780}]
+    lines = (
+        b"< frame 080 1.0 0001 >< frame 123 1.1 00 >< frame 12345678 1.2 01 >"
+        b"< frame 202 1.3 0000 >< error 20000004 1.4 >< frame 7FF 1.5 >"
+    )
+    bus, done = client_reading(listener, lines, takes)
+    try:
+        got = []
+        while len(got) < 3:
+            msg = bus.recv(timeout=5.0)
+            assert msg is not None, f"only {got} arrived"
+            got.append((msg.arbitration_id, msg.is_error_frame))
+        assert got == [(0x080, False), (0x202, False), (0x004, True)]  # the error class, as the driver says
+        assert bus.recv(timeout=0.2) is None and bus.filtered_frames == 3
+    finally:
+        done.set()
+        bus.shutdown()
+
+
+_filter = st.fixed_dictionaries(
+    {"can_id": st.integers(0, 0x7FF), "can_mask": st.integers(0, 0x7FF)},
+    optional={"extended": st.booleans()},
+)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    filters=st.lists(_filter, min_size=1, max_size=3),
+    frames=st.lists(st.tuples(st.integers(0, 0x1FFFFFFF), st.booleans()), min_size=1, max_size=12),
+)
+def test_the_filter_takes_exactly_what_python_cans_own_filtering_takes(
+    filters: list[dict[str, int | bool]], frames: list[tuple[int, bool]]
+) -> None:
+    """The driver's filter and python-can's software filter (BusABC) agree on every frame."""
+    frames = [(i if ext else i & 0x7FF, ext) for i, ext in frames]
+    frames = [f for f in frames if f != (0x7FF, False)]  # 7FF is the end marker, taken on purpose
+    lines = (
+        b"".join(b"< frame " + (b"%08X" % i if ext else b"%03X" % i) + b" 1.0 00 >" for i, ext in frames)
+        + b"< frame 7FF 2.0 01 >"
+    )  # the end marker
+    reference = can.Bus(interface="virtual", channel="filter-reference", receive_own_messages=False)
+    try:
+        reference.set_filters(filters)  # type: ignore[arg-type]
+        want = [
+            (i, ext)
+            for i, ext in frames
+            if reference._matches_filters(can.Message(arbitration_id=i, is_extended_id=ext))
+        ]
+    finally:
+        reference.shutdown()
+    with socket.create_server(("127.0.0.1", 0)) as s:
+        marker = [{"can_id": 0x7FF, "can_mask": 0x7FF, "extended": False}]
+        bus, done = client_reading(s, lines, [*filters, *marker])
+        try:
+            got = []
+            while True:
+                msg = bus.recv(timeout=5.0)
+                assert msg is not None, "the end marker never came"
+                if msg.arbitration_id == 0x7FF and bytes(msg.data) == b"\x01":
+                    break
+                got.append((msg.arbitration_id, msg.is_extended_id))
+        finally:
+            done.set()
+            bus.shutdown()
+    assert got == want

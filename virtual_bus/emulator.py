@@ -26,6 +26,7 @@ from drivers.protocol import (
     CURRENT_CMD_BASE,
     DLC,
     MAX_NODE_ID,
+    NMT_ID,
     STATUS_EVERY_SYNCS,
     SYNC_ID,
     FaultFlag,
@@ -145,6 +146,14 @@ class Emulator:
         ]
         self._states = [t.state for t in self.twins]
         self._frame_age = FrameAge()
+
+    def acceptance_filters(self) -> list[dict[str, int | bool]]:
+        """What these modules' CAN controllers let through: NMT, SYNC and each one's own CURRENT_CMD.
+
+        For `bus.set_filters`: as on hardware, a frame for nobody here never reaches the firmware
+        (with `mrm_socketcand` it is not even parsed; a storm of foreign frames costs next to nothing)."""
+        ids = [NMT_ID, SYNC_ID, *(CURRENT_CMD_BASE + m.node for m in self.modules)]
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
     def bus_time_s(self, msg: can.Message) -> float | None:
         """When the bus carried `msg`, on the monotonic clock (None: the interface gave no time)."""

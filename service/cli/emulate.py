@@ -64,6 +64,7 @@ def main(args: argparse.Namespace) -> int:
     enter_realtime("mrm-hil emulate", args.rt_priority, rt.emulator_priority, rt.lock_memory, rt.chain_cpu)
     bus = open_bus(cfg.bus.to_bus_config())
     emu = make_emulator(cfg, bus)
+    bus.set_filters(emu.acceptance_filters())  # the modules' controllers hear only what is theirs
     stop = threading.Event()
 
     def _handle(signum: int, frame: FrameType | None) -> None:
@@ -82,9 +83,11 @@ def main(args: argparse.Namespace) -> int:
 
     def reopen() -> can.BusABC | None:
         try:
-            return open_bus(cfg.bus.to_bus_config())
+            bus = open_bus(cfg.bus.to_bus_config())
         except BusOpenError:
             return None
+        bus.set_filters(emu.acceptance_filters())
+        return bus
 
     def on_bus(event: str) -> None:
         if event == "back":
