@@ -100,7 +100,7 @@ def test_an_acceptance_filter_drops_foreign_frames_before_parsing_and_lets_error
     )
     bus, done = client_reading(listener, lines, takes)
     try:
-        got = []
+        got: list[tuple[int, bool]] = []
         while len(got) < 3:
             msg = bus.recv(timeout=5.0)
             assert msg is not None, f"only {got} arrived"

@@ -20,6 +20,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import can
+from can.typechecking import CanFilter
 
 from drivers.identity import ModuleIdentity
 from drivers.protocol import (
@@ -147,13 +148,13 @@ class Emulator:
         self._states = [t.state for t in self.twins]
         self._frame_age = FrameAge()
 
-    def acceptance_filters(self) -> list[dict[str, int | bool]]:
+    def acceptance_filters(self) -> list[CanFilter]:
         """What these modules' CAN controllers let through: NMT, SYNC and each one's own CURRENT_CMD.
 
         For `bus.set_filters`: as on hardware, a frame for nobody here never reaches the firmware
         (with `mrm_socketcand` it is not even parsed; a storm of foreign frames costs next to nothing)."""
         ids = [NMT_ID, SYNC_ID, *(CURRENT_CMD_BASE + m.node for m in self.modules)]
-        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+        return [CanFilter(can_id=i, can_mask=0x7FF, extended=False) for i in ids]
 
     def bus_time_s(self, msg: can.Message) -> float | None:
         """When the bus carried `msg`, on the monotonic clock (None: the interface gave no time)."""
