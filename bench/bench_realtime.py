@@ -219,7 +219,7 @@ def print_sched(r: Run) -> None:
         f"         sched: {len(long)} stretches of the chain running lost ≥ {WAIT_S * 1e3:.1f} ms to the "
         "host (its vCPU held while it ran)" + (f"; longest: {held(worst, r.names)}" if worst else "")
     )
-    for t_s in sorted({round(t, 3) for t in r.fault_times_s})[:2]:  # the nodes' lines of one fault: once
+    for t_s in one_per_fault(r.fault_times_s)[:2]:
         since = t_s - FAULT_LOOKBACK_S
         w = max(
             (w for w in r.waits if w.woken_s <= t_s and w.ran_s >= since),
@@ -237,6 +237,13 @@ def print_sched(r: Run) -> None:
             f"         sched: fault logged at {t_s:.3f}; in the {FAULT_LOOKBACK_S * 1e3:.0f} ms before, "
             f"the longest wait: {waited}; the longest hold: {lost}"
         )
+
+
+def one_per_fault(times_s: list[float], apart_s: float = 0.005) -> list[float]:
+    """The first of each group of `[fault]` lines logged within `apart_s` of the one before (every
+    node of one fault has a line)."""
+    times = sorted(times_s)
+    return [t for i, t in enumerate(times) if i == 0 or t - times[i - 1] > apart_s]
 
 
 def held(h: Hold, names: dict[int, str]) -> str:

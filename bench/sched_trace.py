@@ -150,55 +150,74 @@ class Wait:
 
 
 def waits(events: Iterable[Event], pids: set[int], *, min_s: float = 0.0) -> list[Wait]:
-    """Every wake-up of a task in `pids` that took at least `min_s` to run, with why."""
+    """Every wake-up of a task in `pids` that took at least `min_s` to run, with why.
+
+    The kernel books a running task's CPU time at ticks and switches only (every 4 ms at HZ=250),
+    so the account that closes when the woken task runs may reach back before the wake-up: `host`
+    compares the time of that whole span that no task was given (steal) with the wait."""
     current: dict[int, tuple[int, int, str]] = {}  # cpu → (pid, prio, name) running there
     accounted: dict[int, float] = {}  # cpu → CPU time accounted to its tasks so far [s]
-    pending: dict[int, tuple[Wakeup, tuple[int, int, str] | None, float]] = {}
+    opened: dict[int, float] = {}  # cpu → when its open account began (its last account or switch)
+    pending: dict[int, tuple[Wakeup, tuple[int, int, str] | None, float, float]] = {}
     passed_over: set[int] = set()  # pending pids whose CPU chose something less urgent meanwhile
+    outranked: set[int] = set()  # pending pids whose CPU ran something at least as urgent meanwhile
     ipi_s: dict[int, float] = {}  # pending pid → when its target CPU first took a reschedule IPI
+    saw_ipi = False  # the trace has reschedule interrupts at all (x86)
     out: list[Wait] = []
     for e in events:
         if isinstance(e, Resched):
-            for pid, (w, _, _) in pending.items():
+            saw_ipi = True
+            for pid, (w, *_) in pending.items():
                 if w.target_cpu == e.cpu and pid not in ipi_s:
                     ipi_s[pid] = e.ts_s
             continue
         if isinstance(e, Runtime):
-            accounted[e.cpu] = accounted.get(e.cpu, 0.0) + e.runtime_s
+            # booked to the CPU the task runs on, whichever CPU wrote the line (a remote wake-up
+            # or an RT pull books another CPU's task)
+            cpu = next((c for c, r in current.items() if r[0] == e.pid), e.cpu)
+            accounted[cpu] = accounted.get(cpu, 0.0) + e.runtime_s
+            opened[cpu] = e.ts_s
             continue
         if isinstance(e, Wakeup):
             running = current.get(e.target_cpu)
             # a wake-up of a task still on its CPU (it was just going to sleep) is no wait
             if e.pid in pids and e.pid not in pending and (running is None or running[0] != e.pid):
-                pending[e.pid] = (e, running, accounted.get(e.target_cpu, 0.0))
+                since = opened.get(e.target_cpu, e.ts_s)
+                pending[e.pid] = (e, running, accounted.get(e.target_cpu, 0.0), since)
             continue
         current[e.cpu] = (e.next_pid, e.next_prio, e.next_comm)
-        for pid, (w, _, _) in pending.items():
-            if w.target_cpu == e.cpu and e.next_prio > w.prio and e.next_pid != pid:
-                passed_over.add(pid)
+        for pid, (w, *_) in pending.items():
+            if w.target_cpu == e.cpu and e.next_pid != pid:
+                (passed_over if e.next_prio > w.prio else outranked).add(pid)
         woke = pending.pop(e.next_pid, None)
+        opened[e.cpu] = e.ts_s
         if woke is None:
             continue
-        w, running, before_s = woke
-        skipped = e.next_pid in passed_over
+        w, running, before_s, since_s = woke
+        skipped, behind = e.next_pid in passed_over, e.next_pid in outranked
         passed_over.discard(e.next_pid)
+        outranked.discard(e.next_pid)
         ipi = ipi_s.pop(e.next_pid, None)
         length_s = e.ts_s - w.ts_s
         if length_s < min_s or running is None:
             continue
         kind: Kind = "queued"
         guest_s = math.nan
-        if skipped and e.cpu == w.target_cpu:  # not merely moved to another CPU meanwhile
+        same_cpu = e.cpu == w.target_cpu  # not moved to another CPU meanwhile
+        if behind or running[1] <= w.prio:
+            kind = "queued"
+        elif skipped and same_cpu:
             kind = "throttled"
-        elif running[1] > w.prio:
+        else:
             kind = "held"
-            if e.cpu == w.target_cpu:  # its switch-out closed the running task's account
+            if same_cpu:  # its switch-out closed the running task's account
                 guest_s = accounted.get(e.cpu, 0.0) - before_s
-                if guest_s < length_s / 2:
+                stolen_s = (e.ts_s - since_s) - guest_s  # of the span its accounts cover
+                if stolen_s >= length_s / 2:
                     kind = "host"
-                elif w.cpu != w.target_cpu and (ipi is None or ipi - w.ts_s >= length_s / 2):
+                elif w.cpu != w.target_cpu and saw_ipi and (ipi is None or ipi - w.ts_s >= length_s / 2):
                     kind = "ipi"  # a remote wake-up: the target switches when its IPI comes
-                else:
+                elif w.cpu == w.target_cpu or saw_ipi:
                     kind = "kernel"
         out.append(Wait(w.pid, w.ts_s, e.ts_s, w.target_cpu, e.cpu, *running, kind, guest_s))
     return out
@@ -221,16 +240,17 @@ def holds(events: Iterable[Event], pids: set[int], *, min_s: float = 0.0) -> lis
     running: dict[int, tuple[int, float, float]] = {}  # cpu → (pid, since, accounted since then)
     out: list[Hold] = []
     for e in events:
-        if isinstance(e, Runtime):
-            r = running.get(e.cpu)
-            if r is not None and r[0] == e.pid:
-                running[e.cpu] = (r[0], r[1], r[2] + e.runtime_s)
+        if isinstance(e, Runtime):  # by pid: another CPU may write the line (a remote wake-up)
+            cpu = next((c for c, r in running.items() if r[0] == e.pid), None)
+            if cpu is not None:
+                pid, since_s, got_s = running[cpu]
+                running[cpu] = (pid, since_s, got_s + e.runtime_s)
         elif isinstance(e, Switch):
-            r = running.pop(e.cpu, None)
-            if r is not None and r[0] == e.prev_pid:
-                lost_s = (e.ts_s - r[1]) - r[2]
+            ran = running.pop(e.cpu, None)
+            if ran is not None and ran[0] == e.prev_pid:
+                lost_s = (e.ts_s - ran[1]) - ran[2]
                 if lost_s >= min_s:
-                    out.append(Hold(r[0], e.cpu, r[1], e.ts_s, lost_s))
+                    out.append(Hold(ran[0], e.cpu, ran[1], e.ts_s, lost_s))
             if e.next_pid in pids:
                 running[e.cpu] = (e.next_pid, e.ts_s, 0.0)
     return out

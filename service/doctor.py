@@ -155,7 +155,7 @@ def verdict(f: Facts) -> tuple[bool, list[Finding]]:
         out.append(Finding("ok", f"{f.cpus} CPUs"))
     if f.rt_runtime_us is not None and f.rt_period_us and f.rt_runtime_us >= 0:
         share = f.rt_runtime_us / f.rt_period_us
-        pinned = f.chain_cpu != "off"
+        pinned = f.chain_cpu != "off" and f.rt_runtime_us < f.rt_period_us  # else nothing is throttled
         level = "ok" if share >= 0.9 and not pinned else "warn"
         # WHY pinned: the throttle counts per CPU; the chain on one CPU reaches it in a catch-up, and
         # then every process of the chain stops for the rest of the second (traced: 22 and 52 ms)

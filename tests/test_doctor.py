@@ -103,6 +103,8 @@ def test_rt_throttling_warns_when_the_chain_shares_one_cpu() -> None:
     assert throttle.level == "warn" and "stops up to 50 ms" in throttle.what and "-1" in throttle.fix
     _, findings = verdict(good_machine(chain_cpu="auto", rt_runtime_us=-1))
     assert not any("RT throttling" in f.what for f in findings)
+    _, findings = verdict(good_machine(chain_cpu="auto", rt_runtime_us=1_000_000))  # all of it: none
+    assert next(f for f in findings if "RT throttling" in f.what).level == "ok"
 
 
 def test_the_floor_measures_a_real_clock() -> None:

@@ -124,6 +124,25 @@ def test_a_host_over_tcp_gets_announce_and_each_syncs_feedback(hosted: Hosted) -
         bus.shutdown()
 
 
+def test_frames_for_nobody_here_never_reach_the_hosted_modules(hosted: Hosted) -> None:
+    """The two-process layout filters by ID as `mrm-hil emulate` does: a foreign frame, another
+    node's command and a FEEDBACK are dropped; the SYNC after them is answered."""
+    emu = hosted.emulator
+    bus = _joined(hosted.port)
+    try:
+        handled = emu.stats.frames_in
+        for frame in ((0x123, b"\x00"), encode_current_cmd(5, 0.1, 11), (0x181, bytes(8)), encode_sync(11)):
+            _send(bus, frame)
+        replies: list[Feedback] = []
+        deadline = time.monotonic() + 5
+        while {f.node for f in replies if f.seq == 11} != {1, 2} and time.monotonic() < deadline:
+            replies += [f for f in _collect(bus, 0.01) if isinstance(f, Feedback)]
+        assert {f.node for f in replies if f.seq == 11} == {1, 2}
+        assert emu.stats.frames_in - handled == 1  # the SYNC alone
+    finally:
+        bus.shutdown()
+
+
 def test_every_member_sees_a_sync_before_the_modules_reply_to_it(hosted: Hosted) -> None:
     """The modules answer inside the hub's fan-out of the SYNC; a tool on the bus must still see
     the SYNC first, as on a wire (the hub's one order)."""

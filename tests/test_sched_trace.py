@@ -102,6 +102,7 @@ def test_why_a_wakeup_waited_host_kernel_held_or_queued() -> None:
         _sw(0.0, 1, daemon, 19, "python"),  # CPU 1 the daemon (FIFO 80)
         # the hub (FIFO 75) woken onto CPU 0 must preempt the emulator at once; it ran 1.2 ms later,
         # and CPU 0 accounted its task 0.2 ms of that: the hypervisor had the vCPU
+        Runtime(0.9999, 0, emulator, 0.9999),  # a tick books the emulator everything so far
         Wakeup(1.0000, 1, hub, 24, 0),
         Runtime(1.0012, 0, emulator, 0.0002),  # the switch-out closes the emulator's account
         _sw(1.0012, 0, hub, 24),
@@ -162,7 +163,11 @@ def test_a_cpu_that_runs_something_less_urgent_while_a_real_time_task_waits_was_
 def test_a_remote_wakeup_whose_interrupt_came_late_is_ipi_and_in_time_is_kernel() -> None:
     """The guest ran on (accounted) while the wake-up waited: late IPI = the host's, prompt = its kernel."""
     hub, poller = 11, 15
-    base: list[Event] = [_sw(0.0, 1, poller, 120), Wakeup(1.0, 0, hub, 24, 1)]
+    base: list[Event] = [
+        _sw(0.0, 1, poller, 120),
+        Runtime(0.9999, 1, poller, 0.9999),
+        Wakeup(1.0, 0, hub, 24, 1),
+    ]
     late = [*base, Resched(1.0018, 1), Runtime(1.002, 1, poller, 0.002), _sw(1.002, 1, hub, 24)]
     prompt = [*base, Resched(1.00001, 1), Runtime(1.002, 1, poller, 0.002), _sw(1.002, 1, hub, 24)]
     assert waits(late, {hub})[0].kind == "ipi"
@@ -180,6 +185,45 @@ def test_a_chain_process_whose_vcpu_is_held_while_it_runs_loses_accounted_time()
     ]
     (h,) = holds(events, {emulator, hub}, min_s=0.5e-3)
     assert h.pid == emulator and h.cpu == 0 and round(h.lost_s, 4) == 0.003
+
+
+def test_an_account_that_reaches_back_before_the_wakeup_is_not_taken_for_guest_time() -> None:
+    """The kernel books a task at ticks: the account that closes at the switch may start 4 ms before
+    the wake-up. What counts is the time of that span no task was given."""
+    hub, poller = 11, 15
+    events: list[Event] = [
+        _sw(0.0, 1, poller, 120),
+        Runtime(0.996, 1, poller, 0.996),  # the last tick before the wake-up
+        Wakeup(1.0, 0, hub, 24, 1),
+        Runtime(1.0015, 1, poller, 0.004),  # 4 ms booked for the 5.5 ms since that tick: 1.5 ms stolen
+        _sw(1.0015, 1, hub, 24),
+    ]
+    (w,) = waits(events, {hub})
+    assert w.kind == "host" and round(w.guest_s, 4) == 0.004
+
+
+def test_a_wait_behind_a_more_urgent_task_that_came_meanwhile_is_queued() -> None:
+    hub, daemon, dashboard = 11, 13, 14
+    events: list[Event] = [
+        _sw(0.0, 1, dashboard, 120),
+        Wakeup(1.0, 0, hub, 24, 1),  # woken onto a CPU running a normal task...
+        Wakeup(1.0001, 0, daemon, 19, 1),
+        _sw(1.0002, 1, daemon, 19),  # ...but the daemon, more urgent, ran there first
+        Switch(1.0017, 1, daemon, 19, hub, 24),
+    ]
+    assert [w.kind for w in waits(events, {hub})] == ["queued"]
+
+
+def test_cpu_time_another_cpu_books_goes_to_the_cpu_the_task_runs_on() -> None:
+    """A remote wake-up books the target's running task from the waker's CPU: not a false hold."""
+    emulator = 12
+    events: list[Event] = [
+        Switch(1.0, 0, 0, 120, emulator, 29),
+        Runtime(1.002, 1, emulator, 0.002),  # written by CPU 1, for the emulator running on CPU 0
+        Runtime(1.003, 0, emulator, 0.001),
+        Switch(1.003, 0, emulator, 29, 0, 120),
+    ]
+    assert holds(events, {emulator}, min_s=0.5e-3) == []
 
 
 def test_a_wakeup_of_a_task_still_running_is_no_wait() -> None:

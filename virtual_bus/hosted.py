@@ -45,6 +45,8 @@ class HostedEmulator:
         self._look_ahead_due = False
         self._deferred = False  # a held-up timer let the socket be read before catching up
         self._in_hold_up = False
+        # the modules' acceptance filter, as `mrm-hil emulate` sets it on its bus (11-bit IDs)
+        self._accepted = {f["can_id"] for f in emulator.acceptance_filters()}
         emulator.bus = self  # type: ignore[assignment]  # its sends come back here
         hub.attach(self)
         self._arm_timer()
@@ -57,6 +59,8 @@ class HostedEmulator:
             if len(fields) < 4 or fields[1] != b"frame":
                 continue
             id_tok, data_hex = fields[2], fields[4] if len(fields) > 4 else b""
+            if len(id_tok) == 8 or int(id_tok, 16) not in self._accepted:
+                continue  # for nobody here: a CAN controller's filter drops it
             msg = can.Message(
                 arbitration_id=int(id_tok, 16),
                 is_extended_id=len(id_tok) == 8,
