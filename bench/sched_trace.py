@@ -205,7 +205,7 @@ def waits(events: Iterable[Event], pids: set[int], *, min_s: float = 0.0) -> lis
         guest_s = math.nan
         same_cpu = e.cpu == w.target_cpu  # not moved to another CPU meanwhile
         if behind or running[1] <= w.prio:
-            kind = "queued"
+            pass  # something at least as urgent ran there: queued
         elif skipped and same_cpu:
             kind = "throttled"
         else:

@@ -15,7 +15,6 @@ Wire format (socketcand raw mode, the same as python-can 4.6 speaks): `< hi >`, 
 
 from __future__ import annotations
 
-import binascii
 import collections
 import math
 import re
@@ -23,6 +22,7 @@ import select
 import socket
 import tempfile
 import time
+from binascii import Error as HexError
 from binascii import unhexlify
 from collections.abc import Iterable
 from pathlib import Path
@@ -194,7 +194,7 @@ class SocketcandBus(can.BusABC):
                 continue
             try:
                 payload = unhexlify(data)  # bytes in, bytes out: a third of fromhex(data.decode())
-            except binascii.Error:  # an odd number of digits: no frame a server should send
+            except HexError:  # an odd number of digits: no frame a server should send
                 self.malformed_lines += 1
                 continue
             self._queue.append(

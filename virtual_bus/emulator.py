@@ -148,13 +148,15 @@ class Emulator:
         self._states = [t.state for t in self.twins]
         self._frame_age = FrameAge()
 
-    def acceptance_filters(self) -> list[CanFilter]:
-        """What these modules' CAN controllers let through: NMT, SYNC and each one's own CURRENT_CMD.
+    def accepted_ids(self) -> frozenset[int]:
+        """The 11-bit IDs these modules' CAN controllers let through: NMT, SYNC, each one's CURRENT_CMD."""
+        return frozenset([NMT_ID, SYNC_ID, *(CURRENT_CMD_BASE + m.node for m in self.modules)])
 
-        For `bus.set_filters`: as on hardware, a frame for nobody here never reaches the firmware
-        (with `mrm_socketcand` it is not even parsed; a storm of foreign frames costs next to nothing)."""
-        ids = [NMT_ID, SYNC_ID, *(CURRENT_CMD_BASE + m.node for m in self.modules)]
-        return [CanFilter(can_id=i, can_mask=0x7FF, extended=False) for i in ids]
+    def acceptance_filters(self) -> list[CanFilter]:
+        """`accepted_ids` for `bus.set_filters`: as on hardware, a frame for nobody here never reaches
+        the firmware (with `mrm_socketcand` it is not even parsed; a storm of foreign frames costs
+        next to nothing)."""
+        return [CanFilter(can_id=i, can_mask=0x7FF, extended=False) for i in sorted(self.accepted_ids())]
 
     def bus_time_s(self, msg: can.Message) -> float | None:
         """When the bus carried `msg`, on the monotonic clock (None: the interface gave no time)."""

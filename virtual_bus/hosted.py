@@ -46,7 +46,7 @@ class HostedEmulator:
         self._deferred = False  # a held-up timer let the socket be read before catching up
         self._in_hold_up = False
         # the modules' acceptance filter, as `mrm-hil emulate` sets it on its bus (11-bit IDs)
-        self._accepted = {f["can_id"] for f in emulator.acceptance_filters()}
+        self._accepted = emulator.accepted_ids()
         emulator.bus = self  # type: ignore[assignment]  # its sends come back here
         hub.attach(self)
         self._arm_timer()
