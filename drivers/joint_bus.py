@@ -6,6 +6,14 @@ carries the sequence of the SYNC it was latched at (protocol v2), so a late repl
 earlier SYNC is counted as stale and never read as this cycle's sample, but it still shows
 that the module is there: `silent_nodes` are those that sent no FEEDBACK at all since the
 last readout, which is what the "no FEEDBACK for 3 cycles" rule counts.
+
+A delayed sample: when this SYNC's set is incomplete but the previous SYNC's set, which its own
+cycle did not get in time, is complete now (its last replies came late, in this cycle), the
+readout carries that set, `delayed`, latched one period earlier. WHY: on a loaded machine the
+chain sometimes runs a period behind for ten or twenty cycles (every reply 1.2-2 ms after its
+SYNC, bench/bench_realtime.py --bus-log, 2026-12-17); the loop then controls from a sample one
+period older instead of holding its currents (and faulting `feedback_late` after ten). Only the
+previous SYNC's set, only complete, only if unused: never two periods old, never mixed in time.
 """
 
 from __future__ import annotations
@@ -59,10 +67,22 @@ class CycleReadout:
     missing_nodes: tuple[int, ...]  # no FEEDBACK for this SYNC within the window
     events: list[DeviceFrame] = field(default_factory=list)  # STATUS / EMCY / ANNOUNCE seen meanwhile
     silent_nodes: tuple[int, ...] = ()  # missing, and no late FEEDBACK either since the last readout
+    delayed: bool = False  # the counts are the previous SYNC's (seq − 1), completed late
 
     @property
     def complete(self) -> bool:
+        """Every node's FEEDBACK of this SYNC came in its window: a fresh sample."""
         return not self.missing_nodes
+
+    @property
+    def has_sample(self) -> bool:
+        """Counts to estimate and control from: fresh, or the previous SYNC's (delayed)."""
+        return self.delayed or not self.missing_nodes
+
+    @property
+    def sample_seq(self) -> int:
+        """The SYNC the counts were latched at."""
+        return (self.seq - 1) % SEQ_MODULO if self.delayed else self.seq
 
 
 @dataclass(slots=True)
@@ -70,6 +90,7 @@ class BusCounters:
     frames_rx: int = 0
     feedback_rx: int = 0
     stale_feedback: int = 0  # FEEDBACK for an earlier SYNC (arrived after its cycle's window)
+    delayed_samples: int = 0  # cycles that ran on the previous SYNC's set, completed late
     duplicate_feedback: int = 0
     foreign_frames: int = 0  # not of this protocol, or from unconfigured nodes
     malformed_frames: int = 0
@@ -109,6 +130,10 @@ class JointBus:
         self._link = [Unwrapper() for _ in self.modules]
         self.counters = BusCounters()
         self._heard = [False] * len(self.modules)  # a late FEEDBACK came since the last readout
+        # the previous SYNC's set, as far as it came, while its cycle did not use it
+        self._prev_seq = -1
+        self._prev_motor: list[int | None] = [None] * len(self.modules)
+        self._prev_link: list[int | None] = [None] * len(self.modules)
         self.pending_events: list[DeviceFrame] = []
         self.other_master: list[str] = []  # host frames someone else sent, described (drained by the loop)
         self.failure: str | None = None  # why the bus stopped working (OSError, EOF); reset on replace_bus
@@ -245,8 +270,7 @@ class JointBus:
         while (msg := self._recv(0.0)) is not None:
             frame = self._classify(msg)
             if isinstance(frame, Feedback):
-                self.counters.stale_feedback += 1
-                self._heard[self._index[frame.node]] = True
+                self._late_feedback(frame)
             elif frame is not None:
                 self.pending_events.append(frame)
 
@@ -295,8 +319,7 @@ class JointBus:
             if isinstance(frame, Feedback):
                 i = self._index[frame.node]
                 if frame.seq != self._seq:
-                    self.counters.stale_feedback += 1
-                    self._heard[i] = True
+                    self._late_feedback(frame)
                     continue
                 if motor[i] is not None:
                     self.counters.duplicate_feedback += 1
@@ -318,7 +341,25 @@ class JointBus:
             self._heard = [False] * n
         elif any(self._heard):
             self._heard = [False] * n
-        return CycleReadout(self._seq, self._sync_sent_s, motor, link, missing, events, silent)
+        readout = CycleReadout(self._seq, self._sync_sent_s, motor, link, missing, events, silent)
+        prev_motor, prev_link = self._prev_motor, self._prev_link
+        if missing and self._prev_seq >= 0 and None not in prev_motor:
+            readout.motor_counts, readout.link_counts, readout.delayed = prev_motor, prev_link, True
+            self.counters.delayed_samples += 1
+        # this SYNC's set becomes the one late replies may complete, unless it was used fresh
+        self._prev_seq = self._seq if missing else -1
+        self._prev_motor, self._prev_link = list(motor), list(link)
+        return readout
+
+    def _late_feedback(self, frame: Feedback) -> None:
+        """A FEEDBACK of an earlier SYNC: the module is there; the previous SYNC's may complete
+        its set (unwrapped now: a node's replies come in order, so its unwrapper sees them so)."""
+        i = self._index[frame.node]
+        self.counters.stale_feedback += 1
+        self._heard[i] = True
+        if frame.seq == self._prev_seq and self._prev_motor[i] is None:
+            self._prev_motor[i] = self._motor[i].update(frame.motor_count)
+            self._prev_link[i] = self._link[i].update(frame.link_count)
 
     # -- discovery -------------------------------------------------------------------------
     def discover(self, timeout_s: float = 0.5) -> dict[int, Announce]:
@@ -353,6 +394,7 @@ class JointBus:
     def reset_unwrapping(self) -> None:
         for u in (*self._motor, *self._link):
             u.reset()
+        self._prev_seq = -1  # its counts were unwrapped from the old origin
 
 
 def describe_host_frame(arbitration_id: int, data: bytes) -> str:

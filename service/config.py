@@ -112,6 +112,12 @@ class LoopSection(Strict):
         description="consecutive cycles whose FEEDBACK came only after the window (held currents) → fault; "
         "10 = half the modules' 20 ms watchdog",
     )
+    delayed_cycles_limit: int = Field(
+        50,
+        ge=1,
+        le=1000,
+        description="consecutive cycles run on the previous SYNC's FEEDBACK → fault",
+    )
     send_error_limit: int = Field(10, ge=1, le=10_000, description="consecutive send errors → fault")
     status_every: int = Field(
         STATUS_EVERY_SYNCS,

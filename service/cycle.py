@@ -113,24 +113,27 @@ class CycleCore:
     def step(
         self, readout: CycleReadout, plan: Plan, enabled: bool, violations: list[Violation]
     ) -> StepResult:
-        """Estimate from a complete readout; run the law only while enabled and nothing is wrong.
+        """Estimate from a readout's sample (fresh, or the previous SYNC's completed late: `delayed`);
+        run the law only while enabled and nothing is wrong.
 
         `violations` are the supervisor's (module reports, enable confirmation); the FEEDBACK,
         encoder and limit rules are added here. Any violation means no control step.
         """
-        violations += self.safety.feedback(readout.missing_nodes, readout.silent_nodes)
+        violations += self.safety.feedback(readout.missing_nodes, readout.silent_nodes, readout.delayed)
         est = self.last_est
-        if readout.complete:
+        sample = readout.has_sample
+        if sample:
             motor = [c for c in readout.motor_counts if c is not None]
             link = [c for c in readout.link_counts if c is not None]
-            periods = (readout.seq - self.est_seq) % SEQ_MODULO
+            seq = readout.sample_seq
+            periods = (seq - self.est_seq) % SEQ_MODULO
             interval_s = sample_interval_s(self.period_s, first=self.est_seq < 0, periods=periods)
             violations += self.safety.encoders(motor, link, interval_s)
             est = self.estimator.update(motor, link, self.tau_prev, interval_s)
             self.last_est = est
-            self.est_seq = readout.seq
+            self.est_seq = seq
         tau, current = self.tau_prev, self.current_prev
-        if enabled and readout.complete and est is not None and not violations:
+        if enabled and sample and est is not None and not violations:
             tau = self.controller.step(plan.t_s, plan.dt_s, est, plan.ref)
             verdict = self.safety.check(est.q_rad, est.dq_rad_s, tau / self.kt)
             violations += verdict.violations

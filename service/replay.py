@@ -12,7 +12,9 @@ service/cycle.py):
   daemon's deadline, others answer an earlier SYNC; duplicates are ignored) — counts are
   unwrapped per node as JointBus does;
 - the estimator runs on every complete cycle with τ_w = the previous motor-torque output
-  (zero while disabled); an incomplete cycle holds the previous output;
+  (zero while disabled); an incomplete cycle runs on the previous SYNC's set when late replies,
+  logged after that cycle's commands or before this one's, completed it (a delayed sample,
+  drivers.joint_bus), else holds the previous output;
 - the controller steps only while ENABLED: from the SYNC after an NMT ENABLE (controller
   reset, controller time 0, +dt per cycle) until an NMT DISABLE/ESTOP. The same Safety
   clamps currents and applies the missing-FEEDBACK and limit rules. A cycle whose only
@@ -56,6 +58,7 @@ class ReplaySummary:
     enabled_cycles: int
     enables: int  # NMT ENABLE frames followed by a cycle
     missing_feedback_cycles: int  # cycles where at least one configured node sent no FEEDBACK
+    delayed_sample_cycles: int  # ... of which ran on the previous SYNC's set, completed late
     late_feedback: int  # FEEDBACK after the cycle's first CURRENT_CMD, or a duplicate
     daemon_faults: int  # cycles where the log shows the daemon zeroing the output and disabling
     compared_cycles: int  # enabled cycles with a recorded CURRENT_CMD for every node
@@ -73,7 +76,8 @@ class ReplaySummary:
         return [
             f"controller {self.controller}: {self.frames} frames, {self.cycles} cycles "
             f"({self.enabled_cycles} enabled, {self.enables} enables)",
-            f"missing FEEDBACK in {self.missing_feedback_cycles} cycles, {self.late_feedback} late/duplicate",
+            f"missing FEEDBACK in {self.missing_feedback_cycles} cycles "
+            f"({self.delayed_sample_cycles} on the previous SYNC's), {self.late_feedback} late/duplicate",
             f"daemon faults seen: {self.daemon_faults}; malformed frames {self.malformed_frames}, "
             f"other frames {self.other_frames}",
             f"recorded vs replayed current: max |diff| {diff_s} over {self.compared_cycles} cycles",
@@ -126,6 +130,8 @@ class _Cycle:
     recorded: list[float | None]
     commands_seen: bool = False  # a CURRENT_CMD of this cycle passed: the read window is over
     cmd_sets_before_disable: int = 0  # CURRENT_CMD frames for the first node before the first DISABLE
+    late_motor: list[int | None] = field(default_factory=list)  # its FEEDBACK logged after its commands
+    late_link: list[int | None] = field(default_factory=list)
     disabled_by: NmtCommand | None = None
     nmts: list[Nmt] = field(default_factory=list)
 
@@ -149,7 +155,12 @@ class _Replayer:
         self.late_feedback = 0
         self.heard_now = [False] * self.n  # a late FEEDBACK per node, for this cycle's silence rule
         self.heard_next = [False] * self.n  # ... and for the next cycle's
+        # the previous SYNC's set while its own cycle did not get it complete (JointBus keeps the same)
+        self.prev_seq = -1
+        self.prev_motor: list[int | None] = [None] * self.n
+        self.prev_link: list[int | None] = [None] * self.n
         self.daemon_faults = 0
+        self.delayed = 0
         self.malformed = 0
         self.other = 0
         # per-cycle output rows
@@ -194,6 +205,7 @@ class _Replayer:
                 # the module is there: the daemon saw this frame in this cycle's collect, or (after
                 # the commands) in the next cycle's drain
                 (self.heard_next if cycle is None or cycle.commands_seen else self.heard_now)[i] = True
+                self._late(cycle, frame, i)
                 return cycle
             cycle.motor[i] = self.unwrap_motor[i].update(frame.motor_count)
             cycle.link[i] = self.unwrap_link[i].update(frame.link_count)
@@ -209,6 +221,19 @@ class _Replayer:
             return cycle
         self.other += 1
         return cycle
+
+    def _late(self, cycle: _Cycle | None, frame: Feedback, i: int) -> None:
+        """Where the daemon put a late FEEDBACK: into the set of the SYNC before the one it was
+        collecting, if that set came incomplete in its own window (unwrapped now, as it does)."""
+        if cycle is None:
+            return
+        if cycle.commands_seen:  # the next drain: the daemon's previous SYNC is this cycle's
+            if frame.seq == cycle.seq and cycle.motor[i] is None and cycle.late_motor[i] is None:
+                cycle.late_motor[i] = self.unwrap_motor[i].update(frame.motor_count)
+                cycle.late_link[i] = self.unwrap_link[i].update(frame.link_count)
+        elif frame.seq == self.prev_seq and self.prev_motor[i] is None:
+            self.prev_motor[i] = self.unwrap_motor[i].update(frame.motor_count)
+            self.prev_link[i] = self.unwrap_link[i].update(frame.link_count)
 
     def apply_nmt(self, nmt: Nmt) -> None:
         if nmt.command is NmtCommand.ENABLE:
@@ -228,7 +253,9 @@ class _Replayer:
                 self.core.on_enable()
         none_i: list[int | None] = [None] * self.n
         none_f: list[float | None] = [None] * self.n
-        return _Cycle(seq, time_s, list(none_i), list(none_i), none_f)
+        return _Cycle(
+            seq, time_s, list(none_i), list(none_i), none_f, late_motor=list(none_i), late_link=list(none_i)
+        )
 
     # -- one cycle: the loop's own step (service.cycle) --------------------------------------
     def finish(self, cycle: _Cycle) -> None:
@@ -240,6 +267,14 @@ class _Replayer:
         )
         self.heard_now, self.heard_next = self.heard_next, [False] * self.n
         readout = CycleReadout(cycle.seq, cycle.time_s, cycle.motor, cycle.link, missing, [], silent)
+        if missing and self.prev_seq >= 0 and None not in self.prev_motor:
+            readout.motor_counts, readout.link_counts, readout.delayed = self.prev_motor, self.prev_link, True
+            self.delayed += 1
+        self.prev_seq = cycle.seq if missing else -1
+        self.prev_motor = [
+            c if c is not None else d for c, d in zip(cycle.motor, cycle.late_motor, strict=True)
+        ]
+        self.prev_link = [c if c is not None else d for c, d in zip(cycle.link, cycle.late_link, strict=True)]
         # The daemon zeroed its output and disabled inside this cycle (fault()): exactly one
         # CURRENT_CMD set (the zeros) and then DISABLE. A requested disable/shutdown sends the
         # cycle's real set first, then zeros, then DISABLE. The log cannot say why (a module's
@@ -285,6 +320,7 @@ class _Replayer:
             enabled_cycles=int(enabled.sum()),
             enables=self.enables,
             missing_feedback_cycles=int((~complete).sum()),
+            delayed_sample_cycles=self.delayed,
             late_feedback=self.late_feedback,
             daemon_faults=self.daemon_faults,
             compared_cycles=int(compared.sum()),

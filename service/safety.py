@@ -69,6 +69,9 @@ class Safety:
       but after it): the loop has run that long on held currents (`feedback_late`).
     A hiccup of two or three periods somewhere in the chain (the replies then come in a burst,
     late) is ridden out on held currents; a module answering consistently late is not.
+    A cycle that ran on the previous SYNC's set (`delayed`, drivers.joint_bus) did not hold its
+    currents: it neither adds to nor clears the late count, and `delayed_cycles_limit` (50) of them
+    in a row are `feedback_late` too (a loop a period behind for that long is a slow chain).
     """
 
     def __init__(
@@ -77,10 +80,12 @@ class Safety:
         missing_cycles_limit: int = 3,
         period_s: float = math.inf,
         late_cycles_limit: int | None = None,
+        delayed_cycles_limit: int = 50,
     ) -> None:
         self.limits = tuple(limits)
         self.missing_cycles_limit = missing_cycles_limit
         self.late_cycles_limit = missing_cycles_limit if late_cycles_limit is None else late_cycles_limit
+        self.delayed_cycles_limit = delayed_cycles_limit
         # a jump is never judged over more than the FEEDBACK gap the loop tolerates: a long stall
         # must not excuse any jump
         self.max_jump_window_s = max(missing_cycles_limit, self.late_cycles_limit) * period_s
@@ -95,32 +100,43 @@ class Safety:
     def reset_feedback(self) -> None:
         n = len(self.limits)
         self._silent, self._late, self._late_told = [0] * n, [0] * n, [False] * n
+        self._delayed = [0] * n
 
     def feedback(
-        self, missing_nodes: Sequence[int], silent_nodes: Sequence[int] | None = None
+        self, missing_nodes: Sequence[int], silent_nodes: Sequence[int] | None = None, delayed: bool = False
     ) -> list[Violation]:
         """Count, per node, cycles in a row without FEEDBACK in the window (`missing_nodes`) and
         without any FEEDBACK at all (`silent_nodes`, default: the missing ones); a violation at
-        either limit."""
+        either limit. `delayed`: the cycle ran on the previous SYNC's set, completed late."""
         out: list[Violation] = []
         if not missing_nodes:
-            if any(self._late):
+            if any(self._late) or any(self._delayed):
                 self.reset_feedback()
             return out
         silent = missing_nodes if silent_nodes is None else silent_nodes
         for i, lim in enumerate(self.limits):
             late = lim.node in missing_nodes
-            self._late[i] = self._late[i] + 1 if late else 0
+            if not late:
+                self._late[i] = self._delayed[i] = 0
+            elif delayed:
+                self._delayed[i] += 1
+            else:
+                self._late[i] += 1
             self._silent[i] = self._silent[i] + 1 if late and lim.node in silent else 0
             if self._silent[i] == self.missing_cycles_limit:
                 out.append(
                     Violation(lim.node, Cause.FEEDBACK_MISSING, f"no FEEDBACK for {self._silent[i]} cycles")
                 )
-            elif self._silent[i] == 0 and self._late[i] >= self.late_cycles_limit and not self._late_told[i]:
+            elif self._silent[i] == 0 and not self._late_told[i]:
                 # replies keep coming, after the window (a silent node is the rule above's)
-                self._late_told[i] = True
-                detail = f"no FEEDBACK in its window for {self._late[i]} cycles (replies late)"
-                out.append(Violation(lim.node, Cause.FEEDBACK_LATE, detail))
+                detail = ""
+                if self._late[i] >= self.late_cycles_limit:
+                    detail = f"no FEEDBACK in its window for {self._late[i]} cycles (replies late)"
+                elif self._delayed[i] >= self.delayed_cycles_limit:
+                    detail = f"replies a period late for {self._delayed[i]} cycles in a row"
+                if detail:
+                    self._late_told[i] = True
+                    out.append(Violation(lim.node, Cause.FEEDBACK_LATE, detail))
             if not late:
                 self._late_told[i] = False
         return out

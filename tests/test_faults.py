@@ -102,23 +102,43 @@ def test_replugged_module_with_wrong_identity_is_refused() -> None:
 
 def _cycles_with_delayed_feedback(cycles: int, **fault: float) -> tuple[int, int, RobotState]:
     """(missing replies, stale FEEDBACK, final state) over `cycles` with node 2's FEEDBACK delayed."""
+    missing, stale, state, _ = _delayed_run(cycles, **fault)
+    return missing, stale, state
+
+
+def _delayed_run(cycles: int, **fault: float) -> tuple[int, int, RobotState, int]:
+    """… and the cycles that ran on the previous SYNC's set (JointBus.counters.delayed_samples)."""
     with lockstep_sim() as sim:
         _enabled(sim)
         sim.emulator.faults.add(Fault("delay_feedback", 2, sim.emulator.now_s, **fault))  # type: ignore[arg-type]
         for _ in range(cycles):
             sim.loop.run_once()
-        return sim.loop.stats.missing_replies, sim.loop.bus.counters.stale_feedback, sim.loop.state
+        bus = sim.loop.bus.counters
+        return sim.loop.stats.missing_replies, bus.stale_feedback, sim.loop.state, bus.delayed_samples
 
 
-def test_feedback_later_than_a_period_is_never_taken_for_the_next_cycles_reply() -> None:
+def test_feedback_a_period_late_is_used_as_the_previous_syncs_sample_never_as_a_fresh_one() -> None:
     """FEEDBACK carries the seq of its SYNC (protocol v2): replies consistently 1.5 periods late
-    are all stale, every cycle misses node 2, and the late rule (10 cycles) faults the robot. (In
-    protocol v1 they passed as the next cycle's sample: an estimate one cycle old, unnoticed.)"""
-    missing, stale, state = _cycles_with_delayed_feedback(9, delay_s=1.5e-3)
-    assert state is RobotState.ENABLED  # late, not gone: the module is still there
-    missing, stale, state = _cycles_with_delayed_feedback(10, delay_s=1.5e-3)
+    come in the next cycle's window. None passes as its cycle's sample (every cycle misses node 2);
+    each completes the previous SYNC's set, which the loop controls from (delayed) instead of
+    holding its currents, until 50 such cycles in a row stop it as late. (In protocol v1 they
+    passed as the next cycle's sample: an estimate one cycle old, unnoticed.)"""
+    missing, stale, state, delayed = _delayed_run(50, delay_s=1.5e-3)
+    assert state is RobotState.ENABLED
+    assert missing == 50 and delayed == 49  # the first cycle has no earlier set to complete
+    missing, stale, state, delayed = _delayed_run(51, delay_s=1.5e-3)
     assert state is RobotState.FAULT
-    assert missing == 10  # not one of them was taken for a fresh sample
+    assert missing == 51 and delayed == 50 and stale == 50
+
+
+def test_feedback_two_periods_late_is_never_used_and_faults_at_the_late_limit() -> None:
+    """A set is used only one period late: replies 2.5 periods late complete nothing in time, the
+    loop holds its currents, and the late rule (10 cycles) faults the robot."""
+    missing, stale, state, delayed = _delayed_run(9, delay_s=2.5e-3)
+    assert state is RobotState.ENABLED  # late, not gone: the module is still there
+    missing, stale, state, delayed = _delayed_run(10, delay_s=2.5e-3)
+    assert state is RobotState.FAULT
+    assert missing == 10 and delayed == 0
     assert stale >= 2
 
 
@@ -149,6 +169,30 @@ def test_a_silent_module_faults_at_three_cycles_a_late_one_at_five() -> None:
     safety = Safety([lim], missing_cycles_limit=3, period_s=1e-3, late_cycles_limit=5)
     for c in "LLLLFLLLL":  # F: a fresh sample resets both counts
         assert safety.feedback([] if c == "F" else [1], []) == []
+
+
+def test_cycles_on_a_delayed_sample_neither_add_to_nor_clear_the_late_count() -> None:
+    """D: a cycle on the previous SYNC's set. It held nothing, so the late rule does not count it,
+    but does not forget the held cycles around it; a run of D is faulted at its own limit."""
+    lim = JointLimits("j", 1, 1.0, -1.0, 1.0, 1.0)
+
+    def run(pattern: str) -> list[tuple[int, Cause, str]]:
+        safety = Safety(
+            [lim], missing_cycles_limit=3, period_s=1e-3, late_cycles_limit=5, delayed_cycles_limit=4
+        )
+        seen = []
+        for k, c in enumerate(pattern, 1):
+            fresh = c == "F"
+            for v in safety.feedback([] if fresh else [1], [1] if c == "S" else [], delayed=c == "D"):
+                seen.append((k, v.cause, v.detail))
+        return seen
+
+    assert run("LLDDLLD") == []  # 4 held, 3 delayed: neither limit
+    assert [(k, c) for k, c, _ in run("LLDLLDL")] == [(7, Cause.FEEDBACK_LATE)]  # the 5th held one
+    ((k, cause, detail),) = run("DDDD")
+    assert (k, cause) == (4, Cause.FEEDBACK_LATE) and "a period late for 4 cycles" in detail
+    assert run("DDDFDDD") == []  # a fresh sample clears both
+    assert [(k, c) for k, c, _ in run("DSSS")] == [(4, Cause.FEEDBACK_MISSING)]
 
 
 def test_a_short_delay_burst_is_tolerated() -> None:

@@ -12,9 +12,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.bus import BusConfig, BusOpenError, bus_kwargs, open_bus
-from drivers.codec import wrap_count
+from drivers.codec import encode_feedback, wrap_count
 from drivers.identity import IdentityMismatch, ModuleIdentity
-from drivers.joint_bus import JointBus, ModuleSpec
+from drivers.joint_bus import CycleReadout, JointBus, ModuleSpec
 from drivers.protocol import ModuleState, NmtCommand
 from drivers.unwrap import Unwrapper
 from virtual_bus.device import FirmwareTwin
@@ -194,3 +194,62 @@ def test_bus_kwargs_always_ignore_user_config() -> None:
 def test_unreachable_hub_is_a_clear_error() -> None:
     with pytest.raises(BusOpenError, match="mrm-hil bus"):
         open_bus(BusConfig("socketcand", "vcan0", port=1))
+
+
+class _HandBus:
+    """A host JointBus for nodes 1 and 2 and the modules' end of the bus, frames written by hand."""
+
+    def __init__(self) -> None:
+        channel = f"jb-test-{next(_chan)}"
+        self.dev = open_bus(BusConfig("virtual", channel))
+        self.host = open_bus(BusConfig("virtual", channel))
+        specs = [ModuleSpec(n, f"joint{n}", IDENT) for n in (1, 2)]
+        self.jb = JointBus(self.host, specs, pump=lambda: None)  # pumped: collect takes what is queued
+
+    def feedback(self, node: int, seq: int, counts: int) -> None:
+        fid, data = encode_feedback(node, counts, -counts, seq)
+        self.dev.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+    def cycle(self, before: list[tuple[int, int, int]], after: list[tuple[int, int, int]]) -> CycleReadout:
+        """FEEDBACK (node, seq, counts) queued before this cycle's SYNC, then after it; its readout."""
+        for f in before:
+            self.feedback(*f)
+        self.jb.drain()
+        self.jb.send_sync()
+        for f in after:
+            self.feedback(*f)
+        return self.jb.collect(time.perf_counter() + 0.05)
+
+    def close(self) -> None:
+        self.dev.shutdown()
+        self.host.shutdown()
+
+
+def test_a_set_completed_late_is_the_next_cycles_delayed_sample_once_and_only_one_period_old() -> None:
+    hb = _HandBus()
+    try:
+        r = hb.cycle([], [(1, 1, 10)])  # node 2 late: no earlier set to fall back on
+        assert r.missing_nodes == (2,) and not r.delayed and not r.has_sample
+        # node 2's reply to SYNC 1 comes before SYNC 2 (the daemon's drain); SYNC 2's is late again
+        r = hb.cycle([(2, 1, 20)], [(1, 2, 11)])
+        assert r.missing_nodes == (2,) and r.delayed and r.has_sample
+        assert r.seq == 2 and r.sample_seq == 1
+        assert r.motor_counts == [10, 20] and r.link_counts == [-10, -20]  # both latched at SYNC 1
+        # ... the reply to SYNC 2 comes after SYNC 3, in its collect: SYNC 2's set is sample 3's
+        r = hb.cycle([], [(2, 2, 21), (1, 3, 12)])
+        assert r.delayed and r.sample_seq == 2 and r.motor_counts == [11, 21]
+        # no reply to SYNC 3 from node 2 at all: nothing to fall back on, the loop holds
+        r = hb.cycle([], [(1, 4, 13)])
+        assert not r.delayed and not r.has_sample and r.silent_nodes == (2,)
+        # a reply two periods old (SYNC 3's, after SYNC 5) completes nothing
+        r = hb.cycle([], [(2, 3, 22), (1, 5, 14)])
+        assert not r.delayed and r.missing_nodes == (2,)
+        # a set used fresh is never used again
+        r = hb.cycle([], [(1, 6, 15), (2, 6, 25)])
+        assert r.complete and r.has_sample and not r.delayed and r.sample_seq == 6
+        r = hb.cycle([(2, 6, 25)], [(1, 7, 16)])  # a duplicate of SYNC 6's, then node 2 late
+        assert not r.delayed and r.missing_nodes == (2,)
+        assert hb.jb.counters.delayed_samples == 2
+        assert hb.jb.counters.stale_feedback == 4
+    finally:
+        hb.close()

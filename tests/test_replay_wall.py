@@ -84,12 +84,18 @@ def test_replay_of_a_wall_time_hub_log_gives_every_enabled_cycles_currents(
         loop.shutdown()
         loop.bus.bus.shutdown()
     assert loop.bus.counters.stale_feedback >= 5  # the delayed burst (and whatever the machine added)
+    # 1.2 ms late: most of the burst's replies complete the previous SYNC's set in the next window
+    assert loop.bus.counters.delayed_samples >= 3
 
     result = replay(log, cfg)
     s = result.summary
     assert s.enables == 2
     assert s.daemon_faults == 0
     assert s.late_feedback >= 5
+    # Replay runs the daemon's rule for delayed samples: the currents below agree only if it does
+    # (0.6-1.3 A apart without it). Their counts may differ in disabled cycles, which put no
+    # command on the wire, so the log cannot show where their window closed.
+    assert s.delayed_sample_cycles >= 3
     # every enabled cycle has a recorded command set to compare with
     assert s.compared_cycles == s.enabled_cycles > 2000
     assert s.max_abs_current_diff_a <= WIRE_LSB_A
