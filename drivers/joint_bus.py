@@ -343,7 +343,7 @@ class JointBus:
             self._heard = [False] * n
         readout = CycleReadout(self._seq, self._sync_sent_s, motor, link, missing, events, silent)
         prev_motor, prev_link = self._prev_motor, self._prev_link
-        if missing and self._prev_seq >= 0 and None not in prev_motor:
+        if missing and is_previous_period(self._prev_seq, self._seq) and None not in prev_motor:
             readout.motor_counts, readout.link_counts, readout.delayed = prev_motor, prev_link, True
             self.counters.delayed_samples += 1
         # this SYNC's set becomes the one late replies may complete, unless it was used fresh
@@ -395,6 +395,12 @@ class JointBus:
         for u in (*self._motor, *self._link):
             u.reset()
         self._prev_seq = -1  # its counts were unwrapped from the old origin
+
+
+def is_previous_period(prev_seq: int, seq: int) -> bool:
+    """`prev_seq` (−1: none) is the SYNC one period before `seq`: after a skipped period it is
+    older, and its set is not a delayed sample (its time would not be one period earlier)."""
+    return prev_seq >= 0 and (seq - prev_seq) % SEQ_MODULO == 1
 
 
 def describe_host_frame(arbitration_id: int, data: bytes) -> str:

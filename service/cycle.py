@@ -84,8 +84,12 @@ class CycleCore:
         self.current_prev = self.zero.copy()
 
     def on_enable(self) -> None:
-        """Fresh adaptive state and controller time; blend in from where the joints are."""
+        """Fresh adaptive state and controller time; blend in from where the joints are.
+
+        The FEEDBACK counts start again too: a late streak counted while disabled (a warning
+        then) must not leave its limit already told when the robot is under control."""
         self.controller.reset()
+        self.safety.reset_feedback()
         self.t_enabled_s = 0.0
         self.approach = Approach.from_position(
             None if self.last_est is None else self.last_est.q_rad,

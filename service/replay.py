@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.codec import CurrentCmd, Feedback, Nmt, ProtocolError, Sync, decode_frame
-from drivers.joint_bus import CycleReadout
+from drivers.joint_bus import CycleReadout, is_previous_period
 from drivers.protocol import CURRENT_SCALE_A, NmtCommand
 from drivers.traffic_log import read_frames
 from drivers.unwrap import Unwrapper
@@ -267,7 +267,7 @@ class _Replayer:
         )
         self.heard_now, self.heard_next = self.heard_next, [False] * self.n
         readout = CycleReadout(cycle.seq, cycle.time_s, cycle.motor, cycle.link, missing, [], silent)
-        if missing and self.prev_seq >= 0 and None not in self.prev_motor:
+        if missing and is_previous_period(self.prev_seq, cycle.seq) and None not in self.prev_motor:
             readout.motor_counts, readout.link_counts, readout.delayed = self.prev_motor, self.prev_link, True
             self.delayed += 1
         self.prev_seq = cycle.seq if missing else -1
@@ -293,7 +293,7 @@ class _Replayer:
         for nmt in cycle.nmts:
             self.apply_nmt(nmt)
 
-        est = result.est if not missing else None
+        est = result.est if readout.has_sample else None
         nan = np.full(self.n, math.nan)
         self.rows_t.append(plan.t_s if enabled else math.nan)
         self.rows_time.append(cycle.time_s - (self.first_time_s or 0.0))

@@ -71,7 +71,9 @@ class Safety:
     late) is ridden out on held currents; a module answering consistently late is not.
     A cycle that ran on the previous SYNC's set (`delayed`, drivers.joint_bus) did not hold its
     currents: it neither adds to nor clears the late count, and `delayed_cycles_limit` (50) of them
-    in a row are `feedback_late` too (a loop a period behind for that long is a slow chain).
+    with no fresh sample between are `feedback_late` too (a loop a period behind that long is a
+    slow chain). Both counts run until a fresh sample; held and delayed cycles do not clear each
+    other's.
     """
 
     def __init__(
@@ -133,7 +135,7 @@ class Safety:
                 if self._late[i] >= self.late_cycles_limit:
                     detail = f"no FEEDBACK in its window for {self._late[i]} cycles (replies late)"
                 elif self._delayed[i] >= self.delayed_cycles_limit:
-                    detail = f"replies a period late for {self._delayed[i]} cycles in a row"
+                    detail = f"replies a period late in {self._delayed[i]} cycles since its last fresh sample"
                 if detail:
                     self._late_told[i] = True
                     out.append(Violation(lim.node, Cause.FEEDBACK_LATE, detail))

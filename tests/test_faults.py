@@ -131,6 +131,28 @@ def test_feedback_a_period_late_is_used_as_the_previous_syncs_sample_never_as_a_
     assert missing == 51 and delayed == 50 and stale == 50
 
 
+def test_a_late_streak_counted_while_disabled_does_not_spend_the_limit_after_the_enable() -> None:
+    """Disabled, the chain a period behind: its 50th delayed cycle is only a warning. After the
+    enable the count starts again, and 50 more delayed cycles stop the robot."""
+    sink = RecordingSink(500, 2)
+    with lockstep_sim(sink=sink) as sim:
+        sim.emulator.faults.add(
+            Fault("delay_feedback", 2, sim.emulator.now_s, delay_s=1.5e-3, duration_s=10.0)
+        )
+        for _ in range(60):
+            sim.loop.run_once()
+        warned = [f for k, _, f in sink.events if k == "warning" and f.get("cause") == "feedback_late"]
+        assert warned and sim.loop.state is RobotState.DISABLED
+        sim.loop.request_enable()
+        for _ in range(45):
+            sim.loop.run_once()
+        assert _state(sim) is RobotState.ENABLED
+        for _ in range(10):
+            sim.loop.run_once()
+        assert _state(sim) is RobotState.FAULT
+        assert "feedback_late" in str(sim.loop.fault_cause) and "50 cycles" in str(sim.loop.fault_cause)
+
+
 def test_feedback_two_periods_late_is_never_used_and_faults_at_the_late_limit() -> None:
     """A set is used only one period late: replies 2.5 periods late complete nothing in time, the
     loop holds its currents, and the late rule (10 cycles) faults the robot."""
@@ -190,7 +212,7 @@ def test_cycles_on_a_delayed_sample_neither_add_to_nor_clear_the_late_count() ->
     assert run("LLDDLLD") == []  # 4 held, 3 delayed: neither limit
     assert [(k, c) for k, c, _ in run("LLDLLDL")] == [(7, Cause.FEEDBACK_LATE)]  # the 5th held one
     ((k, cause, detail),) = run("DDDD")
-    assert (k, cause) == (4, Cause.FEEDBACK_LATE) and "a period late for 4 cycles" in detail
+    assert (k, cause) == (4, Cause.FEEDBACK_LATE) and "a period late in 4 cycles" in detail
     assert run("DDDFDDD") == []  # a fresh sample clears both
     assert [(k, c) for k, c, _ in run("DSSS")] == [(4, Cause.FEEDBACK_MISSING)]
 

@@ -210,12 +210,14 @@ class _HandBus:
         fid, data = encode_feedback(node, counts, -counts, seq)
         self.dev.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
 
-    def cycle(self, before: list[tuple[int, int, int]], after: list[tuple[int, int, int]]) -> CycleReadout:
-        """FEEDBACK (node, seq, counts) queued before this cycle's SYNC, then after it; its readout."""
+    def cycle(
+        self, before: list[tuple[int, int, int]], after: list[tuple[int, int, int]], seq: int | None = None
+    ) -> CycleReadout:
+        """FEEDBACK (node, seq, counts) queued before this cycle's SYNC(seq), then after it; its readout."""
         for f in before:
             self.feedback(*f)
         self.jb.drain()
-        self.jb.send_sync()
+        self.jb.send_sync(seq)
         for f in after:
             self.feedback(*f)
         return self.jb.collect(time.perf_counter() + 0.05)
@@ -251,5 +253,19 @@ def test_a_set_completed_late_is_the_next_cycles_delayed_sample_once_and_only_on
         assert not r.delayed and r.missing_nodes == (2,)
         assert hb.jb.counters.delayed_samples == 2
         assert hb.jb.counters.stale_feedback == 4
+    finally:
+        hb.close()
+
+
+def test_after_a_skipped_period_the_previous_syncs_set_is_no_delayed_sample() -> None:
+    """The host skipped a period (SYNC 1, then 3): SYNC 1's set is two periods old, so it is not
+    used, and a delayed sample's time is always exactly one period before its cycle's SYNC."""
+    hb = _HandBus()
+    try:
+        hb.cycle([], [(1, 65535, 10)], seq=65535)  # node 2 late; across the 16-bit wrap
+        r = hb.cycle([(2, 65535, 20)], [(1, 0, 11)], seq=0)
+        assert r.delayed and r.sample_seq == 65535 and r.motor_counts == [10, 20]
+        r = hb.cycle([(2, 0, 21)], [(1, 2, 12)], seq=2)  # period 1 skipped
+        assert not r.delayed and not r.has_sample
     finally:
         hb.close()
