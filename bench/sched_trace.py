@@ -31,6 +31,7 @@ from typing import Literal, Self
 TRACEFS = Path("/sys/kernel/tracing")
 EVENTS = ("sched/sched_switch", "sched/sched_wakeup", "sched/sched_stat_runtime")
 OPTIONAL_EVENTS = ("irq_vectors/reschedule_entry",)  # x86: when a CPU took the IPI that asks it to switch
+_KINDS = frozenset(e.split("/")[1] for e in (*EVENTS, *OPTIONAL_EVENTS))  # the names lines carry
 BUFFER_KB_PER_CPU = 131072  # 60 s of the chain is ~1.8 M events: 64 MB per CPU lost a few thousand
 
 # `          python-10647   [001] d..2. 25866.916088: sched_switch: prev_comm=python ...`
@@ -95,7 +96,7 @@ def parse(lines: Iterable[str]) -> Iterator[Event]:
         if m is None:
             continue
         kind = m["event"]
-        if kind not in ("sched_switch", "sched_wakeup", "sched_stat_runtime", "reschedule_entry"):
+        if kind not in _KINDS:
             continue
         f = dict(_FIELD.findall(m["body"]))
         try:

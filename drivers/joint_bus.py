@@ -130,10 +130,7 @@ class JointBus:
         self._link = [Unwrapper() for _ in self.modules]
         self.counters = BusCounters()
         self._heard = [False] * len(self.modules)  # a late FEEDBACK came since the last readout
-        # the previous SYNC's set, as far as it came, while its cycle did not use it
-        self._prev_seq = -1
-        self._prev_motor: list[int | None] = [None] * len(self.modules)
-        self._prev_link: list[int | None] = [None] * len(self.modules)
+        self._prev = PreviousSet(len(self.modules))
         self.pending_events: list[DeviceFrame] = []
         self.other_master: list[str] = []  # host frames someone else sent, described (drained by the loop)
         self.failure: str | None = None  # why the bus stopped working (OSError, EOF); reset on replace_bus
@@ -342,13 +339,8 @@ class JointBus:
         elif any(self._heard):
             self._heard = [False] * n
         readout = CycleReadout(self._seq, self._sync_sent_s, motor, link, missing, events, silent)
-        prev_motor, prev_link = self._prev_motor, self._prev_link
-        if missing and is_previous_period(self._prev_seq, self._seq) and None not in prev_motor:
-            readout.motor_counts, readout.link_counts, readout.delayed = prev_motor, prev_link, True
+        if self._prev.close(readout):
             self.counters.delayed_samples += 1
-        # this SYNC's set becomes the one late replies may complete, unless it was used fresh
-        self._prev_seq = self._seq if missing else -1
-        self._prev_motor, self._prev_link = list(motor), list(link)
         return readout
 
     def _late_feedback(self, frame: Feedback) -> None:
@@ -357,9 +349,10 @@ class JointBus:
         i = self._index[frame.node]
         self.counters.stale_feedback += 1
         self._heard[i] = True
-        if frame.seq == self._prev_seq and self._prev_motor[i] is None:
-            self._prev_motor[i] = self._motor[i].update(frame.motor_count)
-            self._prev_link[i] = self._link[i].update(frame.link_count)
+        if self._prev.wants(i, frame.seq):
+            self._prev.fill(
+                i, self._motor[i].update(frame.motor_count), self._link[i].update(frame.link_count)
+            )
 
     # -- discovery -------------------------------------------------------------------------
     def discover(self, timeout_s: float = 0.5) -> dict[int, Announce]:
@@ -394,13 +387,39 @@ class JointBus:
     def reset_unwrapping(self) -> None:
         for u in (*self._motor, *self._link):
             u.reset()
-        self._prev_seq = -1  # its counts were unwrapped from the old origin
+        self._prev.seq = -1  # its counts were unwrapped from the old origin
 
 
-def is_previous_period(prev_seq: int, seq: int) -> bool:
-    """`prev_seq` (−1: none) is the SYNC one period before `seq`: after a skipped period it is
-    older, and its set is not a delayed sample (its time would not be one period earlier)."""
-    return prev_seq >= 0 and (seq - prev_seq) % SEQ_MODULO == 1
+class PreviousSet:
+    """The previous SYNC's FEEDBACK set, as far as it came, while its own cycle did not use it:
+    what late replies may complete into a delayed sample. One rule for the daemon (JointBus) and
+    for replay (service.replay), which must decide every cycle as the daemon did."""
+
+    def __init__(self, n: int) -> None:
+        self.seq = -1  # −1: no set to complete (the last one was used fresh, or none yet)
+        self.motor: list[int | None] = [None] * n
+        self.link: list[int | None] = [None] * n
+
+    def wants(self, i: int, seq: int) -> bool:
+        """A late FEEDBACK of node `i` for SYNC `seq` completes this set (then unwrap and `fill`)."""
+        return seq == self.seq and self.motor[i] is None
+
+    def fill(self, i: int, motor: int, link: int) -> None:
+        self.motor[i], self.link[i] = motor, link
+
+    def close(self, readout: CycleReadout) -> bool:
+        """At the end of a cycle's window: make `readout` a delayed sample if it is incomplete and
+        this set, of the SYNC exactly one period before (after a skipped period it is older), is
+        complete; then keep the readout's own set for the next cycle, unless it was used fresh.
+        Returns whether the readout became delayed."""
+        delayed = bool(readout.missing_nodes) and None not in self.motor
+        delayed = delayed and self.seq >= 0 and (readout.seq - self.seq) % SEQ_MODULO == 1
+        own_motor, own_link = list(readout.motor_counts), list(readout.link_counts)
+        if delayed:
+            readout.motor_counts, readout.link_counts, readout.delayed = self.motor, self.link, True
+        self.seq = readout.seq if readout.missing_nodes else -1
+        self.motor, self.link = own_motor, own_link
+        return delayed
 
 
 def describe_host_frame(arbitration_id: int, data: bytes) -> str:

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.codec import CurrentCmd, Feedback, Nmt, ProtocolError, Sync, decode_frame
-from drivers.joint_bus import CycleReadout, is_previous_period
+from drivers.joint_bus import CycleReadout, PreviousSet
 from drivers.protocol import CURRENT_SCALE_A, NmtCommand
 from drivers.traffic_log import read_frames
 from drivers.unwrap import Unwrapper
@@ -130,8 +130,9 @@ class _Cycle:
     recorded: list[float | None]
     commands_seen: bool = False  # a CURRENT_CMD of this cycle passed: the read window is over
     cmd_sets_before_disable: int = 0  # CURRENT_CMD frames for the first node before the first DISABLE
-    late_motor: list[int | None] = field(default_factory=list)  # its FEEDBACK logged after its commands
-    late_link: list[int | None] = field(default_factory=list)
+    readout: CycleReadout | None = (
+        None  # made when its window closed (its first CURRENT_CMD, or the next SYNC)
+    )
     disabled_by: NmtCommand | None = None
     nmts: list[Nmt] = field(default_factory=list)
 
@@ -155,10 +156,7 @@ class _Replayer:
         self.late_feedback = 0
         self.heard_now = [False] * self.n  # a late FEEDBACK per node, for this cycle's silence rule
         self.heard_next = [False] * self.n  # ... and for the next cycle's
-        # the previous SYNC's set while its own cycle did not get it complete (JointBus keeps the same)
-        self.prev_seq = -1
-        self.prev_motor: list[int | None] = [None] * self.n
-        self.prev_link: list[int | None] = [None] * self.n
+        self.prev = PreviousSet(self.n)  # what late replies may complete, as JointBus keeps it
         self.daemon_faults = 0
         self.delayed = 0
         self.malformed = 0
@@ -205,13 +203,17 @@ class _Replayer:
                 # the module is there: the daemon saw this frame in this cycle's collect, or (after
                 # the commands) in the next cycle's drain
                 (self.heard_next if cycle is None or cycle.commands_seen else self.heard_now)[i] = True
-                self._late(cycle, frame, i)
+                if self.prev.wants(i, frame.seq):  # unwrapped now, as the daemon does
+                    motor = self.unwrap_motor[i].update(frame.motor_count)
+                    self.prev.fill(i, motor, self.unwrap_link[i].update(frame.link_count))
                 return cycle
             cycle.motor[i] = self.unwrap_motor[i].update(frame.motor_count)
             cycle.link[i] = self.unwrap_link[i].update(frame.link_count)
             return cycle
         if isinstance(frame, CurrentCmd) and frame.node in self.index:
             if cycle is not None:
+                if not cycle.commands_seen:  # the daemon's window closed before its commands
+                    self.close_window(cycle)
                 cycle.commands_seen = True
                 i = self.index[frame.node]
                 if frame.seq == cycle.seq and cycle.recorded[i] is None:
@@ -221,19 +223,6 @@ class _Replayer:
             return cycle
         self.other += 1
         return cycle
-
-    def _late(self, cycle: _Cycle | None, frame: Feedback, i: int) -> None:
-        """Where the daemon put a late FEEDBACK: into the set of the SYNC before the one it was
-        collecting, if that set came incomplete in its own window (unwrapped now, as it does)."""
-        if cycle is None:
-            return
-        if cycle.commands_seen:  # the next drain: the daemon's previous SYNC is this cycle's
-            if frame.seq == cycle.seq and cycle.motor[i] is None and cycle.late_motor[i] is None:
-                cycle.late_motor[i] = self.unwrap_motor[i].update(frame.motor_count)
-                cycle.late_link[i] = self.unwrap_link[i].update(frame.link_count)
-        elif frame.seq == self.prev_seq and self.prev_motor[i] is None:
-            self.prev_motor[i] = self.unwrap_motor[i].update(frame.motor_count)
-            self.prev_link[i] = self.unwrap_link[i].update(frame.link_count)
 
     def apply_nmt(self, nmt: Nmt) -> None:
         if nmt.command is NmtCommand.ENABLE:
@@ -253,28 +242,30 @@ class _Replayer:
                 self.core.on_enable()
         none_i: list[int | None] = [None] * self.n
         none_f: list[float | None] = [None] * self.n
-        return _Cycle(
-            seq, time_s, list(none_i), list(none_i), none_f, late_motor=list(none_i), late_link=list(none_i)
-        )
+        return _Cycle(seq, time_s, list(none_i), list(none_i), none_f)
 
-    # -- one cycle: the loop's own step (service.cycle) --------------------------------------
-    def finish(self, cycle: _Cycle) -> None:
+    def close_window(self, cycle: _Cycle) -> None:
+        """Its readout, as JointBus.collect makes it when the window closes: the FEEDBACK of its
+        SYNC, the nodes not heard at all, and a delayed sample if late replies completed the
+        previous SYNC's set."""
         missing = tuple(node for node, c in zip(self.nodes, cycle.motor, strict=True) if c is None)
         silent = tuple(
             node
             for node, c, heard in zip(self.nodes, cycle.motor, self.heard_now, strict=True)
             if c is None and not heard
         )
-        self.heard_now, self.heard_next = self.heard_next, [False] * self.n
-        readout = CycleReadout(cycle.seq, cycle.time_s, cycle.motor, cycle.link, missing, [], silent)
-        if missing and is_previous_period(self.prev_seq, cycle.seq) and None not in self.prev_motor:
-            readout.motor_counts, readout.link_counts, readout.delayed = self.prev_motor, self.prev_link, True
+        cycle.readout = CycleReadout(cycle.seq, cycle.time_s, cycle.motor, cycle.link, missing, [], silent)
+        if self.prev.close(cycle.readout):
             self.delayed += 1
-        self.prev_seq = cycle.seq if missing else -1
-        self.prev_motor = [
-            c if c is not None else d for c, d in zip(cycle.motor, cycle.late_motor, strict=True)
-        ]
-        self.prev_link = [c if c is not None else d for c, d in zip(cycle.link, cycle.late_link, strict=True)]
+
+    # -- one cycle: the loop's own step (service.cycle) --------------------------------------
+    def finish(self, cycle: _Cycle) -> None:
+        if cycle.readout is None:  # no command (disabled): the window closed by the next SYNC at the latest
+            self.close_window(cycle)
+        readout = cycle.readout
+        assert readout is not None
+        missing = readout.missing_nodes
+        self.heard_now, self.heard_next = self.heard_next, [False] * self.n
         # The daemon zeroed its output and disabled inside this cycle (fault()): exactly one
         # CURRENT_CMD set (the zeros) and then DISABLE. A requested disable/shutdown sends the
         # cycle's real set first, then zeros, then DISABLE. The log cannot say why (a module's

@@ -59,11 +59,14 @@ class HostedEmulator:
             if len(fields) < 4 or fields[1] != b"frame":
                 continue
             id_tok, data_hex = fields[2], fields[4] if len(fields) > 4 else b""
-            if len(id_tok) == 8 or int(id_tok, 16) not in self._accepted:
+            if len(id_tok) == 8:
+                continue  # 29-bit: the modules' filter takes only 11-bit IDs
+            can_id = int(id_tok, 16)
+            if can_id not in self._accepted:
                 continue  # for nobody here: a CAN controller's filter drops it
             msg = can.Message(
-                arbitration_id=int(id_tok, 16),
-                is_extended_id=len(id_tok) == 8,
+                arbitration_id=can_id,
+                is_extended_id=False,
                 data=bytes.fromhex(data_hex.decode()),
             )
             self._on_frame(msg)
