@@ -41,6 +41,7 @@ BLAME_WINDOW_S = 0.1  # a fault is logged within this of the stall that caused i
 WAIT_S = 1e-3  # a wake-up of the chain this late: a whole FEEDBACK window gone (--sched-trace)
 REAL_TIME = ("bus", "emulate", "run")  # the chain's SCHED_FIFO processes (the dashboard is not one)
 FAULT_LOOKBACK_S = 0.03  # the 3-cycle rule and the log line: a fault's cause lies this far before it
+RAW_WINDOW_S = 0.06  # the raw scheduler trace kept before each fault (`sched_faultN.txt`, --sched-trace)
 
 
 @dataclass
@@ -188,6 +189,9 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
             (chain.out / "sched_waits.json").write_text(json.dumps(rows, indent=0))
             held = [{"who": run.names.get(h.pid), **dataclasses.asdict(h)} for h in run.holds]
             (chain.out / "sched_holds.json").write_text(json.dumps(held, indent=0))
+            for k, t_s in enumerate(one_per_fault(ft.times_s)[:2], 1):
+                raw = trace.window(t_s - RAW_WINDOW_S, t_s + 0.005)
+                (chain.out / f"sched_fault{k}.txt").write_text(raw)
             if trace.lost:
                 run.trace_note = f" ({trace.lost} events lost: the trace buffer was too small)"
         elif args.sched_trace:

@@ -323,6 +323,15 @@ class SchedTrace:
     def events(self) -> list[Event]:
         return list(parse(self._text.splitlines()))
 
+    def window(self, start_s: float, end_s: float) -> str:
+        """The trace's own lines stamped in [start_s, end_s]: for reading a fault by hand."""
+        keep = []
+        for line in self._text.splitlines():
+            m = _LINE.match(line)
+            if m is not None and start_s <= float(m["ts"]) <= end_s:
+                keep.append(line)
+        return "\n".join(keep) + "\n"
+
 
 def summary(found: list[Wait], names: dict[int, str], threshold_s: float) -> str:
     """One line: how many wake-ups of the chain waited ≥ threshold, by kind, and the longest."""
