@@ -9,7 +9,7 @@ operator would; the figures say how often that happened.
 
 Prints RSS growth per process (after a warm-up), deadline misses, telemetry dropped by the
 publisher, samples the dashboard never received, faults, and whether the .rrd verifies.
-Usage: python bench/soak.py [--minutes 30] [--out out/soak]
+Usage: python bench/soak.py [--minutes 30] [--out out/soak] [--serve-bus] [--set realtime.chain_cpu=auto]
 """
 
 from __future__ import annotations
@@ -98,6 +98,8 @@ def main() -> None:
     ap.add_argument("--sample-s", type=float, default=10.0)
     ap.add_argument("--warmup-s", type=float, default=60.0)
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "soak")
+    ap.add_argument("--serve-bus", action="store_true", help="emulate --serve-bus, no bus")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override")
     args = ap.parse_args()
     out: Path = args.out.resolve()  # config paths are relative to the config file, not here
     out.mkdir(parents=True, exist_ok=True)
@@ -105,13 +107,17 @@ def main() -> None:
     bus_port, z_port = free_port(), free_port()
     peer, client = zenoh_files(out, z_port)
     rrd = out / "soak.rrd"
-    bus_set = ["--set", f"bus.port={bus_port}"]
+    bus_set = [a for o in [f"bus.port={bus_port}", *args.overrides] for a in ("--set", o)]
 
     procs: list[Proc] = []
     try:
-        procs.append(_start("bus", ["bus", "--port", str(bus_port)], out))
-        wait_port(bus_port, 20.0)
-        procs.append(_start("emulate", ["emulate", "--time", "wall", *bus_set], out))
+        if args.serve_bus:
+            procs.append(_start("emulate", ["emulate", "--serve-bus", *bus_set], out))
+            wait_port(bus_port, 30.0)
+        else:
+            procs.append(_start("bus", ["bus", *bus_set], out))
+            wait_port(bus_port, 20.0)
+            procs.append(_start("emulate", ["emulate", "--time", "wall", *bus_set], out))
         tel_set = ["--set", f"telemetry.zenoh_config={peer}"]
         daemon = _start(
             "run", ["run", "--enable", "--telemetry", "--duration", str(seconds), *bus_set, *tel_set], out

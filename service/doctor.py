@@ -5,7 +5,8 @@ normal scheduler and under SCHED_FIFO, a few seconds each), reads what the OS al
 priority, memory locking, RT throttling, preemption model, transparent huge pages, CPUs) and
 whether the bus answers, then says what to change. Exit code 0 only when the machine can hold
 the rate: real-time scheduling granted and the real-time floor's worst wake-up well inside the
-FEEDBACK rule (a stall of `missing_cycles_limit` periods is a fault).
+FEEDBACK rule (a stall of `missing_cycles_limit` periods is a fault), or, with the chain on one
+CPU (`realtime.chain_cpu`), inside the modules' watchdog (a stall then freezes the whole chain).
 
 The verdict logic (`verdict`) is separate from the measurements, so it is tested on given facts.
 """
@@ -33,6 +34,7 @@ from service.rtsched import RealtimeUnavailable, apply_realtime, leave_realtime,
 STALL_FRACTION = 0.5
 # The floor's p99 may use at most this share of the period: the rest is the round trip and compute.
 P99_FRACTION = 0.1
+MODULE_WATCHDOG_S = 0.020  # the protocol's default module watchdog (docs/protocol.md)
 
 
 @dataclass(frozen=True)
@@ -115,6 +117,7 @@ class Facts:
     cpuidle: str = "unknown"  # the kernel's cpuidle driver; "none": an idle CPU halts
     keep_cpus_awake: str = "auto"  # realtime.keep_cpus_awake; the real-time floor was measured so
     chain_cpu: str = "off"  # realtime.chain_cpu: "off", "auto" or a CPU number
+    watchdog_s: float = MODULE_WATCHDOG_S
 
 
 @dataclass(frozen=True)
@@ -205,21 +208,34 @@ def verdict(f: Facts) -> tuple[bool, list[Finding]]:
         hold = False
         out.append(Finding("fail", "no real-time floor could be measured"))
     else:
-        stall_limit = (f.missing_cycles_limit - 1) * period
+        # WHY two limits: with the chain spread over CPUs, a stall of the modules' CPU silences them
+        # while the daemon runs on (3 silent cycles: a fault); with the chain on one CPU a stall
+        # freezes all of it, the daemon's clock skips the frozen periods, and only a real module's
+        # watchdog could see it
+        pinned = f.chain_cpu != "off"
+        silence_limit = (f.missing_cycles_limit - 1) * period
+        stall_limit = f.watchdog_s if pinned else silence_limit
         p99_ok = rt_floor.p99_s <= P99_FRACTION * period
         max_ok = rt_floor.max_s < stall_limit
         level = "ok" if p99_ok and max_ok else "fail"
         us = 1e6
+        fix = ""
+        if not p99_ok or rt_floor.max_s >= f.watchdog_s:
+            fix = "free the machine (other busy processes, VMs on the host) or lower loop.rate_hz"
+        elif not max_ok:  # the stalls a one-CPU chain rides out
+            fix = (
+                "put the chain on one CPU, so a stall freezes all of it: `mrm-hil emulate --serve-bus` "
+                'and `mrm-hil run` with realtime.chain_cpu = "auto" (docs/realtime.md, eighth round)'
+            )
+        what = "a whole-chain freeze the modules' watchdog sees" if pinned else "a fault"
         out.append(
             Finding(
                 level,
                 f"real-time floor: p99 {rt_floor.p99_s * us:.0f} µs (limit {P99_FRACTION * period * us:.0f}),"
-                f" max {rt_floor.max_s * 1e3:.2f} ms (a fault takes {stall_limit * 1e3:.1f} ms),"
+                f" max {rt_floor.max_s * 1e3:.2f} ms ({what} takes {stall_limit * 1e3:.1f} ms),"
                 f" {rt_floor.stalls} stalls > {STALL_FRACTION * period * us:.0f} µs"
                 f" in {rt_floor.seconds:.0f} s",
-                ""
-                if level == "ok"
-                else "free the machine (other busy processes, VMs on the host) or lower loop.rate_hz",
+                fix,
             )
         )
         hold = hold and p99_ok and max_ok

@@ -79,6 +79,21 @@ def test_a_floor_that_stalls_past_the_feedback_rule_fails() -> None:
     assert next(f for f in findings if f.what.startswith("real-time floor")).level == "fail"
 
 
+def test_with_the_chain_on_one_cpu_only_the_watchdog_limits_a_stall() -> None:
+    """A stall then freezes the daemon with its modules: the 3-cycle rule never sees it."""
+    spread = good_machine(floors=[floor("SCHED_FIFO 80", 4e-5, 6e-3)])
+    hold, findings = verdict(spread)
+    found = next(f for f in findings if f.what.startswith("real-time floor"))
+    assert not hold and found.level == "fail" and "--serve-bus" in found.fix and "chain_cpu" in found.fix
+    hold, findings = verdict(dataclasses.replace(spread, chain_cpu="auto", rt_runtime_us=-1))
+    assert hold and all(f.level == "ok" for f in findings)
+    late = [floor("SCHED_FIFO 80", 4e-5, 25e-3)]
+    past_watchdog = dataclasses.replace(spread, chain_cpu="auto", floors=late)
+    hold, findings = verdict(past_watchdog)
+    found = next(f for f in findings if f.what.startswith("real-time floor"))
+    assert not hold and found.level == "fail" and "free the machine" in found.fix
+
+
 def test_a_noisy_p99_fails_even_without_stalls() -> None:
     assert not verdict(good_machine(floors=[floor("SCHED_FIFO 80", 2e-4, 5e-4)]))[0]
 

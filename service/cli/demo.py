@@ -3,9 +3,12 @@
 1. The paper's 36 s experiment (rbf_robust vs robust vs pd, lockstep, bit-reproducible)
    with the paper-like parameters → results.json, figures 2-9, summary.md.
 2. Real-time HIL over the userspace bus, every part its own process as a user runs them:
-   `mrm-hil bus`, `mrm-hil emulate --time wall`, `mrm-hil dashboard --save hil.rrd`,
-   `mrm-hil run --enable --telemetry --bus-log` → the cycle statistics, a candump log
-   and a Rerun recording of the run.
+   `mrm-hil emulate --serve-bus` (the modules serving the bus), `mrm-hil dashboard --save
+   hil.rrd`, `mrm-hil run --enable --telemetry --bus-log` → the cycle statistics, a candump
+   log and a Rerun recording of the run. The emulator and the daemon share one CPU
+   (`realtime.chain_cpu=auto`): the layout that holds 1 kHz on a 2-vCPU VM (docs/realtime.md,
+   eighth round); `mrm-hil bus` + `mrm-hil emulate --time wall` is the same chain with the hub
+   as a process of its own, as a real bus stands apart from its modules.
 """
 
 from __future__ import annotations
@@ -26,6 +29,9 @@ from service.controllers import NAMES
 from service.harness.experiment import run_experiment
 
 PAPERLIKE = Path("config/mrm2-paperlike.toml")
+# The chain's processes on one CPU: a vCPU the host holds then freezes all of them at once, and
+# the two-process chain needs about 65 % of that CPU (docs/realtime.md, eighth round).
+ONE_CPU = ["--set", "realtime.chain_cpu=auto"]
 
 
 def _spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
@@ -59,14 +65,13 @@ def hil_run(config: Path, out: Path, seconds: float, console: Console) -> int:
     port = cfg.bus.port
     sets = ["--config", str(config)]
     console.print(
-        f"[bold]HIL[/bold]: bus 127.0.0.1:{port}, emulator in wall time, daemon at 1 kHz for {seconds:g} s"
+        f"[bold]HIL[/bold]: the emulator serving the bus on 127.0.0.1:{port}, daemon at 1 kHz for "
+        f"{seconds:g} s, both on one CPU"
     )
-    bus = _spawn(["bus", "--port", str(port)], out / "bus.out")
-    procs = [bus]
+    emu = _spawn(["emulate", *sets, *ONE_CPU, "--serve-bus"], out / "emulate.out")
+    procs = [emu]
     try:
-        _wait_port(port, 15)
-        emu = _spawn(["emulate", *sets, "--time", "wall"], out / "emulate.out")
-        procs.append(emu)
+        _wait_port(port, 30)
         dash = _spawn(["dashboard", "--no-viewer", "--save", str(out / "hil.rrd")], out / "dashboard.out")
         procs.append(dash)
         run = subprocess.run(
@@ -78,6 +83,7 @@ def hil_run(config: Path, out: Path, seconds: float, console: Console) -> int:
                 *sets,
                 "--enable",
                 "--telemetry",
+                *ONE_CPU,
                 "--duration",
                 str(seconds),
                 "--bus-log",
