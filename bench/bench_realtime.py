@@ -189,6 +189,8 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
             (chain.out / "sched_waits.json").write_text(json.dumps(rows, indent=0))
             held = [{"who": run.names.get(h.pid), **dataclasses.asdict(h)} for h in run.holds]
             (chain.out / "sched_holds.json").write_text(json.dumps(held, indent=0))
+            for stale in chain.out.glob("sched_fault*.txt"):  # an earlier run's, in the same directory
+                stale.unlink()
             for k, t_s in enumerate(one_per_fault(ft.times_s)[:2], 1):
                 raw = trace.window(t_s - RAW_WINDOW_S, t_s + 0.005)
                 (chain.out / f"sched_fault{k}.txt").write_text(raw)
