@@ -6,7 +6,7 @@
    `mrm-hil emulate --serve-bus` (the modules serving the bus), `mrm-hil dashboard --save
    hil.rrd`, `mrm-hil run --enable --telemetry --bus-log` → the cycle statistics, a candump
    log and a Rerun recording of the run. The emulator and the daemon share one CPU
-   (`realtime.chain_cpu=auto`): the layout that holds 1 kHz on a 2-vCPU VM (docs/realtime.md,
+   (`realtime.chain_cpu=auto`): the layout that held most often on a 2-vCPU VM (docs/realtime.md,
    eighth round); `mrm-hil bus` + `mrm-hil emulate --time wall` is the same chain with the hub
    as a process of its own, as a real bus stands apart from its modules.
 """
