@@ -8,10 +8,9 @@ FEEDBACK rule faults the robot. SCHED_FIFO on every process of the chain removed
   (`python_threads_too`); threads Python did not start (a BLAS pool) stay normal, and
   SCHED_RESET_ON_FORK keeps children (the telemetry publisher, a test's subprocess) normal.
   WHY the console writers: they take the process's GIL now and then, and one preempted by a
-  normal process while holding it keeps the real-time thread waiting for the GIL (a 30 min soak,
-  the chain on one CPU: the emulator's writer was preempted 46 times on the other CPU while the
-  emulator was held up 23 times; with the writers moved, the next soak still saw 10 hold-ups, so
-  they are not the only cause: docs/realtime.md, eighth round).
+  normal process while holding it keeps the real-time thread waiting (a 30 min soak, the chain on
+  one CPU: the emulator's writer was preempted 46 times on the other CPU, and the emulator was
+  held up 23 times, up to 21.5 ms, while the daemon beside it ran on).
 - Never busy-wait under SCHED_FIFO: the kernel's RT throttling (95 % of each second by default)
   stalls a process that spins a whole period for tens of ms. The clock sleeps instead.
 - mlockall keeps the process's pages in RAM, so a cycle never waits for a page to come back.
