@@ -4,13 +4,8 @@ WHY: under the normal scheduler a woken process waits for a time slice whenever 
 want a CPU than there are: on a 2-vCPU machine that is ≥ 3 ms, three periods, and the 3-cycle
 FEEDBACK rule faults the robot. SCHED_FIFO on every process of the chain removed those stalls
 (an empty 1 kHz loop beside busy neighbours: p99 33 µs, max 0.4 ms, no stall in 30 s).
-- The calling thread changes, and a server's other Python threads (the console writers) with it
-  (`python_threads_too`); threads Python did not start (a BLAS pool) stay normal, and
+- Only the calling thread changes (threads started before stay normal: the console writer);
   SCHED_RESET_ON_FORK keeps children (the telemetry publisher, a test's subprocess) normal.
-  WHY the console writers: they take the process's GIL now and then, and one preempted by a
-  normal process while holding it keeps the real-time thread waiting (a 30 min soak, the chain on
-  one CPU: the emulator's writer was preempted 46 times on the other CPU, and the emulator was
-  held up 23 times, up to 21.5 ms, while the daemon beside it ran on).
 - Never busy-wait under SCHED_FIFO: the kernel's RT throttling (95 % of each second by default)
   stalls a process that spins a whole period for tens of ms. The clock sleeps instead.
 - mlockall keeps the process's pages in RAM, so a cycle never waits for a page to come back.
@@ -22,13 +17,11 @@ says once, plainly, what that costs and how to grant it.
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import ctypes.util
 import gc
 import os
 import resource
-import threading
 from dataclasses import dataclass
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
@@ -76,18 +69,6 @@ def apply_realtime(priority: int) -> str:
             f"SCHED_FIFO priority {priority} refused ({exc.strerror}); {GRANT_HINT}"
         ) from exc
     return f"SCHED_FIFO priority {priority}"
-
-
-def python_threads_too(priority: int) -> None:
-    """The process's other Python threads at SCHED_FIFO `priority`, as the calling thread (see the
-    module's WHY); a server calls it once real time is granted, a test never (its threads are pytest's)."""
-    me = threading.get_native_id()
-    for t in threading.enumerate():
-        tid = t.native_id
-        if tid is None or tid == me:
-            continue
-        with contextlib.suppress(ProcessLookupError):  # it ended meanwhile
-            os.sched_setscheduler(tid, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
 
 
 def lock_memory() -> None:
@@ -176,36 +157,18 @@ def chain_cpus(setting: int | str) -> set[int] | None:
 
 
 def pin_chain(cpus: set[int] | None) -> str:
-    """The calling thread, and every other thread this process has now, onto the chain's CPU;
-    returns what was done, for the log line. Threads started later inherit it from their creator.
+    """The calling thread onto the chain's CPU; returns what was done, for the log line.
 
     WHY one CPU for the chain: on a VM the host can stall a vCPU for milliseconds. With the bus,
     the emulator and the daemon on different vCPUs, a stall of one silences the modules while
     the daemon runs on and counts the silence (a FEEDBACK fault); on one vCPU they freeze
     together and the daemon's clock skips the frozen periods. The cost: their CPU time adds up
     on one CPU (docs/realtime.md has both, measured).
-    WHY every thread: the others (the console writers) take this process's GIL now and then. One
-    left free could hold it on the other vCPU while the host stalls that vCPU, or while a busy
-    normal process there keeps it from running, and the real-time thread would wait for the GIL:
-    the chain's one-CPU freeze would no longer be the only way it stops. On the chain's CPU they
-    run only when no real-time thread wants it, and nothing outside the chain delays them there.
     """
     if cpus is None:
         return ""
-    for tid in _threads():
-        with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
-            os.sched_setaffinity(tid, cpus)
+    os.sched_setaffinity(0, cpus)
     return f", on CPU {','.join(map(str, sorted(cpus)))} with the rest of the chain"
-
-
-def _threads() -> list[int]:
-    """This process's thread IDs, the calling thread first (Linux: /proc/self/task)."""
-    me = threading.get_native_id()
-    try:
-        others = [int(t) for t in os.listdir("/proc/self/task") if int(t) != me]
-    except OSError:  # no /proc: only the calling thread can be named
-        others = []
-    return [me, *others]
 
 
 def keep_off(cpus: set[int] | None) -> None:

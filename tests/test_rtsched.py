@@ -10,7 +10,6 @@ import json
 import os
 import re
 import subprocess
-import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -39,12 +38,7 @@ def in_thread(fn: Callable[[], T]) -> T:
 
 def cpus_allowed(pid: int) -> set[int]:
     """A process's main-thread affinity as /proc shows it ("0-1", "1", "0,2-3")."""
-    return task_cpus(pid, pid)
-
-
-def task_cpus(pid: int, tid: int) -> set[int]:
-    """One thread's affinity as /proc shows it."""
-    text = Path(f"/proc/{pid}/task/{tid}/status").read_text()
+    text = Path(f"/proc/{pid}/status").read_text()
     found = re.search(r"^Cpus_allowed_list:\s*(\S+)$", text, re.M)
     assert found is not None
     cpus: set[int] = set()
@@ -64,35 +58,16 @@ def test_the_setting_names_a_cpu_of_this_machine() -> None:
         load_config(CONFIG, ["realtime.chain_cpu=4096"])
 
 
-PIN_CHILD = """
-import json, os, sys, threading
-from service.rtsched import pin_chain
-go, done = threading.Event(), threading.Event()
-seen = {}
-def helper():  # a thread started before the pinning, as the console writers are
-    go.wait()
-    seen["helper"] = sorted(os.sched_getaffinity(0))
-    done.set()
-t = threading.Thread(target=helper, daemon=True)
-t.start()
-said = pin_chain({int(sys.argv[1])})
-later = threading.Thread(target=lambda: seen.update(later=sorted(os.sched_getaffinity(0))))
-later.start(); later.join()
-go.set(); done.wait(10)
-print(json.dumps({"said": said, "main": sorted(os.sched_getaffinity(0)), **seen}))
-"""
+def test_pinning_moves_only_the_calling_thread() -> None:
+    target = {max(ALLOWED)}
 
+    def pin() -> tuple[str, set[int]]:
+        return pin_chain(target), os.sched_getaffinity(0)
 
-def test_pinning_moves_every_thread_of_the_process() -> None:
-    """A thread left on another CPU could hold the process's GIL while that vCPU is stalled."""
-    target = max(ALLOWED)
-    r = subprocess.run([sys.executable, "-c", PIN_CHILD, str(target)], capture_output=True, text=True,
-                       cwd=ROOT, timeout=60, check=True)  # fmt: skip
-    got = json.loads(r.stdout)
-    assert got["main"] == got["helper"] == got["later"] == [target]
-    assert f"on CPU {target}" in got["said"]
-    assert os.sched_getaffinity(0) == ALLOWED  # the test process itself untouched
-    assert pin_chain(None) == ""
+    said, mask = in_thread(pin)
+    assert mask == target and f"on CPU {max(ALLOWED)}" in said
+    assert os.sched_getaffinity(0) == ALLOWED  # this thread, and so the test process, untouched
+    assert in_thread(lambda: pin_chain(None)) == ""
 
 
 def test_a_helper_keeps_off_the_chain_cpu_when_another_remains() -> None:
@@ -144,13 +119,6 @@ def test_the_bus_under_fifo_runs_on_the_chain_cpu() -> None:
             pytest.skip(f"SCHED_FIFO not granted here, so nothing is pinned: {first.strip()}")
         assert f"on CPU {max(ALLOWED)} with the rest of the chain" in first, first
         assert cpus_allowed(p.pid) == {max(ALLOWED)}
-        # every thread on the chain's CPU; the main thread and the two console writers (stdout,
-        # stderr: they take the GIL) at SCHED_FIFO, threads Python did not start left normal
-        threads = [int(t) for t in os.listdir(f"/proc/{p.pid}/task")]
-        assert {tid: task_cpus(p.pid, tid) for tid in threads} == {tid: {max(ALLOWED)} for tid in threads}
-        policy = {tid: os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK for tid in threads}
-        fifo = [tid for tid, pol in policy.items() if pol == os.SCHED_FIFO]
-        assert p.pid in fifo and len(fifo) >= 3, (fifo, threads)
     finally:
         p.terminate()
         p.wait(10)

@@ -154,7 +154,7 @@ def enter_realtime(
     returns whether SCHED_FIFO is on, so the caller's clock never busy-waits under it.
     """
     from drivers.console import console
-    from service.rtsched import chain_cpus, pin_chain, python_threads_too
+    from service.rtsched import chain_cpus, pin_chain
     from service.rtsched import enter_realtime as enter
 
     priority = configured if requested is None else requested
@@ -162,10 +162,6 @@ def enter_realtime(
     pinned = pin_chain(chain_cpus(chain_cpu)) if state.fifo else ""
     if priority:
         console(sys.stdout if state.fifo else sys.stderr).print(f"{prog}: {state.message}{pinned}")
-    if state.fifo:  # after the line: its console writer exists now, and takes the GIL too
-        console(sys.stderr)  # the other writer, started now if it was not
-        python_threads_too(priority)
-        pin_chain(chain_cpus(chain_cpu))
     return state.fifo
 
 
