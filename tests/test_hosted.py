@@ -214,37 +214,6 @@ def test_a_hold_up_of_the_process_does_not_trip_the_watchdogs_of_a_host_that_kep
             host.join(10)
 
 
-def _sync_handled_at(emu: Emulator, seq: int) -> float | None:
-    """The physics time at which the modules took SYNC `seq` (the emulator's frame log)."""
-    want = encode_sync(seq)
-    return next((t for t, way, i, d in list(emu.frame_log) if way == "rx" and (i, d) == want), None)
-
-
-@pytest.mark.wall_time
-def test_a_sync_after_the_whole_chain_was_held_acts_at_the_time_its_sequence_names(hosted: Hosted) -> None:
-    """On one CPU the host is held with the hub and the modules, and its next SYNC's sequence has
-    moved on as many periods as its clock skipped. The modules must answer it from that time: from
-    a period after the last SYNC, the rest of the frozen time came as the next period's motion
-    (the daemon read it as a velocity fault, in a 30 min soak)."""
-    emu = hosted.emulator
-    emu.record_frames = True
-    host = _joined(hosted.port)
-    try:
-        _send(host, encode_sync(100))
-        wait_until(lambda: _sync_handled_at(emu, 100) is not None, 5, "SYNC 100 handled")
-        sent_s = time.monotonic()
-        hosted.loop.call_soon_threadsafe(time.sleep, 0.04)  # the hold-up of the whole chain
-        time.sleep(max(0.0, sent_s + 0.03 - time.monotonic()))  # the host's own 30 frozen periods
-        _send(host, encode_sync(130))  # its clock skipped them: the period index says so
-        wait_until(lambda: _sync_handled_at(emu, 130) is not None, 5, "SYNC 130 handled")
-        t100, t130 = _sync_handled_at(emu, 100), _sync_handled_at(emu, 130)
-        assert t100 is not None and t130 is not None
-        assert emu.stats.stalls >= 1  # it saw its hold-up
-        assert t130 - t100 == pytest.approx(30 * emu.period_s, abs=2 * emu.arm.step_s)
-    finally:
-        host.shutdown()
-
-
 def test_serve_bus_refuses_what_it_cannot_serve() -> None:
     for extra, said in (
         (["--serve-bus", "--time", "sync"], "wall time"),

@@ -17,8 +17,6 @@ from collections.abc import Sequence
 
 import can
 
-from drivers.codec import Sync, decode_host_frame
-from drivers.protocol import SEQ_MODULO
 from virtual_bus.emulator import STALL_S, Emulator, is_sync
 from virtual_bus.hub import Hub, format_ts
 
@@ -31,16 +29,10 @@ class HostedEmulator:
     Frames from the hub act at the time the hub read them; between frames a timer steps the
     physics in wall time, as `Emulator.run` does in `wall` mode. Except after this process was
     held up (its timer overdue): the frames that waited in the socket meanwhile were sent during
-    the hold-up, at times nobody recorded, so they act from where the physics stopped, and a SYNC
-    at the time its sequence names: as many periods after the last SYNC as the host's period
-    index moved on (never past the wall clock). Catching up first would run the modules on without
-    the commands the host did send, and trip their watchdogs on this process's stall (the
-    three-process chain knows each frame's time from the hub's timestamp; here the hub stalled
-    with us). Going by the sequence covers both hold-ups: the host commanding on while we were
-    held (SYNCs one period apart, queued), and the host held with us (on one CPU: one SYNC, its
-    sequence as many periods on as the host's clock skipped; acting a single period after the
-    last would leave the rest of the frozen time to the timer's catch-up, and the next FEEDBACK
-    would show that much motion in one period: the daemon read it as a velocity fault).
+    the hold-up, at times nobody recorded, so they act from where the physics stopped, each SYNC
+    a period after the last. Catching up first would run the modules on without the commands the
+    host did send, and trip their watchdogs on this process's stall (the three-process chain
+    knows each frame's time from the hub's timestamp; here the hub stalled with us).
     """
 
     def __init__(self, hub: Hub, emulator: Emulator) -> None:
@@ -53,7 +45,6 @@ class HostedEmulator:
         self._look_ahead_due = False
         self._deferred = False  # a held-up timer let the socket be read before catching up
         self._in_hold_up = False
-        self._last_sync: tuple[int, float] | None = None  # (seq, physics time) of the last SYNC answered
         # the modules' acceptance filter, as `mrm-hil emulate` sets it on its bus (11-bit IDs)
         self._accepted = emulator.accepted_ids()
         emulator.bus = self  # type: ignore[assignment]  # its sends come back here
@@ -116,33 +107,17 @@ class HostedEmulator:
         if self._look_ahead_due:  # a frame behind a SYNC in the same read: that period first
             self._after_sync()
         late_s = time.monotonic() - self._due_s
-        sync = is_sync(msg)
         if late_s > STALL_S:  # it waited in the socket: it acts from where the physics stopped
             self._held_up(late_s)
-            if sync:
-                self._to_sync_time(msg)
         else:
             self._in_hold_up = False
             self._catch_up()
         self.emulator.handle(msg)
-        if sync:
-            self._last_sync = (_sync_seq(msg), self.emulator.now_s)
+        if is_sync(msg):
             # the period's physics once the hub has passed the SYNC on to everyone else
             self._look_ahead_due = True
             self._loop.call_soon(self._after_sync)
         self._arm_timer()
-
-    def _to_sync_time(self, msg: can.Message) -> None:
-        """Physics up to the time a late SYNC's sequence names, never past the wall clock."""
-        if self._last_sync is None:
-            return
-        last_seq, last_t = self._last_sync
-        emu = self.emulator
-        periods = (_sync_seq(msg) - last_seq) % SEQ_MODULO
-        ahead_s = last_t + periods * emu.period_s - emu.now_s
-        wall_lag_s = (time.monotonic() - self._wall0) - (emu.now_s - self._sim0)
-        if ahead_s > 0.0:
-            emu.catch_up(min(ahead_s, wall_lag_s))
 
     def _after_sync(self) -> None:
         if self._look_ahead_due and not self.closed:
@@ -186,10 +161,3 @@ class HostedEmulator:
             self._catch_up(MAX_CATCH_UP_S)
         finally:
             self._arm_timer()
-
-
-def _sync_seq(msg: can.Message) -> int:
-    """The host's period index a SYNC carries (`is_sync(msg)` holds)."""
-    frame = decode_host_frame(msg.arbitration_id, bytes(msg.data))
-    assert isinstance(frame, Sync)
-    return frame.seq
