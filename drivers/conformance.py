@@ -43,13 +43,13 @@ from drivers.protocol import (
     PROTOCOL_VERSION,
     SEQ_MODULO,
     SYNC_ID,
+    WATCHDOG_S,
     FaultFlag,
     ModuleState,
     NmtCommand,
 )
 
 TINY_FRACTION = 0.02  # motion checks command at most this fraction of the module's current limit
-WATCHDOG_S = 0.020  # the protocol's default module watchdog
 WATCHDOG_TOLERANCE_PERIODS = 2  # a module checks it once per period; one more for the frame order
 ANNOUNCE_PERIOD_S = 1.0
 ANNOUNCE_TOLERANCE = 0.05

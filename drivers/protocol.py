@@ -28,6 +28,7 @@ CURRENT_SCALE_A = 1e-4  # i16 current in 0.1 mA
 GEAR_RATIO_SCALE = 100  # u16 gear ratio x 100
 TORQUE_CONSTANT_SCALE_NM_PER_A = 1e-4  # u16 in 1e-4 Nm/A
 SEQ_MODULO = 1 << 16
+WATCHDOG_S = 0.020  # a module's default watchdog (docs/protocol.md, `watchdog_ms`)
 
 
 def is_host_id(arbitration_id: int) -> bool:

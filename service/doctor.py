@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.protocol import WATCHDOG_S
 from service.clock import RealtimeClock
 from service.keep_awake import KeepAwake, Setting, cpuidle_driver, plan
 from service.rtsched import RealtimeUnavailable, apply_realtime, leave_realtime, lock_memory, unlock_memory
@@ -34,7 +35,6 @@ from service.rtsched import RealtimeUnavailable, apply_realtime, leave_realtime,
 STALL_FRACTION = 0.5
 # The floor's p99 may use at most this share of the period: the rest is the round trip and compute.
 P99_FRACTION = 0.1
-MODULE_WATCHDOG_S = 0.020  # the protocol's default module watchdog (docs/protocol.md)
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,7 @@ class Facts:
     cpuidle: str = "unknown"  # the kernel's cpuidle driver; "none": an idle CPU halts
     keep_cpus_awake: str = "auto"  # realtime.keep_cpus_awake; the real-time floor was measured so
     chain_cpu: str = "off"  # realtime.chain_cpu: "off", "auto" or a CPU number
-    watchdog_s: float = MODULE_WATCHDOG_S
+    watchdog_s: float = WATCHDOG_S  # the modules' (the protocol's default)
 
 
 @dataclass(frozen=True)
