@@ -2,7 +2,8 @@
 
 The whole emulator (CAN frames + firmware twins + controller + physics) must run >= 10x
 real time, so one 1 ms control period of physics (4 steps at 0.25 ms) should cost well
-under 100 us. Prints the figures and a cProfile top-15; asserts nothing.
+under 100 us. Prints the figures, pybullet's own share (its calls alone, no drive-train models),
+and a cProfile top-15; asserts nothing.
 Run: .venv/bin/python bench/bench_physics.py
 """
 
@@ -42,6 +43,25 @@ def measure(moving: bool) -> tuple[float, float]:
     return wall, cpu
 
 
+def plant_floor(changing_limits: bool, steps: int = 20_000) -> float:
+    """µs per 1 ms of pybullet's own calls (Plant.step: torques, rotor limits, step, states).
+
+    WHY: lockstep's budget is 100 µs per 1 ms cycle for everything (issue 13); this is what the
+    plant costs before a line of our Python runs. Moving, the stick limits change every step and
+    are re-sent (a second pybullet call); at rest they are sent once."""
+    arm = Arm(load_truth(), seed=1)
+    plant = arm.plant
+    per_ms = round(PERIOD_S / plant.step_s)
+    torques = [0.01, 0.5, 0.01, 0.2]
+    t0 = time.perf_counter()
+    for k in range(steps):
+        limits = [0.01 + (1e-7 * k if changing_limits else 0.0), 0.02]
+        plant.step(torques, limits)
+    wall = time.perf_counter() - t0
+    arm.close()
+    return wall / steps * per_ms * 1e6
+
+
 def main() -> None:
     truth = load_truth()
     steps = round(PERIOD_S / truth.physics.step_s)
@@ -54,6 +74,8 @@ def main() -> None:
             f"{label:38s} {SIM_S / wall:6.1f} sim-s/wall-s  ({per_period_us:5.1f} us per 1 ms period,"
             f" cpu {SIM_S / cpu:6.1f} sim-s/cpu-s)"
         )
+    for label, changing in (("limits re-sent every step (moving)", True), ("limits constant", False)):
+        print(f"pybullet alone, {label:34s} {plant_floor(changing):5.1f} us per 1 ms period")
     arm = Arm(truth, seed=1)
     arm.set_brakes([False, False])
     prof = cProfile.Profile()

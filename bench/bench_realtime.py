@@ -5,10 +5,12 @@ Per run: `mrm-hil bus`, `mrm-hil emulate --time wall`, `mrm-hil dashboard --save
 from the config); before the daemon starts, the floor: the daemon's own clock on an empty loop at
 its priority, beside the other processes already running (`mrm-hil doctor --floor-only`).
 Optional: a storm of random frames from another process (`--storm-hz`), status queries from a
-viewer (`--status-hz`). Prints each run and whether the issue's goals hold over all runs.
+viewer (`--status-hz`), a CPU that slows down on purpose (`--slow-cpu 0.65`: the pinned chain's
+CPU loses that share of each ms for 30 ms every 1.5 s). Prints each run and whether the issue's
+goals hold over all runs.
 
 Usage: python bench/bench_realtime.py [--runs 10] [--seconds 60] [--storm-hz 10000] [--status-hz 100]
-                                     [--stall-watch] [--sched-trace]
+                                     [--slow-cpu DUTY] [--stall-watch] [--sched-trace]
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import random
 import subprocess
 import sys
@@ -128,6 +131,25 @@ def status_poller(client_cfg: str, rate_hz: float, seconds: float) -> None:
     print(f"status: {ok} of {n} queries answered", flush=True)
 
 
+def slow_cpu(cpu: int, duty: float, burst_s: float, every_s: float, seconds: float) -> None:
+    """A CPU that runs the chain slower for a while, on purpose: every `every_s`, for `burst_s`, a
+    SCHED_FIFO 90 loop on `cpu` takes `duty` of each millisecond (0.65: the chain's work takes
+    2.9× as long, what the scheduler's trace showed before the pinned chain's stops)."""
+    os.sched_setaffinity(0, {cpu})
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(90))
+    end_s, bursts = time.monotonic() + seconds, 0
+    while time.monotonic() + every_s < end_s:
+        time.sleep(every_s)
+        burst_end = time.perf_counter() + burst_s
+        while (t := time.perf_counter()) < burst_end:
+            busy_end = t + duty * 1e-3
+            while time.perf_counter() < busy_end:
+                pass
+            time.sleep((1.0 - duty) * 1e-3)
+        bursts += 1
+    print(f"slow CPU {cpu}: {bursts} bursts of {burst_s * 1e3:g} ms at {duty:.0%}", flush=True)
+
+
 def one_run(i: int, args: argparse.Namespace) -> Run:
     chain = Chain(OUT / f"run-{i:02d}", list(args.overrides))
     helpers: list[subprocess.Popen[str]] = []
@@ -146,6 +168,14 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
                 subprocess.Popen(
                     [*me, "--storm-child", str(chain.bus_port), str(args.storm_hz), str(args.seconds)],
                     text=True,
+                )
+            )
+        if args.slow_cpu > 0:
+            chain_cpu = max(os.sched_getaffinity(0))  # where realtime.chain_cpu=auto puts the chain
+            burst = [str(args.slow_cpu), "0.03", "1.5"]  # duty, 30 ms, every 1.5 s
+            helpers.append(
+                subprocess.Popen(
+                    [*me, "--slow-cpu-child", str(chain_cpu), *burst, str(args.seconds)], text=True
                 )
             )
         if args.status_hz > 0:
@@ -301,10 +331,22 @@ def main() -> None:
         "the chain waited and why: its CPU held by the host (the vCPU did not run), held in a kernel "
         "path that cannot be preempted, or queued behind something more urgent (bench/sched_trace.py)",
     )
+    ap.add_argument(
+        "--slow-cpu",
+        type=float,
+        default=0.0,
+        metavar="DUTY",
+        help="every 1.5 s for 30 ms, a FIFO-90 loop on the last CPU takes DUTY of each ms (root)",
+    )
+    ap.add_argument("--slow-cpu-child", nargs=5, help=argparse.SUPPRESS)
     ap.add_argument("--storm-child", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--status-child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     sys.stdout.reconfigure(line_buffering=True)  # type: ignore[union-attr]  # a line per run as it ends
+    if args.slow_cpu_child:
+        c = args.slow_cpu_child
+        slow_cpu(int(c[0]), float(c[1]), float(c[2]), float(c[3]), float(c[4]))
+        return
     if args.storm_child:
         storm(int(args.storm_child[0]), float(args.storm_child[1]), float(args.storm_child[2]))
         return
@@ -312,6 +354,7 @@ def main() -> None:
         status_poller(args.status_child[0], float(args.status_child[1]), float(args.status_child[2]))
         return
     extra = f", storm {args.storm_hz:g} Hz" if args.storm_hz else ""
+    extra += f", slow CPU {args.slow_cpu:.0%}" if args.slow_cpu else ""
     extra += f", status queries {args.status_hz:g}/s" if args.status_hz else ""
     chain = "emulate --serve-bus" if args.serve_bus else "bus + emulate --time wall"
     print(f"{args.runs} × {args.seconds:g} s: {chain} + dashboard --save + run --telemetry{extra}")
@@ -331,7 +374,7 @@ def main() -> None:
             f"{s['deadline_misses']} ({s['deadline_miss_fraction']:.3%}; enabled "
             f"{s.get('cycles_enabled', 0) * PERIOD_S:.1f} s, "
             f"{s.get('deadline_miss_fraction_enabled', 0.0):.3%}) | "
-            f"missing {s['missing_replies']}, "
+            f"missing {s['missing_replies']}, deferred {s.get('deferred_periods', 0)}, "
             f"streak max {s['missing_streak_max']} | faults {len(r.faults)} | steal {r.steal_ms:.0f} ms | "
             f"CPU {' '.join(f'{name} {share:.0%}' for name, share in r.cpu.items())} | "
             f"tracking {s['tracking_rms_deg']} ° | "
@@ -373,6 +416,8 @@ def main() -> None:
     worst_miss = max(
         max(r.stats["deadline_miss_fraction"], r.stats.get("deadline_miss_fraction_enabled", 0.0)) for r in ok
     )
+    # a period the loop left out for a late chain ran no control: counted against the same 0.1 %
+    worst_left_out = max(r.stats.get("deferred_periods", 0) / max(r.stats["cycles"], 1) for r in ok)
     worst_jit = max(r.stats["jitter_p99_s"] for r in ok)
     worst_ratio = max(r.stats["jitter_p99_s"] / max(r.floor["p99_s"], 1e-9) for r in ok)
     worst_lat = max(r.stats["latency_p99_s"] for r in ok)
@@ -380,6 +425,7 @@ def main() -> None:
     goals = [
         ("0 faults", faults == 0, f"{faults}"),
         ("misses < 0.1 %", worst_miss < 1e-3, f"worst {worst_miss:.3%}"),
+        ("periods left out (deferred) < 0.1 %", worst_left_out < 1e-3, f"worst {worst_left_out:.3%}"),
         ("jitter p99 ≤ 200 µs", worst_jit <= 2e-4, f"worst {us(worst_jit)} µs"),
         ("jitter p99 ≤ 1.5 × floor p99", worst_ratio <= 1.5, f"worst {worst_ratio:.2f}×"),
         ("SYNC→last command p99 < period", worst_lat < period, f"worst {us(worst_lat)} µs"),
