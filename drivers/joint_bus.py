@@ -67,7 +67,8 @@ class CycleReadout:
     missing_nodes: tuple[int, ...]  # no FEEDBACK for this SYNC within the window
     events: list[DeviceFrame] = field(default_factory=list)  # STATUS / EMCY / ANNOUNCE seen meanwhile
     silent_nodes: tuple[int, ...] = ()  # missing, and no late FEEDBACK either since the last readout
-    delayed: bool = False  # the counts are the previous SYNC's (seq − 1), completed late
+    delayed: bool = False  # the counts are the previous SYNC's (`delayed_seq`), completed late
+    delayed_seq: int = -1  # that SYNC's seq: one period before, or two when one was left out
 
     @property
     def complete(self) -> bool:
@@ -82,7 +83,7 @@ class CycleReadout:
     @property
     def sample_seq(self) -> int:
         """The SYNC the counts were latched at."""
-        return (self.seq - 1) % SEQ_MODULO if self.delayed else self.seq
+        return self.delayed_seq if self.delayed else self.seq
 
 
 @dataclass(slots=True)
@@ -390,6 +391,12 @@ class JointBus:
         self._prev.seq = -1  # its counts were unwrapped from the old origin
 
 
+# WHY two: after a cycle with no sample the loop leaves the next period out (ControlLoop,
+# `loop.defer_after_late_replies`); the replies that come meanwhile complete the SYNC before it.
+# Older sets are not used: a sample that old has no business steering the arm.
+MAX_DELAYED_PERIODS = 2
+
+
 class PreviousSet:
     """The previous SYNC's FEEDBACK set, as far as it came, while its own cycle did not use it:
     what late replies may complete into a delayed sample. One rule for the daemon (JointBus) and
@@ -409,14 +416,17 @@ class PreviousSet:
 
     def close(self, readout: CycleReadout) -> bool:
         """At the end of a cycle's window: make `readout` a delayed sample if it is incomplete and
-        this set, of the SYNC exactly one period before (after a skipped period it is older), is
-        complete; then keep the readout's own set for the next cycle, unless it was used fresh.
-        Returns whether the readout became delayed."""
+        this set, of the previous SYNC, is complete and at most `MAX_DELAYED_PERIODS` before (one
+        period, or two where the host left one out or skipped one); then keep the readout's own
+        set for the next cycle, unless it was used fresh. Returns whether the readout became
+        delayed. Its age is its seq's (`sample_seq`), never taken for one period."""
         delayed = bool(readout.missing_nodes) and None not in self.motor
-        delayed = delayed and self.seq >= 0 and (readout.seq - self.seq) % SEQ_MODULO == 1
+        age = (readout.seq - self.seq) % SEQ_MODULO  # periods between the two SYNCs
+        delayed = delayed and self.seq >= 0 and 1 <= age <= MAX_DELAYED_PERIODS
         own_motor, own_link = list(readout.motor_counts), list(readout.link_counts)
         if delayed:
             readout.motor_counts, readout.link_counts, readout.delayed = self.motor, self.link, True
+            readout.delayed_seq = self.seq
         self.seq = readout.seq if readout.missing_nodes else -1
         self.motor, self.link = own_motor, own_link
         return delayed

@@ -33,6 +33,11 @@ class Clock(Protocol):
         it really starts in, so the sequence the modules see names the time they latch at."""
         ...
 
+    def defer(self) -> bool:
+        """Leave the next period out: the next wait() returns a period later, its index one more.
+        Returns whether it will (a clock whose time does not pass has nothing to leave out)."""
+        ...
+
 
 class RealtimeClock:
     def __init__(self, period_s: float, spin_s: float = 0.0) -> None:
@@ -42,6 +47,8 @@ class RealtimeClock:
         self._next = 0.0
         self.index = -1
         self.skipped_periods = 0
+        self.deferred_periods = 0
+        self._deferred = False  # the next wait() leaves a period out
 
     def start(self) -> None:
         if os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK in (os.SCHED_FIFO, os.SCHED_RR):
@@ -50,6 +57,10 @@ class RealtimeClock:
         self.index = -1
 
     def wait(self) -> float:
+        if self._deferred:
+            self._deferred = False
+            self._next += self.period_s
+            self.index += 1
         target = self._next
         now = time.perf_counter()
         if target - now > self.spin_s:
@@ -79,6 +90,16 @@ class RealtimeClock:
         (bench/bench_realtime.py, 2026-12-17)."""
         self._skip_to(time.perf_counter())
 
+    def defer(self) -> bool:
+        """WHY: a chain that fell behind (its replies late: its modules' process slowed down or was
+        held up, and every SYNC queued more work behind the last) catches up in a period with no
+        new SYNC, instead of faulting on `late_cycles_limit`. The period left out shows in the
+        sequence, as a skipped one does."""
+        if not self._deferred:
+            self._deferred = True
+            self.deferred_periods += 1
+        return True
+
 
 class LockstepClock:
     """Next cycle as soon as the commands are out; the emulator in `sync` time follows."""
@@ -99,3 +120,8 @@ class LockstepClock:
 
     def catch_up(self) -> None:
         """Lockstep time does not pass between the wake-up and the SYNC."""
+
+    def defer(self) -> bool:
+        """Lockstep time does not pass: a chain in lockstep cannot fall behind (and an emulator in
+        `sync` time advances one period per SYNC, whatever its sequence says)."""
+        return False

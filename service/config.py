@@ -110,13 +110,18 @@ class LoopSection(Strict):
         ge=1,
         le=100,
         description="consecutive cycles whose FEEDBACK came only after the window (held currents) → fault; "
-        "10 = half the modules' 20 ms watchdog",
+        "10 = half the modules' 20 ms watchdog (19 periods at most with defer_after_late_replies)",
     )
     delayed_cycles_limit: int = Field(
         50,
         ge=1,
         le=1000,
         description="consecutive cycles run on the previous SYNC's FEEDBACK → fault",
+    )
+    defer_after_late_replies: StrictBool = Field(
+        True,
+        description="real time: after a cycle with nothing to control from (no fresh FEEDBACK set, no "
+        "delayed one), the next SYNC waits a period, so a chain that fell behind catches up",
     )
     send_error_limit: int = Field(10, ge=1, le=10_000, description="consecutive send errors → fault")
     status_every: int = Field(

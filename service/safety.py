@@ -73,7 +73,8 @@ class Safety:
     currents: it neither adds to nor clears the late count, and `delayed_cycles_limit` (50) of them
     with no fresh sample between are `feedback_late` too (a loop a period behind that long is a
     slow chain). Both counts run until a fresh sample; held and delayed cycles do not clear each
-    other's.
+    other's. The counts are of cycles: where the loop defers a period after a late one
+    (`loop.defer_after_late_replies`), 10 late cycles span up to 19 periods.
     """
 
     def __init__(

@@ -45,6 +45,7 @@ class CycleStats:
         self._streak = 0  # consecutive cycles with a reply missing (any node)
         self.missing_streak_max = 0
         self.missing_streaks_3 = 0  # times a streak reached 3: the FEEDBACK rule's fault threshold
+        self.deferred_periods = 0  # periods the loop left out for a chain that fell behind (clock.defer)
         self._last_start: float | None = None
 
     def record(
@@ -56,10 +57,15 @@ class CycleStats:
         missing: int,
         compute_s: float = 0.0,
         enabled: bool = False,
+        left_out_s: float = 0.0,
     ) -> float:
-        """Add one cycle (`enabled`: the robot was enabled in it); returns its period (0 for the first)."""
-        period = 0.0 if self._last_start is None else start_s - self._last_start
+        """Add one cycle (`enabled`: the robot was enabled in it); returns its period (0 for the first).
+
+        `left_out_s`: the period the loop deferred before this cycle, on purpose: the period (and
+        its jitter) is measured against the schedule, and the deferral is counted apart."""
+        period = 0.0 if self._last_start is None else start_s - self._last_start - left_out_s
         self._last_start = start_s
+        self.deferred_periods += left_out_s > 0.0
         self.cycles += 1
         self.deadline_misses += missed
         if enabled:
@@ -113,4 +119,5 @@ class CycleStats:
             "missing_replies": self.missing_replies,
             "missing_streak_max": self.missing_streak_max,
             "missing_streaks_3": self.missing_streaks_3,
+            "deferred_periods": self.deferred_periods,
         }

@@ -257,15 +257,18 @@ def test_a_set_completed_late_is_the_next_cycles_delayed_sample_once_and_only_on
         hb.close()
 
 
-def test_after_a_skipped_period_the_previous_syncs_set_is_no_delayed_sample() -> None:
-    """The host skipped a period (SYNC 1, then 3): SYNC 1's set is two periods old, so it is not
-    used, and a delayed sample's time is always exactly one period before its cycle's SYNC."""
+def test_a_delayed_sample_is_at_most_two_periods_old_and_carries_its_own_seq() -> None:
+    """After a period left out or skipped (SYNC 0, then 2) the previous SYNC's set is two periods
+    old: still a delayed sample, latched at the seq it names (the estimator's interval follows it),
+    never taken for one period old. Three periods old (SYNC 2, then 5): not used."""
     hb = _HandBus()
     try:
         hb.cycle([], [(1, 65535, 10)], seq=65535)  # node 2 late; across the 16-bit wrap
         r = hb.cycle([(2, 65535, 20)], [(1, 0, 11)], seq=0)
         assert r.delayed and r.sample_seq == 65535 and r.motor_counts == [10, 20]
-        r = hb.cycle([(2, 0, 21)], [(1, 2, 12)], seq=2)  # period 1 skipped
+        r = hb.cycle([(2, 0, 21)], [(1, 2, 12)], seq=2)  # period 1 left out
+        assert r.delayed and r.sample_seq == 0 and r.motor_counts == [11, 21]
+        r = hb.cycle([(2, 2, 22)], [(1, 5, 13)], seq=5)  # periods 3 and 4 skipped
         assert not r.delayed and not r.has_sample
     finally:
         hb.close()

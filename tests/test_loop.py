@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -333,3 +334,78 @@ def test_the_loop_numbers_its_sync_after_catching_up_with_the_clock() -> None:
             loop.run_once()
             seqs.append(loop.bus.seq)
     assert seqs[50] - seqs[49] == 8
+
+
+class _Deferring(LockstepClock):
+    """Lockstep that notes each deferral the loop asks for (a real-time clock leaves the period out)."""
+
+    def __init__(self, period_s: float) -> None:
+        super().__init__(period_s)
+        self.asked: list[int] = []
+
+    def defer(self) -> bool:
+        self.asked.append(self.index)
+        return True
+
+
+def _deferring(sim: Sim) -> _Deferring:
+    clock = _Deferring(sim.loop.period_s)
+    sim.loop.clock = clock
+    sim.loop.settings = dataclasses.replace(sim.loop.settings, defer_after_late_replies=True)
+    return clock
+
+
+def test_a_cycle_without_a_sample_defers_the_next_sync_a_delayed_one_does_not() -> None:
+    """A chain that fell behind gets a period without a SYNC to catch up in; one steadily a period
+    late keeps full rate on its delayed samples; a module that is gone still faults at its 3rd
+    silent cycle."""
+    sink = RecordingSink(500, 2)
+    with lockstep_sim(sink=sink) as sim:
+        clock = _deferring(sim)
+        for _ in range(20):
+            sim.loop.run_once()
+        assert clock.asked == []  # fresh replies: nothing deferred
+        late_from = clock.index + 1
+        late = Fault("delay_feedback", 2, sim.emulator.now_s, delay_s=1.5e-3, duration_s=0.02)
+        sim.emulator.faults.add(late)
+        for _ in range(30):
+            sim.loop.run_once()
+        # only the first late cycle had nothing to control from; the others ran on delayed samples
+        assert clock.asked == [late_from]
+        assert sim.loop.bus.counters.delayed_samples >= 18
+        told = [m for k, m, _ in sink.events if k == "warning" and "waits a period" in m]
+        assert len(told) == 1 and "nodes [2]" in told[0]
+        sim.loop.request_enable()
+        for _ in range(5):
+            sim.loop.run_once()
+        assert sim.loop.state is RobotState.ENABLED
+        silent_from = clock.index + 1
+        sim.emulator.faults.add(Fault("drop_feedback", 2, sim.emulator.now_s, duration_s=1.0))
+        for expected in (RobotState.ENABLED, RobotState.ENABLED, RobotState.FAULT):
+            sim.loop.run_once()
+            assert sim.loop.state is expected
+    assert "feedback_missing" in sim.loop.fault_cause
+    assert clock.asked[1:] == [silent_from, silent_from + 1, silent_from + 2]  # silent: deferred too
+
+
+def test_deferral_is_the_real_time_loops_and_can_be_turned_off() -> None:
+    from service.daemon import loop_settings
+
+    cfg = load_config(CFG)
+    assert loop_settings(cfg, realtime=True).defer_after_late_replies
+    assert not loop_settings(cfg, realtime=False).defer_after_late_replies  # lockstep cannot fall behind
+    off = load_config(CFG, ["loop.defer_after_late_replies=false"])
+    assert not loop_settings(off, realtime=True).defer_after_late_replies
+
+
+def test_a_deferred_period_is_left_out_and_shows_in_the_sequence() -> None:
+    clock = RealtimeClock(0.002)
+    clock.start()
+    clock.wait()
+    index, due_s, skipped = clock.index, clock.deadline_s(), clock.skipped_periods
+    assert clock.defer() and clock.defer()  # asked twice before the next cycle: still one period
+    clock.wait()
+    assert time.perf_counter() >= due_s + clock.period_s
+    assert clock.index == index + 2 + (clock.skipped_periods - skipped)  # + any overrun of a loaded CPU
+    assert clock.deferred_periods == 1
+    assert not LockstepClock(0.001).defer()  # lockstep time does not pass: nothing to leave out

@@ -29,3 +29,13 @@ def test_the_loop_says_which_cycles_were_enabled() -> None:
         enabled = sum(sim.loop.run_once().enabled for _ in range(250))
         assert not any(disabled) and 0 < enabled <= 250
         assert sim.loop.stats.summary(1e-3)["cycles_enabled"] == enabled
+
+
+def test_a_deferred_period_is_counted_apart_not_as_jitter() -> None:
+    stats = CycleStats(capacity=8)
+    stats.record(0.0, 0.0, 0.0, False, 0)
+    assert stats.record(0.001, 0.0, 0.0, False, 0) == pytest.approx(0.001)
+    assert stats.record(0.0031, 0.0, 0.0, False, 1, left_out_s=0.001) == pytest.approx(0.0011)
+    summary = stats.summary(0.001)
+    assert summary["deferred_periods"] == 1
+    assert summary["jitter_max_s"] == pytest.approx(1e-4)
