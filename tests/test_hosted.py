@@ -264,3 +264,20 @@ def test_the_daemon_drives_the_two_process_chain(tmp_path: Path) -> None:
     text = log.read_text()
     assert "1:ENABLED 2:ENABLED" in text, text[-2000:]
     assert "hub: stopped" in text
+
+
+@pytest.mark.wall_time
+def test_a_hold_up_with_no_sync_waiting_is_left_out_of_the_physics_not_caught_up(hosted: Hosted) -> None:
+    """The whole chain frozen at once (one CPU): no SYNC waited in the socket to carry the physics
+    through the hold-up. Caught up afterwards, the frozen time came between two SYNCs the host put
+    a period apart, and the next FEEDBACK showed it as one period's motion (velocity faults of a
+    joint at 0.1 rad/s). It is left out: the physics clock resumes where it stopped."""
+    emu = hosted.emulator
+    wait_until(lambda: emu.now_s > 0.2, 10, "the emulator stepping in wall time")
+    physics0_s, wall0_s = emu.now_s, time.monotonic()
+    hosted.loop.call_soon_threadsafe(time.sleep, 0.06)  # the hold-up, in the hub's thread
+    wait_until(lambda: emu.stats.stalls >= 1 and emu.stats.dropped_s > 0.0, 10, "the hold-up seen")
+    wait_until(lambda: time.monotonic() > wall0_s + 0.2, 1, "0.2 s of wall time")
+    lagging_s = (time.monotonic() - wall0_s) - (emu.now_s - physics0_s)
+    assert emu.stats.dropped_s >= 0.05  # the 60 ms, less what the timer stepped before it fired
+    assert lagging_s == pytest.approx(emu.stats.dropped_s, abs=0.005)  # left out, never caught up

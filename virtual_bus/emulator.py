@@ -71,6 +71,7 @@ class EmulatorStats:
     send_errors: int = 0
     stalls: int = 0  # wall time: iterations of the serve loop more than STALL_S apart (this process held up)
     max_gap_s: float = 0.0  # the longest such gap
+    dropped_s: float = 0.0  # hosted: physics time left out after hold-ups instead of caught up
 
 
 class _JointPort:

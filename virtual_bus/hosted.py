@@ -20,7 +20,7 @@ import can
 from virtual_bus.emulator import STALL_S, Emulator, is_sync
 from virtual_bus.hub import Hub, format_ts
 
-MAX_CATCH_UP_S = 0.01  # physics per timer callback after a hold-up (~2 ms of CPU)
+MAX_CATCH_UP_S = 0.01  # physics per timer callback at most (a hold-up's lag is left out instead)
 
 
 class HostedEmulator:
@@ -33,6 +33,14 @@ class HostedEmulator:
     a period after the last. Catching up first would run the modules on without the commands the
     host did send, and trip their watchdogs on this process's stall (the three-process chain
     knows each frame's time from the hub's timestamp; here the hub stalled with us).
+
+    The time held up is then left out of the physics, not caught up (`stats.dropped_s`). Caught
+    up, it came between two SYNCs that their sequence put a period apart: the next FEEDBACK
+    showed up to 10 ms of motion as one period's, a velocity fault of a joint moving at 0.1
+    rad/s (docs/realtime.md, ninth round). Left out, the modules' latches stay as far apart as
+    the host's SYNCs say, or closer (never a faster joint than the real one), and the process
+    owes no physics on the CPU the host needs. Real modules are never held up: what is left out
+    is this emulator's stall, not time the arm lived through.
     """
 
     def __init__(self, hub: Hub, emulator: Emulator) -> None:
@@ -153,11 +161,19 @@ class HostedEmulator:
                 self._deferred = True
                 self._timer = self._loop.call_later(0.0, self._tick)
                 return
+            self._leave_out_held_time()
         else:
             self._in_hold_up = False
         self._deferred = False
         try:
-            # a long lag a slice at a time: the hub's other members are served in between
-            self._catch_up(MAX_CATCH_UP_S)
+            self._catch_up(MAX_CATCH_UP_S)  # a lag under STALL_S: the steps due in wall time
         finally:
             self._arm_timer()
+
+    def _leave_out_held_time(self) -> None:
+        """The physics clock resumes from where the physics stopped: the hold-up is not owed."""
+        emu = self.emulator
+        lag_s = (time.monotonic() - self._wall0) - (emu.now_s - self._sim0)
+        if lag_s > 0.0:
+            self._wall0 += lag_s
+            emu.stats.dropped_s += lag_s

@@ -32,7 +32,8 @@ def _status(emu: Emulator) -> None:
     console().print(
         f"t={emu.now_s:8.3f} s  q=[{q}] rad  {states}  syncs={emu.stats.syncs} "
         f"rx={emu.stats.frames_in} tx={emu.stats.frames_out} "
-        f"stalls={emu.stats.stalls} (max {emu.stats.max_gap_s * 1e3:.1f} ms)"
+        f"stalls={emu.stats.stalls} (max {emu.stats.max_gap_s * 1e3:.1f} ms"
+        + (f", {emu.stats.dropped_s * 1e3:.1f} ms left out)" if emu.stats.dropped_s else ")")
     )
 
 
