@@ -9,11 +9,12 @@ last readout, which is what the "no FEEDBACK for 3 cycles" rule counts.
 
 A delayed sample: when this SYNC's set is incomplete but the previous SYNC's set, which its own
 cycle did not get in time, is complete now (its last replies came late, in this cycle), the
-readout carries that set, `delayed`, latched one period earlier. WHY: on a loaded machine the
-chain sometimes runs a period behind for ten or twenty cycles (every reply 1.2-2 ms after its
-SYNC, bench/bench_realtime.py --bus-log, 2026-12-17); the loop then controls from a sample one
-period older instead of holding its currents (and faulting `feedback_late` after ten). Only the
-previous SYNC's set, only complete, only if unused: never two periods old, never mixed in time.
+readout carries that set, `delayed`, latched one period earlier (two, where the loop left a
+period out or skipped one: `delayed_seq` says which). WHY: on a loaded machine the chain
+sometimes runs a period behind for ten or twenty cycles (every reply 1.2-2 ms after its SYNC,
+bench/bench_realtime.py --bus-log, 2026-12-17); the loop then controls from a sample one period
+older instead of holding its currents (and faulting `feedback_late` after ten). Only the
+previous SYNC's set, only complete, only if unused: never older than two periods, never mixed.
 """
 
 from __future__ import annotations
@@ -392,7 +393,7 @@ class JointBus:
 
 
 # WHY two: after a cycle with no sample the loop leaves the next period out (ControlLoop,
-# `loop.defer_after_late_replies`); the replies that come meanwhile complete the SYNC before it.
+# `loop.defer_when_behind`); the replies that come meanwhile complete the SYNC before it.
 # Older sets are not used: a sample that old has no business steering the arm.
 MAX_DELAYED_PERIODS = 2
 

@@ -55,6 +55,7 @@ class RealtimeClock:
             self.spin_s = 0.0
         self._start = self._next = time.perf_counter()
         self.index = -1
+        self._deferred = False
 
     def wait(self) -> float:
         if self._deferred:

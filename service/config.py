@@ -110,7 +110,7 @@ class LoopSection(Strict):
         ge=1,
         le=100,
         description="consecutive cycles whose FEEDBACK came only after the window (held currents) → fault; "
-        "10 = half the modules' 20 ms watchdog (19 periods at most with defer_after_late_replies)",
+        "10 = half the modules' 20 ms watchdog; a period deferred after such a cycle counts too",
     )
     delayed_cycles_limit: int = Field(
         50,
@@ -118,7 +118,7 @@ class LoopSection(Strict):
         le=1000,
         description="consecutive cycles run on the previous SYNC's FEEDBACK → fault",
     )
-    defer_after_late_replies: StrictBool = Field(
+    defer_when_behind: StrictBool = Field(
         True,
         description="real time: after a cycle with nothing to control from (no fresh FEEDBACK set, no "
         "delayed one), the next SYNC waits a period, so a chain that fell behind catches up",

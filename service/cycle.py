@@ -40,6 +40,7 @@ class Plan:
     dt_s: float
     t_s: float
     ref: Reference
+    left_out: int = 0  # a period deferred before it (after a cycle with no sample): held currents
 
 
 @dataclass(slots=True)
@@ -79,6 +80,7 @@ class CycleCore:
         self.last_est: JointStates | None = None
         self.est_seq = -1  # SYNC seq of the FEEDBACK the estimate was last updated from
         self.prev_seq = -1  # SYNC seq of the previous cycle: periods between cycles come from it
+        self.had_sample = True  # the previous cycle had counts to control from
         self.zero = np.zeros(self.n)
         self.tau_prev = self.zero.copy()
         self.current_prev = self.zero.copy()
@@ -112,7 +114,10 @@ class CycleCore:
         ref = self.trajectory.sample(t)
         if enabled:
             ref, self.approach = through_approach(self.approach, ref, t)
-        return Plan(periods * self.period_s, t, ref)
+        # WHY from the sequence: replay must count the held period exactly as the loop did, and
+        # after a cycle with no sample a gap means the loop deferred (ControlLoop._defer_if_behind)
+        left_out = 1 if periods >= 2 and not self.had_sample else 0
+        return Plan(periods * self.period_s, t, ref, left_out)
 
     def step(
         self, readout: CycleReadout, plan: Plan, enabled: bool, violations: list[Violation]
@@ -123,9 +128,12 @@ class CycleCore:
         `violations` are the supervisor's (module reports, enable confirmation); the FEEDBACK,
         encoder and limit rules are added here. Any violation means no control step.
         """
-        violations += self.safety.feedback(readout.missing_nodes, readout.silent_nodes, readout.delayed)
+        violations += self.safety.feedback(
+            readout.missing_nodes, readout.silent_nodes, readout.delayed, plan.left_out
+        )
         est = self.last_est
         sample = readout.has_sample
+        self.had_sample = sample
         if sample:
             motor = [c for c in readout.motor_counts if c is not None]
             link = [c for c in readout.link_counts if c is not None]

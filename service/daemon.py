@@ -127,7 +127,7 @@ def loop_settings(cfg: MrmConfig, *, realtime: bool) -> LoopSettings:
         bus_guard=loop.bus_guard,
         gc_control=realtime,
         gil_switch_interval_s=loop.gil_switch_interval_s if realtime else None,
-        defer_after_late_replies=loop.defer_after_late_replies and realtime,
+        defer_when_behind=loop.defer_when_behind and realtime,
     )
 
 

@@ -70,9 +70,9 @@ class LoopSettings:
     bus_guard: str = "stop"  # another master on the bus: "stop" (ESTOP) | "warn"
     gc_control: bool = False  # real time: GC frozen and kept out of the cycle
     gil_switch_interval_s: float | None = None  # real time: hand the GIL back this fast
-    # FEEDBACK came after its window (or the cycle ran on the previous SYNC's): leave the next
+    # enabled, a cycle with nothing to control from (no fresh set, no delayed one): leave the next
     # period out, so a chain that fell behind catches up instead of queueing another SYNC
-    defer_after_late_replies: bool = False
+    defer_when_behind: bool = False
 
 
 # Lockstep with a bus of its own (no in-process pump: `--set loop.clock="lockstep"` against an
@@ -136,8 +136,8 @@ class ControlLoop:
         # (ENABLED after a disable, FAULT after a clear): not yet a sign of another master.
         self._in_flight_until = 0
         self._guard_warned_cycle = -(10**9)
-        self._deferred = False  # this cycle's period was left out before it (clock.defer)
-        self._defer_warned_cycle = -(10**9)
+        self._deferred = False  # the clock leaves the period after this cycle out (clock.defer)
+        self._defer_warned_index = -(10**9)
 
     @property
     def controller(self) -> Controller:
@@ -381,6 +381,8 @@ class ControlLoop:
     # -- one cycle ---------------------------------------------------------------------------
     def run_once(self) -> CycleSample:
         late_s = self.clock.wait()
+        left_out_s = self.period_s if self._deferred else 0.0  # the period just left out
+        self._deferred = False
         if self.bus_trouble:
             self._try_reopen()
         if self.commands is not None:
@@ -433,9 +435,9 @@ class ControlLoop:
             len(readout.missing_nodes),
             compute_s=done_s - fed_s,
             enabled=sample.enabled,
-            left_out_s=self.period_s if self._deferred else 0.0,
+            left_out_s=left_out_s,
         )
-        self._deferred = self.settings.defer_after_late_replies and self._defer_if_behind(readout)
+        self._deferred = self.settings.defer_when_behind and self._defer_if_behind(readout)
         sample.period_s, sample.compute_latency_s, sample.deadline_missed = period_s, latency_s, missed
         sample.wake_late_s, sample.compute_s = late_s, done_s - fed_s
         if sample.enabled and not readout.missing_nodes:
@@ -448,7 +450,7 @@ class ControlLoop:
         return sample
 
     def _defer_if_behind(self, readout: CycleReadout) -> bool:
-        """A cycle with no sample at all (neither fresh nor delayed): the next SYNC waits a period
+        """Enabled, a cycle with no sample at all (neither fresh nor delayed): the next SYNC waits a period
         (once a second an event says so), so a chain that fell behind catches up instead of
         queueing more work, and the replies that come meanwhile are the next cycle's delayed
         sample. A chain steadily a period late keeps its delayed samples and full rate.
@@ -457,15 +459,15 @@ class ControlLoop:
         process (it runs below the daemon), which goes silent before it is merely late; each new
         SYNC adds to its backlog (`bench/bench_realtime.py --slow-cpu`, docs/realtime.md). The
         cost: for a module that is really gone, the missing rule's 3 cycles span up to 5 periods."""
-        if readout.has_sample or not self.clock.defer():
+        if readout.has_sample or self.state is not RobotState.ENABLED or not self.clock.defer():
             return False
-        if self.cycle - self._defer_warned_cycle >= round(1.0 / self.period_s):
-            self._defer_warned_cycle = self.cycle
+        if self.clock.index - self._defer_warned_index >= round(1.0 / self.period_s):  # once a second
+            self._defer_warned_index = self.clock.index
             left_out = self.stats.deferred_periods + 1
             self._emit(
                 EventKind.WARNING,
-                f"FEEDBACK late (nodes {list(readout.missing_nodes)}): the next SYNC waits a period "
-                f"for the chain to catch up ({left_out} periods left out so far)",
+                f"no FEEDBACK to control from (nodes {list(readout.missing_nodes)} late or silent): the "
+                f"next SYNC waits a period for the chain to catch up ({left_out} periods left out so far)",
             )
         return True
 

@@ -73,8 +73,8 @@ class Safety:
     currents: it neither adds to nor clears the late count, and `delayed_cycles_limit` (50) of them
     with no fresh sample between are `feedback_late` too (a loop a period behind that long is a
     slow chain). Both counts run until a fresh sample; held and delayed cycles do not clear each
-    other's. The counts are of cycles: where the loop defers a period after a late one
-    (`loop.defer_after_late_replies`), 10 late cycles span up to 19 periods.
+    other's. The late count is of periods on held currents: a period the loop left out after a
+    cycle with no sample (`loop.defer_when_behind`) held them too, and counts.
     """
 
     def __init__(
@@ -106,11 +106,17 @@ class Safety:
         self._delayed = [0] * n
 
     def feedback(
-        self, missing_nodes: Sequence[int], silent_nodes: Sequence[int] | None = None, delayed: bool = False
+        self,
+        missing_nodes: Sequence[int],
+        silent_nodes: Sequence[int] | None = None,
+        delayed: bool = False,
+        left_out: int = 0,
     ) -> list[Violation]:
         """Count, per node, cycles in a row without FEEDBACK in the window (`missing_nodes`) and
         without any FEEDBACK at all (`silent_nodes`, default: the missing ones); a violation at
-        either limit. `delayed`: the cycle ran on the previous SYNC's set, completed late."""
+        either limit. `delayed`: the cycle ran on an earlier SYNC's set, completed late.
+        `left_out`: periods with no cycle just before this one, which held the last currents (a
+        period the loop deferred): they count as held, so the late limit stays one of periods."""
         out: list[Violation] = []
         if not missing_nodes:
             if any(self._late) or any(self._delayed):
@@ -123,8 +129,9 @@ class Safety:
                 self._late[i] = self._delayed[i] = 0
             elif delayed:
                 self._delayed[i] += 1
+                self._late[i] += left_out
             else:
-                self._late[i] += 1
+                self._late[i] += 1 + left_out
             self._silent[i] = self._silent[i] + 1 if late and lim.node in silent else 0
             if self._silent[i] == self.missing_cycles_limit:
                 out.append(
@@ -134,9 +141,10 @@ class Safety:
                 # replies keep coming, after the window (a silent node is the rule above's)
                 detail = ""
                 if self._late[i] >= self.late_cycles_limit:
-                    detail = f"no FEEDBACK in its window for {self._late[i]} cycles (replies late)"
+                    detail = f"no FEEDBACK in its window for {self._late[i]} periods (replies late)"
                 elif self._delayed[i] >= self.delayed_cycles_limit:
-                    detail = f"replies a period late in {self._delayed[i]} cycles since its last fresh sample"
+                    n = self._delayed[i]
+                    detail = f"replies late in {n} cycles since its last fresh sample (delayed samples)"
                 if detail:
                     self._late_told[i] = True
                     out.append(Violation(lim.node, Cause.FEEDBACK_LATE, detail))

@@ -212,7 +212,7 @@ def test_cycles_on_a_delayed_sample_neither_add_to_nor_clear_the_late_count() ->
     assert run("LLDDLLD") == []  # 4 held, 3 delayed: neither limit
     assert [(k, c) for k, c, _ in run("LLDLLDL")] == [(7, Cause.FEEDBACK_LATE)]  # the 5th held one
     ((k, cause, detail),) = run("DDDD")
-    assert (k, cause) == (4, Cause.FEEDBACK_LATE) and "a period late in 4 cycles" in detail
+    assert (k, cause) == (4, Cause.FEEDBACK_LATE) and "replies late in 4 cycles" in detail
     assert run("DDDFDDD") == []  # a fresh sample clears both
     assert [(k, c) for k, c, _ in run("DSSS")] == [(4, Cause.FEEDBACK_MISSING)]
 
@@ -526,3 +526,15 @@ def test_sigterm_disables_on_the_wire_and_exits_0(hub: HubThread) -> None:
         if proc.poll() is None:
             proc.kill()
         th.join(10)
+
+
+def test_a_period_left_out_counts_as_held_for_the_late_rule() -> None:
+    """The loop deferred a period after a cycle with no sample: its currents were held through it.
+    So the late limit stays one of periods on held currents, whatever delayed cycles come between
+    (held, left out, delayed, held, left out, ... would otherwise run 19 cycles, 28 periods)."""
+    lim = JointLimits("j", 1, 1.0, -1.0, 1.0, 1.0)
+    safety = Safety([lim], missing_cycles_limit=3, period_s=1e-3, late_cycles_limit=5)
+    assert safety.feedback([1], [], left_out=1) == []  # held, after a period left out: 2
+    assert safety.feedback([1], [], delayed=True, left_out=1) == []  # delayed: only the left-out one, 3
+    (v,) = safety.feedback([1], [], left_out=1)  # 5 periods on held currents
+    assert v.cause is Cause.FEEDBACK_LATE and "5 periods" in v.detail

@@ -267,17 +267,26 @@ def test_the_daemon_drives_the_two_process_chain(tmp_path: Path) -> None:
 
 
 @pytest.mark.wall_time
-def test_a_hold_up_with_no_sync_waiting_is_left_out_of_the_physics_not_caught_up(hosted: Hosted) -> None:
+def test_a_short_hold_up_with_no_sync_waiting_is_left_out_a_long_one_is_caught_up(hosted: Hosted) -> None:
     """The whole chain frozen at once (one CPU): no SYNC waited in the socket to carry the physics
     through the hold-up. Caught up afterwards, the frozen time came between two SYNCs the host put
     a period apart, and the next FEEDBACK showed it as one period's motion (velocity faults of a
-    joint at 0.1 rad/s). It is left out: the physics clock resumes where it stopped."""
+    joint at 0.1 rad/s): shorter than the modules' 20 ms watchdog, it is left out. As long as the
+    watchdog, it is caught up: a host silent that long must trip it, as on hardware."""
     emu = hosted.emulator
     wait_until(lambda: emu.now_s > 0.2, 10, "the emulator stepping in wall time")
     physics0_s, wall0_s = emu.now_s, time.monotonic()
-    hosted.loop.call_soon_threadsafe(time.sleep, 0.06)  # the hold-up, in the hub's thread
-    wait_until(lambda: emu.stats.stalls >= 1 and emu.stats.dropped_s > 0.0, 10, "the hold-up seen")
+    hosted.loop.call_soon_threadsafe(time.sleep, 0.012)  # the hold-up, in the hub's thread
+    wait_until(lambda: emu.stats.dropped_s > 0.0, 10, "the hold-up left out")
     wait_until(lambda: time.monotonic() > wall0_s + 0.2, 1, "0.2 s of wall time")
     lagging_s = (time.monotonic() - wall0_s) - (emu.now_s - physics0_s)
-    assert emu.stats.dropped_s >= 0.05  # the 60 ms, less what the timer stepped before it fired
-    assert lagging_s == pytest.approx(emu.stats.dropped_s, abs=0.005)  # left out, never caught up
+    dropped_s = emu.stats.dropped_s
+    assert 0.007 <= dropped_s < emu.watchdog_s  # the 12 ms, less what the timer stepped before it
+    assert lagging_s == pytest.approx(dropped_s, abs=0.005)  # left out, never caught up
+    stalls = emu.stats.stalls
+    hosted.loop.call_soon_threadsafe(time.sleep, 0.06)
+    wait_until(lambda: emu.stats.stalls > stalls, 10, "the long hold-up seen")
+    wait_until(lambda: time.monotonic() > wall0_s + 0.5, 1, "0.5 s of wall time")
+    lagging_s = (time.monotonic() - wall0_s) - (emu.now_s - physics0_s)
+    assert emu.stats.dropped_s - dropped_s < 0.01  # the 60 ms are not left out (a late tick may add a ms)
+    assert lagging_s == pytest.approx(emu.stats.dropped_s, abs=0.005)  # ... they are caught up

@@ -227,7 +227,7 @@ class _HandBus:
         self.host.shutdown()
 
 
-def test_a_set_completed_late_is_the_next_cycles_delayed_sample_once_and_only_one_period_old() -> None:
+def test_a_set_completed_late_is_the_next_cycles_delayed_sample_once_and_never_mixed() -> None:
     hb = _HandBus()
     try:
         r = hb.cycle([], [(1, 1, 10)])  # node 2 late: no earlier set to fall back on

@@ -351,7 +351,7 @@ class _Deferring(LockstepClock):
 def _deferring(sim: Sim) -> _Deferring:
     clock = _Deferring(sim.loop.period_s)
     sim.loop.clock = clock
-    sim.loop.settings = dataclasses.replace(sim.loop.settings, defer_after_late_replies=True)
+    sim.loop.settings = dataclasses.replace(sim.loop.settings, defer_when_behind=True)
     return clock
 
 
@@ -362,8 +362,10 @@ def test_a_cycle_without_a_sample_defers_the_next_sync_a_delayed_one_does_not() 
     sink = RecordingSink(500, 2)
     with lockstep_sim(sink=sink) as sim:
         clock = _deferring(sim)
+        sim.loop.request_enable()
         for _ in range(20):
             sim.loop.run_once()
+        assert sim.loop.state is RobotState.ENABLED
         assert clock.asked == []  # fresh replies: nothing deferred
         late_from = clock.index + 1
         late = Fault("delay_feedback", 2, sim.emulator.now_s, delay_s=1.5e-3, duration_s=0.02)
@@ -375,7 +377,6 @@ def test_a_cycle_without_a_sample_defers_the_next_sync_a_delayed_one_does_not() 
         assert sim.loop.bus.counters.delayed_samples >= 18
         told = [m for k, m, _ in sink.events if k == "warning" and "waits a period" in m]
         assert len(told) == 1 and "nodes [2]" in told[0]
-        sim.loop.request_enable()
         for _ in range(5):
             sim.loop.run_once()
         assert sim.loop.state is RobotState.ENABLED
@@ -385,17 +386,18 @@ def test_a_cycle_without_a_sample_defers_the_next_sync_a_delayed_one_does_not() 
             sim.loop.run_once()
             assert sim.loop.state is expected
     assert "feedback_missing" in sim.loop.fault_cause
-    assert clock.asked[1:] == [silent_from, silent_from + 1, silent_from + 2]  # silent: deferred too
+    # silent: deferred too, until the 3rd cycle faults (a robot not enabled defers nothing)
+    assert clock.asked[1:] == [silent_from, silent_from + 1]
 
 
 def test_deferral_is_the_real_time_loops_and_can_be_turned_off() -> None:
     from service.daemon import loop_settings
 
     cfg = load_config(CFG)
-    assert loop_settings(cfg, realtime=True).defer_after_late_replies
-    assert not loop_settings(cfg, realtime=False).defer_after_late_replies  # lockstep cannot fall behind
-    off = load_config(CFG, ["loop.defer_after_late_replies=false"])
-    assert not loop_settings(off, realtime=True).defer_after_late_replies
+    assert loop_settings(cfg, realtime=True).defer_when_behind
+    assert not loop_settings(cfg, realtime=False).defer_when_behind  # lockstep cannot fall behind
+    off = load_config(CFG, ["loop.defer_when_behind=false"])
+    assert not loop_settings(off, realtime=True).defer_when_behind
 
 
 def test_a_deferred_period_is_left_out_and_shows_in_the_sequence() -> None:
