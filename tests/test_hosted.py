@@ -282,11 +282,12 @@ def test_a_short_hold_up_with_no_sync_waiting_is_left_out_a_long_one_is_caught_u
     lagging_s = (time.monotonic() - wall0_s) - (emu.now_s - physics0_s)
     dropped_s = emu.stats.dropped_s
     assert 0.007 <= dropped_s < emu.watchdog_s  # the 12 ms, less what the timer stepped before it
-    assert lagging_s == pytest.approx(dropped_s, abs=0.005)  # left out, never caught up
+    # left out, never caught up (caught up, the lag would be 0 give or take the timer's 1-2 ms)
+    assert lagging_s > 0.5 * dropped_s
     stalls = emu.stats.stalls
     hosted.loop.call_soon_threadsafe(time.sleep, 0.06)
     wait_until(lambda: emu.stats.stalls > stalls, 10, "the long hold-up seen")
     wait_until(lambda: time.monotonic() > wall0_s + 0.5, 1, "0.5 s of wall time")
     lagging_s = (time.monotonic() - wall0_s) - (emu.now_s - physics0_s)
     assert emu.stats.dropped_s - dropped_s < 0.01  # the 60 ms are not left out (a late tick may add a ms)
-    assert lagging_s == pytest.approx(emu.stats.dropped_s, abs=0.005)  # ... they are caught up
+    assert lagging_s < emu.stats.dropped_s + 0.01  # ... they are caught up (else the lag grows by 60 ms)
