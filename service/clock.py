@@ -92,10 +92,10 @@ class RealtimeClock:
         self._skip_to(time.perf_counter())
 
     def defer(self) -> bool:
-        """WHY: a chain that fell behind (its replies late: its modules' process slowed down or was
-        held up, and every SYNC queued more work behind the last) catches up in a period with no
-        new SYNC, instead of faulting on `late_cycles_limit`. The period left out shows in the
-        sequence, as a skipped one does."""
+        """WHY: a chain that fell behind (no FEEDBACK to control from: its modules' process slowed
+        down or was held up, and every SYNC queued more work behind the last) catches up in a
+        period with no new SYNC (ControlLoop._defer_if_behind asks). The period left out shows in
+        the sequence, as a skipped one does."""
         if not self._deferred:
             self._deferred = True
             self.deferred_periods += 1
