@@ -6,21 +6,25 @@ from the config); before the daemon starts, the floor: the daemon's own clock on
 its priority, beside the other processes already running (`mrm-hil doctor --floor-only`).
 Optional: a storm of random frames from another process (`--storm-hz`), status queries from a
 viewer (`--status-hz`), a CPU that slows down on purpose (`--slow-cpu 0.65`: the pinned chain's
-CPU loses that share of each ms for 30 ms every 1.5 s). Prints each run and whether the issue's
-goals hold over all runs.
+CPU loses that share of each ms for 30 ms every 1.5 s), the whole chain frozen at once
+(`--freeze-ms 50`: SIGSTOP, every 5 s, as the hypervisor froze this VM in noisy hours). Prints
+each run and whether the issue's goals hold over all runs.
 
 Usage: python bench/bench_realtime.py [--runs 10] [--seconds 60] [--storm-hz 10000] [--status-hz 100]
-                                     [--slow-cpu DUTY] [--stall-watch] [--sched-trace]
+                                     [--slow-cpu DUTY] [--freeze-ms MS [--freeze-every S]]
+                                     [--stall-watch] [--sched-trace]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import random
+import signal
 import subprocess
 import sys
 import time
@@ -150,6 +154,47 @@ def slow_cpu(cpu: int, duty: float, burst_s: float, every_s: float, seconds: flo
     print(f"slow CPU {cpu}: {bursts} bursts of {burst_s * 1e3:g} ms at {duty:.0%}", flush=True)
 
 
+def descendants(pids: list[int]) -> list[int]:
+    """`pids` and every process below them (the daemon's telemetry publisher, say)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # gone meanwhile
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    found, todo = [], list(pids)
+    while todo:
+        pid = todo.pop()
+        found.append(pid)
+        todo += children.get(pid, [])
+    return found
+
+
+def freeze_chain(pids: list[int], freeze_s: float, every_s: float, seconds: float) -> None:
+    """The whole chain frozen at once, as when the hypervisor does not run this VM (the noisy
+    hours' 53 ms freezes, docs/realtime.md): every `every_s`, SIGSTOP to each process of the
+    chain and its children, SIGCONT `freeze_s` later. Above the chain's priorities where allowed,
+    so the freezes start and end on time."""
+    with contextlib.suppress(PermissionError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(95))
+    end_s, n, longest_s = time.monotonic() + seconds, 0, 0.0
+    while time.monotonic() + every_s < end_s:
+        time.sleep(every_s)
+        group = descendants(pids)
+        t0 = time.perf_counter()
+        for pid in group:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGSTOP)
+        time.sleep(freeze_s)
+        for pid in group:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+        longest_s = max(longest_s, time.perf_counter() - t0)
+        n += 1
+    print(f"freeze: {n} × {freeze_s * 1e3:g} ms of the chain (longest {longest_s * 1e3:.1f} ms)", flush=True)
+
+
 def one_run(i: int, args: argparse.Namespace) -> Run:
     chain = Chain(OUT / f"run-{i:02d}", list(args.overrides))
     helpers: list[subprocess.Popen[str]] = []
@@ -186,6 +231,10 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
                 )
             )
         pids = {p.name: p.popen.pid for p in chain.procs}
+        if args.freeze_ms > 0:
+            frozen = ",".join(str(pid) for pid in pids.values())
+            freeze = [frozen, str(args.freeze_ms / 1e3), str(args.freeze_every), str(args.seconds)]
+            helpers.append(subprocess.Popen([*me, "--freeze-child", *freeze], text=True))
         with (
             StealWatch() as steal,
             CpuWatch(pids) as cpu,
@@ -338,6 +387,16 @@ def main() -> None:
         metavar="DUTY",
         help="every 1.5 s for 30 ms, a FIFO-90 loop on the last CPU takes DUTY of each ms (root)",
     )
+    ap.add_argument(
+        "--freeze-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="every --freeze-every s, the whole chain (every process and its children) is stopped "
+        "for MS ms at once: a VM the hypervisor did not run",
+    )
+    ap.add_argument("--freeze-every", type=float, default=5.0, metavar="S")
+    ap.add_argument("--freeze-child", nargs=4, help=argparse.SUPPRESS)
     ap.add_argument("--slow-cpu-child", nargs=5, help=argparse.SUPPRESS)
     ap.add_argument("--storm-child", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--status-child", nargs=3, help=argparse.SUPPRESS)
@@ -347,6 +406,10 @@ def main() -> None:
         c = args.slow_cpu_child
         slow_cpu(int(c[0]), float(c[1]), float(c[2]), float(c[3]), float(c[4]))
         return
+    if args.freeze_child:
+        c = args.freeze_child
+        freeze_chain([int(p) for p in c[0].split(",")], float(c[1]), float(c[2]), float(c[3]))
+        return
     if args.storm_child:
         storm(int(args.storm_child[0]), float(args.storm_child[1]), float(args.storm_child[2]))
         return
@@ -355,6 +418,7 @@ def main() -> None:
         return
     extra = f", storm {args.storm_hz:g} Hz" if args.storm_hz else ""
     extra += f", slow CPU {args.slow_cpu:.0%}" if args.slow_cpu else ""
+    extra += f", chain frozen {args.freeze_ms:g} ms every {args.freeze_every:g} s" if args.freeze_ms else ""
     extra += f", status queries {args.status_hz:g}/s" if args.status_hz else ""
     chain = "emulate --serve-bus" if args.serve_bus else "bus + emulate --time wall"
     print(f"{args.runs} × {args.seconds:g} s: {chain} + dashboard --save + run --telemetry{extra}")
