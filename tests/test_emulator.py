@@ -286,6 +286,76 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
             assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
 
 
+def test_a_freeze_of_the_whole_chain_is_left_out_and_a_silent_host_still_trips_the_watchdogs() -> None:
+    """The emulator and its host frozen together 60 ms (the hypervisor did not run the VM): the
+    bus carries nothing meanwhile, then the host commands on. Caught up, the modules ran 60 ms
+    without a command and tripped their 20 ms watchdogs (`bench_realtime.py --freeze-ms 30`, every
+    time): left out, they take every command. When the host then falls silent for real, they
+    trip 20 ms of their time after its last command, as before."""
+    cfg = _cfg('emulator.time_source="wall"')
+    emu_bus = open_bus(BusConfig("virtual", "emu-freeze-test"))
+    host = can.Bus(
+        interface="virtual", channel="emu-freeze-test", preserve_timestamps=True, ignore_config=True
+    )
+    emu = make_emulator(cfg, emu_bus)
+    frozen, resume, stop = threading.Event(), threading.Event(), threading.Event()
+    freeze_epoch_s: list[float] = []
+
+    def put(frame: tuple[int, bytes], at_s: float) -> None:
+        arbitration_id, data = frame
+        host.send(can.Message(timestamp=at_s, arbitration_id=arbitration_id, data=data, is_extended_id=False))
+
+    emu.boot()
+    advance = emu._advance
+
+    def advance_then_freeze(duration_s: float) -> None:  # the freeze, inside the emulator's own thread
+        advance(duration_s)
+        if not freeze_epoch_s and all(t.last_applied_seq == 1 for t in emu.twins):
+            freeze_epoch_s.append(time.time())
+            frozen.set()
+            resume.wait(10)
+
+    emu._advance = advance_then_freeze  # type: ignore[method-assign]
+    now = time.time()
+    put(encode_nmt(NmtCommand.ENABLE), now)
+    put(encode_sync(1), now)
+    for m in emu.modules:
+        put(encode_current_cmd(m.node, 0.1, 1), now)
+    put(encode_sync(2), now)
+    th = threading.Thread(target=emu.run, args=(stop,), daemon=True)
+    th.start()
+    commands = 30
+    try:
+        assert frozen.wait(10), "the modules never took their first command"
+        t0 = freeze_epoch_s[0] + 0.060  # the host's first frame after the freeze
+        for seq in range(2, commands + 1):  # sent after the freeze, before this process reads them
+            at_s = t0 + (seq - 2) * 1e-3
+            for m in emu.modules:
+                put(encode_current_cmd(m.node, 0.1, seq), at_s)
+            put(encode_sync(seq + 1), at_s + 1e-3 - 1e-5)
+        while time.time() < t0 + commands * 1e-3:  # the process resumes once they are all sent
+            time.sleep(0.005)
+        resume.set()
+        deadline = time.monotonic() + 10
+        while not all(t.state is ModuleState.FAULT for t in emu.twins) and time.monotonic() < deadline:
+            time.sleep(0.005)  # polling the twins with a deadline: the host is silent from now on
+    finally:
+        resume.set()
+        stop.set()
+        th.join(10)
+        emu.arm.close()
+        emu_bus.shutdown()
+        host.shutdown()
+    for twin in emu.twins:
+        assert twin.last_applied_seq == commands, f"node {twin.node} stopped at seq {twin.last_applied_seq}"
+    assert 0.055 <= emu.stats.dropped_s <= 0.065 + 0.01  # the freeze (and the odd ms of this machine's)
+    trips = [tr for tr in emu.transitions if tr.new is ModuleState.FAULT]
+    assert {tr.node for tr in trips} == {m.node for m in emu.modules}, emu.transitions
+    for tr in trips:  # after the last command, 20 ms of the modules' time
+        assert tr.faults & FaultFlag.WATCHDOG
+        assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
+
+
 def test_a_late_sync_is_answered_with_its_own_sequence() -> None:
     """Firmware answers every SYNC, however late it read it; the reply carries that SYNC's seq
     (protocol v2), so a host that has moved on counts it stale instead of taking it for a later

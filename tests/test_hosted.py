@@ -267,27 +267,35 @@ def test_the_daemon_drives_the_two_process_chain(tmp_path: Path) -> None:
 
 
 @pytest.mark.wall_time
-def test_a_short_hold_up_with_no_sync_waiting_is_left_out_a_long_one_is_caught_up(hosted: Hosted) -> None:
-    """The whole chain frozen at once (one CPU): no SYNC waited in the socket to carry the physics
-    through the hold-up. Caught up afterwards, the frozen time came between two SYNCs the host put
-    a period apart, and the next FEEDBACK showed it as one period's motion (velocity faults of a
-    joint at 0.1 rad/s): shorter than the modules' 20 ms watchdog, it is left out. As long as the
-    watchdog, it is caught up: a host silent that long must trip it, as on hardware."""
+def test_a_hold_up_with_no_sync_waiting_is_left_out_once_per_watchdog_period(hosted: Hosted) -> None:
+    """The whole chain frozen at once: no SYNC waited in the socket to carry the physics through
+    the hold-up. Caught up afterwards, the frozen time came between two SYNCs the host put a
+    period apart (velocity faults of a joint at 0.1 rad/s) or, longer than the modules' 20 ms
+    watchdog, tripped it: it is left out, however long (HoldUps). A second hold-up less than a
+    watchdog period of physics after one left out is caught up, so a host silent that long trips
+    the watchdogs however often this process is held up."""
     emu = hosted.emulator
     wait_until(lambda: emu.now_s > 0.2, 10, "the emulator stepping in wall time")
-    physics0_s, wall0_s = emu.now_s, time.monotonic()
-    hosted.loop.call_soon_threadsafe(time.sleep, 0.012)  # the hold-up, in the hub's thread
-    wait_until(lambda: emu.stats.dropped_s > 0.0, 10, "the hold-up left out")
+
+    def lag_s() -> float:
+        return (time.monotonic() - wall0_s) - (emu.now_s - physics0_s)
+
+    physics0_s, wall0_s, before_s = emu.now_s, time.monotonic(), emu.stats.dropped_s  # start-up's
+    hosted.loop.call_soon_threadsafe(time.sleep, 0.06)  # the hold-up, in the hub's thread
+    wait_until(lambda: emu.stats.dropped_s > before_s, 10, "the hold-up left out")
     wait_until(lambda: time.monotonic() > wall0_s + 0.2, 1, "0.2 s of wall time")
-    lagging_s = (time.monotonic() - wall0_s) - (emu.now_s - physics0_s)
-    dropped_s = emu.stats.dropped_s
-    assert 0.007 <= dropped_s < emu.watchdog_s  # the 12 ms, less what the timer stepped before it
-    # left out, never caught up (caught up, the lag would be 0 give or take the timer's 1-2 ms)
-    assert lagging_s > 0.5 * dropped_s
+    dropped_s = emu.stats.dropped_s - before_s
+    assert 0.05 <= dropped_s < 0.07  # the 60 ms, less what the timer stepped before it
+    assert lag_s() > 0.9 * dropped_s  # left out, never caught up (else 0, give or take a ms)
+
+    def twice() -> None:  # held, the timer steps a few ms, held again
+        time.sleep(0.03)
+        hosted.loop.call_later(0.004, time.sleep, 0.03)
+
     stalls = emu.stats.stalls
-    hosted.loop.call_soon_threadsafe(time.sleep, 0.06)
-    wait_until(lambda: emu.stats.stalls > stalls, 10, "the long hold-up seen")
+    hosted.loop.call_soon_threadsafe(twice)
+    wait_until(lambda: emu.stats.stalls >= stalls + 2, 10, "both hold-ups seen")
     wait_until(lambda: time.monotonic() > wall0_s + 0.5, 1, "0.5 s of wall time")
-    lagging_s = (time.monotonic() - wall0_s) - (emu.now_s - physics0_s)
-    assert emu.stats.dropped_s - dropped_s < 0.01  # the 60 ms are not left out (a late tick may add a ms)
-    assert lagging_s < emu.stats.dropped_s + 0.01  # ... they are caught up (else the lag grows by 60 ms)
+    dropped_twice_s = emu.stats.dropped_s - before_s
+    assert 0.02 <= dropped_twice_s - dropped_s < 0.04  # the first left out, the second not ...
+    assert lag_s() < dropped_twice_s + 0.01  # ... it was caught up (else the lag grows by 30 ms)

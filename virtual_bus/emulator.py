@@ -6,8 +6,9 @@ Two time sources:
   Deterministic and as fast as the CPU allows.
 - `wall`: physics follows the monotonic clock; a frame acts when the bus carried it (its age
   from its timestamp, `FrameAge`), so a stall of this process delays the replies but not the
-  commands' effect. A reply that leaves late carries its SYNC's sequence (protocol v2), so the
-  host counts it as stale instead of taking it for a later cycle's sample.
+  commands' effect; time it was held up with nothing on the bus is left out (`HoldUps`). A
+  reply that leaves late carries its SYNC's sequence (protocol v2), so the host counts it as
+  stale instead of taking it for a later cycle's sample.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from virtual_bus.arm import Arm, ArmState
 from virtual_bus.device import FirmwareTwin
 from virtual_bus.faults import FaultInjector
 from virtual_bus.frame_age import FrameAge
+from virtual_bus.hold_up import HoldUps
 
 STALL_S = 0.002  # a gap in the wall-time serve loop this long can cost the host its FEEDBACK
 
@@ -71,7 +73,7 @@ class EmulatorStats:
     send_errors: int = 0
     stalls: int = 0  # wall time: iterations of the serve loop more than STALL_S apart (this process held up)
     max_gap_s: float = 0.0  # the longest such gap
-    dropped_s: float = 0.0  # hosted: physics time left out after hold-ups instead of caught up
+    dropped_s: float = 0.0  # wall time: time this process was held up, left out of the physics (HoldUps)
 
 
 class _JointPort:
@@ -148,6 +150,7 @@ class Emulator:
         ]
         self._states = [t.state for t in self.twins]
         self._frame_age = FrameAge()
+        self.hold_ups = HoldUps(self.watchdog_s)
 
     def accepted_ids(self) -> frozenset[int]:
         """The 11-bit IDs these modules' CAN controllers let through: NMT, SYNC, each one's CURRENT_CMD."""
@@ -328,6 +331,7 @@ class Emulator:
                 if now - last > STALL_S:  # the loop never waits longer than a step: we were held up
                     self.stats.stalls += 1
                     self.stats.max_gap_s = max(self.stats.max_gap_s, now - last)
+                    self.hold_ups.held(last, now)
                 last = now
                 # Wait for a frame until the next physics step is due, so the physics is never a
                 # whole step behind when a SYNC arrives: the reply then needs no catch-up first.
@@ -356,6 +360,8 @@ class Emulator:
                     if on_bus is not None:
                         on_bus(f"lost: {exc}")
                 until = time.monotonic()
+                if until - max(due, now) > STALL_S:  # held up in the wait (the next top counts it)
+                    self.hold_ups.held(max(due, now), until)
                 bus_s = None if msg is None else self.bus_time_s(msg)
                 if bus_s is not None:
                     # A frame acts at the time the bus carried it, not when this process got
@@ -364,7 +370,12 @@ class Emulator:
                     # command took effect. Never ahead of now; a frame older than the physics
                     # (or with no timestamp) acts at once.
                     until = min(until, bus_s)
-                self.catch_up((until - wall0) - (self.now_s - sim0))
+                physics_wall_s = wall0 + (self.now_s - sim0)
+                # time held up with nothing on the bus (up to this frame, or now): not lived
+                left_out_s = self.hold_ups.left_out(self.now_s, physics_wall_s, until)
+                wall0 += left_out_s
+                self.stats.dropped_s += left_out_s
+                self.catch_up(until - physics_wall_s - left_out_s)
             else:
                 msg = self.bus.recv(timeout=0.1)
             if msg is not None:

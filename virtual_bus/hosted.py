@@ -34,14 +34,13 @@ class HostedEmulator:
     host did send, and trip their watchdogs on this process's stall (the three-process chain
     knows each frame's time from the hub's timestamp; here the hub stalled with us).
 
-    What is still owed then, shorter than the modules' watchdog, is left out of the physics, not
-    caught up (`stats.dropped_s`). Caught up, it came between two SYNCs that their sequence put
-    a period apart: the next FEEDBACK showed up to 10 ms of motion as one period's, a velocity
-    fault of a joint moving at 0.1 rad/s (docs/realtime.md, ninth round). Left out, the modules'
-    latches stay as far apart as the host's SYNCs say, or closer (never a faster joint than the
-    real one), and the process owes no physics on the CPU the host needs. Real modules would have
-    ridden such a gap out on their last command. A gap as long as their watchdog is caught up:
-    a host silent that long must trip it, as on hardware.
+    What is still owed then is left out of the physics, not caught up (`HoldUps`: the modules did
+    not live the time this process did not run; `stats.dropped_s`). Caught up, it came between two
+    SYNCs that their sequence put a period apart: the next FEEDBACK showed up to 10 ms of motion as
+    one period's (a velocity fault of a joint moving at 0.1 rad/s, docs/realtime.md, ninth round),
+    and a freeze of the whole chain longer than the modules' watchdog tripped it. Left out, the
+    modules' latches stay as far apart as the host's SYNCs say, or closer (never a faster joint
+    than the real one), and the process owes no physics on the CPU the host needs.
     """
 
     def __init__(self, hub: Hub, emulator: Emulator) -> None:
@@ -54,7 +53,7 @@ class HostedEmulator:
         self._look_ahead_due = False
         self._deferred = False  # a held-up timer let the socket be read before catching up
         self._in_hold_up = False
-        self._owed = False  # a hold-up as long as the modules' watchdog is being caught up
+        self._catching_up = False  # a hold-up not left out is being caught up: to the end
         # the modules' acceptance filter, as `mrm-hil emulate` sets it on its bus (11-bit IDs)
         self._accepted = emulator.accepted_ids()
         emulator.bus = self  # type: ignore[assignment]  # its sends come back here
@@ -120,7 +119,7 @@ class HostedEmulator:
         if late_s > STALL_S:  # it waited in the socket: it acts from where the physics stopped
             self._held_up(late_s)
         else:
-            self._in_hold_up = self._owed = False
+            self._in_hold_up = self._catching_up = False
             self._catch_up()
         self.emulator.handle(msg)
         if is_sync(msg):
@@ -165,7 +164,7 @@ class HostedEmulator:
                 return
             self._leave_out_held_time()
         else:
-            self._in_hold_up = self._owed = False
+            self._in_hold_up = self._catching_up = False
         self._deferred = False
         try:
             self._catch_up(MAX_CATCH_UP_S)  # a lag under STALL_S: the steps due in wall time
@@ -173,16 +172,14 @@ class HostedEmulator:
             self._arm_timer()
 
     def _leave_out_held_time(self) -> None:
-        """The physics clock resumes from where the physics stopped: a hold-up the modules' own
-        watchdog would ride out is not owed. A longer one, with no SYNC waiting to carry the
-        physics through it, is time real modules would have spent without a command: it is caught
-        up as before, and their watchdogs trip if the host was silent that long."""
-        if self._owed:
-            return  # a long hold-up being caught up: to the end
+        """The physics clock resumes from where the physics stopped; it catches up instead when
+        the last hold-up left out is less than a watchdog period of physics ago (`HoldUps`), and
+        then to the end: the physics its catching up passes must not make the rest a new one."""
+        if self._catching_up:
+            return
         emu = self.emulator
         lag_s = (time.monotonic() - self._wall0) - (emu.now_s - self._sim0)
-        if lag_s >= emu.watchdog_s:
-            self._owed = True
-        elif lag_s > 0.0:
-            self._wall0 += lag_s
-            emu.stats.dropped_s += lag_s
+        left_out_s = emu.hold_ups.leave_out(emu.now_s, lag_s)
+        self._wall0 += left_out_s
+        emu.stats.dropped_s += left_out_s
+        self._catching_up = lag_s > 0.0 and not left_out_s
