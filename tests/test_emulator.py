@@ -286,16 +286,21 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
             assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
 
 
-def test_a_freeze_of_the_whole_chain_is_left_out_and_a_silent_host_still_trips_the_watchdogs() -> None:
+@pytest.mark.wall_time
+@pytest.mark.parametrize("frozen_in", ["wait", "work"])
+def test_a_freeze_of_the_whole_chain_is_left_out_and_a_silent_host_still_trips_the_watchdogs(
+    frozen_in: str,
+) -> None:
     """The emulator and its host frozen together 60 ms (the hypervisor did not run the VM): the
     bus carries nothing meanwhile, then the host commands on. Caught up, the modules ran 60 ms
     without a command and tripped their 20 ms watchdogs (`bench_realtime.py --freeze-ms 30`, every
     time): left out, they take every command. When the host then falls silent for real, they
-    trip 20 ms of their time after its last command, as before."""
+    trip 20 ms of their time after its last command, as before. Frozen in the wait for a frame
+    (where the serve loop spends most of its time) or in its work (a physics step)."""
     cfg = _cfg('emulator.time_source="wall"')
-    emu_bus = open_bus(BusConfig("virtual", "emu-freeze-test"))
+    emu_bus = open_bus(BusConfig("virtual", f"emu-freeze-{frozen_in}"))
     host = can.Bus(
-        interface="virtual", channel="emu-freeze-test", preserve_timestamps=True, ignore_config=True
+        interface="virtual", channel=f"emu-freeze-{frozen_in}", preserve_timestamps=True, ignore_config=True
     )
     emu = make_emulator(cfg, emu_bus)
     frozen, resume, stop = threading.Event(), threading.Event(), threading.Event()
@@ -305,17 +310,29 @@ def test_a_freeze_of_the_whole_chain_is_left_out_and_a_silent_host_still_trips_t
         arbitration_id, data = frame
         host.send(can.Message(timestamp=at_s, arbitration_id=arbitration_id, data=data, is_extended_id=False))
 
-    emu.boot()
-    advance = emu._advance
-
-    def advance_then_freeze(duration_s: float) -> None:  # the freeze, inside the emulator's own thread
-        advance(duration_s)
+    def freeze_once_enabled() -> None:  # in the emulator's own thread
         if not freeze_epoch_s and all(t.last_applied_seq == 1 for t in emu.twins):
             freeze_epoch_s.append(time.time())
             frozen.set()
             resume.wait(10)
 
-    emu._advance = advance_then_freeze  # type: ignore[method-assign]
+    emu.boot()
+    if frozen_in == "work":
+        advance = emu._advance
+
+        def advance_then_freeze(duration_s: float) -> None:
+            advance(duration_s)
+            freeze_once_enabled()
+
+        emu._advance = advance_then_freeze  # type: ignore[method-assign]
+    else:
+        recv = emu_bus.recv
+
+        def freeze_then_recv(timeout: float | None = None) -> can.Message | None:
+            freeze_once_enabled()
+            return recv(timeout)
+
+        emu_bus.recv = freeze_then_recv  # type: ignore[method-assign]
     now = time.time()
     put(encode_nmt(NmtCommand.ENABLE), now)
     put(encode_sync(1), now)
@@ -348,10 +365,57 @@ def test_a_freeze_of_the_whole_chain_is_left_out_and_a_silent_host_still_trips_t
         host.shutdown()
     for twin in emu.twins:
         assert twin.last_applied_seq == commands, f"node {twin.node} stopped at seq {twin.last_applied_seq}"
-    assert 0.055 <= emu.stats.dropped_s <= 0.065 + 0.01  # the freeze (and the odd ms of this machine's)
+    assert 0.055 <= emu.stats.dropped_s <= 0.060 + 0.03  # the freeze (and the odd hold-up of this machine's)
     trips = [tr for tr in emu.transitions if tr.new is ModuleState.FAULT]
     assert {tr.node for tr in trips} == {m.node for m in emu.modules}, emu.transitions
     for tr in trips:  # after the last command, 20 ms of the modules' time
+        assert tr.faults & FaultFlag.WATCHDOG
+        assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
+
+
+@pytest.mark.wall_time
+def test_an_emulator_held_up_at_every_wake_up_still_trips_the_watchdogs_of_a_silent_host() -> None:
+    """Every wait of the serve loop 5 ms late (a starved process) and the host silent after its
+    first command: both modules still trip, 20 ms of their time after the command, and the
+    process lives at least as much time as it leaves out (HoldUps' guard: without it, 0.42 s were
+    left out against 0.02 s lived)."""
+    cfg = _cfg('emulator.time_source="wall"')
+    emu_bus = open_bus(BusConfig("virtual", "emu-starved-test"))
+    host = open_bus(BusConfig("virtual", "emu-starved-test"))
+    emu = make_emulator(cfg, emu_bus)
+    recv = emu_bus.recv
+
+    def late_recv(timeout: float | None = None) -> can.Message | None:
+        time.sleep(0.005)  # the stimulus: this process held up at every wake-up
+        return recv(timeout)
+
+    emu_bus.recv = late_recv  # type: ignore[method-assign]
+    emu.boot()
+    physics0_s = emu.now_s
+    for frame in (
+        encode_nmt(NmtCommand.ENABLE),
+        encode_sync(1),
+        *(encode_current_cmd(m.node, 0.1, 1) for m in emu.modules),
+        encode_sync(2),
+    ):
+        host.send(can.Message(arbitration_id=frame[0], data=frame[1], is_extended_id=False))
+    stop = threading.Event()
+    th = threading.Thread(target=emu.run, args=(stop,), daemon=True)
+    th.start()
+    try:
+        deadline = time.monotonic() + 10
+        while not all(t.state is ModuleState.FAULT for t in emu.twins) and time.monotonic() < deadline:
+            time.sleep(0.01)  # polling the twins with a deadline
+    finally:
+        stop.set()
+        th.join(10)
+        emu.arm.close()
+        emu_bus.shutdown()
+        host.shutdown()
+    assert 0.0 < emu.stats.dropped_s <= (emu.now_s - physics0_s) + emu.watchdog_s  # the guard
+    trips = [tr for tr in emu.transitions if tr.new is ModuleState.FAULT]
+    assert {tr.node for tr in trips} == {m.node for m in emu.modules}, emu.transitions
+    for tr in trips:
         assert tr.faults & FaultFlag.WATCHDOG
         assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
 

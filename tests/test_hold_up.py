@@ -33,19 +33,36 @@ def test_frames_the_bus_carried_during_the_hold_up_act_at_their_times() -> None:
     h = HoldUps(WATCHDOG_S)
     h.held(10.000, 10.070)
     assert h.left_out(5.0, from_s=10.000, to_s=10.002) == pytest.approx(0.002)
-    assert h.left_out(5.001, from_s=10.002, to_s=10.003) == 0.0
+    assert h.left_out(5.01, from_s=10.002, to_s=10.003) == 0.0  # settled (the guard would allow it)
 
 
-def test_hold_ups_are_left_out_once_per_watchdog_period_of_physics() -> None:
-    """However often this process is held up, the physics runs a watchdog period between two
-    hold-ups left out: a host silent that long trips the watchdogs."""
+def test_a_hold_up_the_physics_passed_leaves_nothing_out_later() -> None:
     h = HoldUps(WATCHDOG_S)
-    h.held(1.0, 1.03)
-    assert h.left_out(0.5, 1.0, 1.03) == pytest.approx(0.03)
-    h.held(1.04, 1.07)
-    assert h.left_out(0.5 + WATCHDOG_S / 2, 1.04, 1.07) == 0.0  # caught up
-    h.held(1.10, 1.13)
-    assert h.left_out(0.5 + WATCHDOG_S, 1.10, 1.13) == pytest.approx(0.03)
+    h.held(1.000, 1.030)
+    assert h.left_out(5.0, from_s=2.000, to_s=2.050) == 0.0  # a later gap is the host's own
+    assert h.left_out(5.0, from_s=2.050, to_s=2.100) == 0.0
+
+
+def test_after_a_hold_up_left_out_the_physics_lives_as_long_again_before_the_next() -> None:
+    """However often this process is held up, it lives as much time as it leaves out (a watchdog
+    period at most): a host silent that long trips the watchdogs. A short hold-up holds the
+    next one back only as long as itself."""
+    h = HoldUps(WATCHDOG_S)
+    assert h.leave_out(0.500, 0.030) == pytest.approx(0.030)
+    assert h.leave_out(0.500 + WATCHDOG_S / 2, 0.030) == 0.0  # caught up
+    assert h.leave_out(0.500 + WATCHDOG_S, 0.003) == pytest.approx(0.003)
+    assert h.leave_out(0.500 + WATCHDOG_S + 0.002, 0.060) == 0.0
+    assert h.leave_out(0.500 + WATCHDOG_S + 0.003, 0.060) == pytest.approx(0.060)
+
+
+def test_a_process_held_up_again_and_again_lives_half_the_time_at_least() -> None:
+    """Every wake-up 3 ms late, nothing on the bus (a silent host): the physics still runs at half
+    the wall clock's rate or faster, so the watchdog trips within 40 ms."""
+    h = HoldUps(WATCHDOG_S)
+    physics_s = 0.0
+    for _ in range(100):
+        physics_s += 0.003 - h.leave_out(physics_s, 0.003)
+    assert physics_s >= 0.5 * 100 * 0.003
 
 
 def test_hold_ups_not_yet_settled_merge() -> None:

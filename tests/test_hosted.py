@@ -267,13 +267,13 @@ def test_the_daemon_drives_the_two_process_chain(tmp_path: Path) -> None:
 
 
 @pytest.mark.wall_time
-def test_a_hold_up_with_no_sync_waiting_is_left_out_once_per_watchdog_period(hosted: Hosted) -> None:
+def test_a_hold_up_with_no_sync_waiting_is_left_out_unless_it_follows_one_too_soon(hosted: Hosted) -> None:
     """The whole chain frozen at once: no SYNC waited in the socket to carry the physics through
     the hold-up. Caught up afterwards, the frozen time came between two SYNCs the host put a
     period apart (velocity faults of a joint at 0.1 rad/s) or, longer than the modules' 20 ms
-    watchdog, tripped it: it is left out, however long (HoldUps). A second hold-up less than a
-    watchdog period of physics after one left out is caught up, so a host silent that long trips
-    the watchdogs however often this process is held up."""
+    watchdog, tripped it: it is left out, however long (HoldUps). A second hold-up before the
+    physics lived as long as the first (a watchdog period at most) is caught up, so a host silent
+    that long trips the watchdogs however often this process is held up."""
     emu = hosted.emulator
     wait_until(lambda: emu.now_s > 0.2, 10, "the emulator stepping in wall time")
 
@@ -288,9 +288,9 @@ def test_a_hold_up_with_no_sync_waiting_is_left_out_once_per_watchdog_period(hos
     assert 0.05 <= dropped_s < 0.07  # the 60 ms, less what the timer stepped before it
     assert lag_s() > 0.9 * dropped_s  # left out, never caught up (else 0, give or take a ms)
 
-    def twice() -> None:  # held, the timer steps a few ms, held again
+    def twice() -> None:  # held, the timer steps a few ms on time, held again
         time.sleep(0.03)
-        hosted.loop.call_later(0.004, time.sleep, 0.03)
+        hosted.loop.call_later(0.008, time.sleep, 0.03)
 
     stalls = emu.stats.stalls
     hosted.loop.call_soon_threadsafe(twice)

@@ -6,9 +6,10 @@ Two time sources:
   Deterministic and as fast as the CPU allows.
 - `wall`: physics follows the monotonic clock; a frame acts when the bus carried it (its age
   from its timestamp, `FrameAge`), so a stall of this process delays the replies but not the
-  commands' effect; time it was held up with nothing on the bus is left out (`HoldUps`). A
-  reply that leaves late carries its SYNC's sequence (protocol v2), so the host counts it as
-  stale instead of taking it for a later cycle's sample.
+  commands' effect; time it was held up with nothing on the bus is left out (`HoldUps`, with a
+  guard that keeps a silent host's watchdog trip). A reply that leaves late carries its SYNC's
+  sequence (protocol v2), so the host counts it as stale instead of taking it for a later
+  cycle's sample.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ class EmulatorStats:
     send_errors: int = 0
     stalls: int = 0  # wall time: iterations of the serve loop more than STALL_S apart (this process held up)
     max_gap_s: float = 0.0  # the longest such gap
-    dropped_s: float = 0.0  # wall time: time this process was held up, left out of the physics (HoldUps)
+    dropped_s: float = 0.0  # wall time and hosted: time this process was held up, left out (HoldUps)
 
 
 class _JointPort:
@@ -324,14 +325,16 @@ class Emulator:
         lost_retry_s, retry_at = 0.0, 0.0
         wall0, sim0 = time.monotonic(), self.now_s
         step_s = self.arm.step_s
-        last = wall0
+        last = ran_s = worked_s = wall0  # ran_s: when the last iteration's work ended
+        cpu_s = time.thread_time()
         while not stop.is_set():
             if self.time_source is TimeSource.WALL:
                 now = time.monotonic()
                 if now - last > STALL_S:  # the loop never waits longer than a step: we were held up
                     self.stats.stalls += 1
                     self.stats.max_gap_s = max(self.stats.max_gap_s, now - last)
-                    self.hold_ups.held(last, now)
+                if now - ran_s > STALL_S:  # held up between the last iteration's work and this one
+                    self.hold_ups.held(ran_s, now)
                 last = now
                 # Wait for a frame until the next physics step is due, so the physics is never a
                 # whole step behind when a SYNC arrives: the reply then needs no catch-up first.
@@ -345,12 +348,16 @@ class Emulator:
                         self.bus, lost_retry_s = bus, 0.0
                         if on_bus is not None:
                             on_bus("back")
+                waited_s = time.monotonic()
                 try:
                     if lost_retry_s:  # no bus: keep the physics clock, nothing to read
-                        time.sleep(max(due - time.monotonic(), 0.0))
+                        time.sleep(max(due - waited_s, 0.0))
                         msg = None
                     else:
-                        msg = self.bus.recv(timeout=max(due - time.monotonic(), 0.0))
+                        msg = self.bus.recv(timeout=max(due - waited_s, 0.0))
+                    # held up in the wait, which returns by `due` or at once when already late
+                    if (woke_s := time.monotonic()) - max(due, waited_s) > STALL_S:
+                        self.hold_ups.held(max(due, waited_s), woke_s)
                 except (can.CanError, OSError) as exc:
                     if reopen is None:
                         raise
@@ -360,8 +367,7 @@ class Emulator:
                     if on_bus is not None:
                         on_bus(f"lost: {exc}")
                 until = time.monotonic()
-                if until - max(due, now) > STALL_S:  # held up in the wait (the next top counts it)
-                    self.hold_ups.held(max(due, now), until)
+                worked_s, cpu_s = until, time.thread_time()  # for a hold-up in the work below
                 bus_s = None if msg is None else self.bus_time_s(msg)
                 if bus_s is not None:
                     # A frame acts at the time the bus carried it, not when this process got
@@ -385,6 +391,11 @@ class Emulator:
             if on_second is not None and time.monotonic() >= next_report:
                 next_report += 1.0
                 on_second(self)
+            ran_s = time.monotonic()
+            if self.time_source is TimeSource.WALL:  # held up in the work: its wall time not run
+                not_run_s = (ran_s - worked_s) - (time.thread_time() - cpu_s)
+                if not_run_s > STALL_S:
+                    self.hold_ups.held(ran_s - not_run_s, ran_s)
 
     def catch_up(self, lag_s: float) -> None:
         """Advance the physics by the whole steps it is `lag_s` behind the wall clock.

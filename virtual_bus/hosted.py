@@ -20,7 +20,7 @@ import can
 from virtual_bus.emulator import STALL_S, Emulator, is_sync
 from virtual_bus.hub import Hub, format_ts
 
-MAX_CATCH_UP_S = 0.01  # physics per timer callback at most (a hold-up's lag is left out instead)
+MAX_CATCH_UP_S = 0.01  # physics per timer callback at most (a hold-up HoldUps will not leave out)
 
 
 class HostedEmulator:
@@ -35,12 +35,14 @@ class HostedEmulator:
     knows each frame's time from the hub's timestamp; here the hub stalled with us).
 
     What is still owed then is left out of the physics, not caught up (`HoldUps`: the modules did
-    not live the time this process did not run; `stats.dropped_s`). Caught up, it came between two
-    SYNCs that their sequence put a period apart: the next FEEDBACK showed up to 10 ms of motion as
-    one period's (a velocity fault of a joint moving at 0.1 rad/s, docs/realtime.md, ninth round),
-    and a freeze of the whole chain longer than the modules' watchdog tripped it. Left out, the
-    modules' latches stay as far apart as the host's SYNCs say, or closer (never a faster joint
-    than the real one), and the process owes no physics on the CPU the host needs.
+    not live the time this process did not run; `stats.dropped_s`), unless its guard keeps it for
+    a host that may really be silent (less physics since the last hold-up left out than that one
+    took). Caught up, it came between two SYNCs that their sequence put a period apart: the next
+    FEEDBACK showed up to 10 ms of motion as one period's (a velocity fault of a joint moving at
+    0.1 rad/s, docs/realtime.md, ninth round), and a freeze of the whole chain longer than the
+    modules' watchdog tripped it. Left out, the modules' latches stay as far apart as the host's
+    SYNCs say, or closer (never a faster joint than the real one), and the process owes no
+    physics on the CPU the host needs.
     """
 
     def __init__(self, hub: Hub, emulator: Emulator) -> None:
