@@ -338,6 +338,12 @@ def held(h: Hold, names: dict[int, str]) -> str:
     )
 
 
+def floor_jitter_s(floor: dict[str, Any]) -> float:
+    """The floor's period jitter p99 (a floor measured before it had one: its wake-up p99)."""
+    j = floor.get("jitter_p99_s")
+    return float(floor["p99_s"]) if j is None or math.isnan(j) else float(j)
+
+
 def us(x: float) -> str:
     return f"{x * 1e6:.0f}"
 
@@ -432,8 +438,9 @@ def main() -> None:
             continue
         tel = s.get("telemetry", {})
         print(
-            f"run {i:2d}: floor p99 {us(fl['p99_s'])} µs max {fl['max_s'] * 1e3:.2f} ms | jitter p99 "
-            f"{us(s['jitter_p99_s'])} µs, wake p99 {us(s['wake_late_p99_s'])} µs | SYNC→last command p50 "
+            f"run {i:2d}: floor wake p99 {us(fl['p99_s'])} µs, jitter p99 {us(floor_jitter_s(fl))} µs, max "
+            f"{fl['max_s'] * 1e3:.2f} ms | jitter p99 {us(s['jitter_p99_s'])} µs, wake p99 "
+            f"{us(s['wake_late_p99_s'])} µs | SYNC→last command p50 "
             f"{us(s['latency_p50_s'])} p99 {us(s['latency_p99_s'])} max {us(s['latency_max_s'])} µs | misses "
             f"{s['deadline_misses']} ({s['deadline_miss_fraction']:.3%}; enabled "
             f"{s.get('cycles_enabled', 0) * PERIOD_S:.1f} s, "
@@ -483,7 +490,10 @@ def main() -> None:
     # a period the loop left out for a late chain ran no control: counted against the same 0.1 %
     worst_left_out = max(r.stats.get("deferred_periods", 0) / max(r.stats["cycles"], 1) for r in ok)
     worst_jit = max(r.stats["jitter_p99_s"] for r in ok)
-    worst_ratio = max(r.stats["jitter_p99_s"] / max(r.floor["p99_s"], 1e-9) for r in ok)
+    # like with like: the run's period jitter against the empty loop's (its wake-up lateness is
+    # a different figure: a period is the difference of two wake-ups)
+    worst_ratio = max(r.stats["jitter_p99_s"] / max(floor_jitter_s(r.floor), 1e-9) for r in ok)
+    worst_wake = max(r.stats["wake_late_p99_s"] / max(r.floor["p99_s"], 1e-9) for r in ok)
     worst_lat = max(r.stats["latency_p99_s"] for r in ok)
     period = PERIOD_S
     goals = [
@@ -491,7 +501,11 @@ def main() -> None:
         ("misses < 0.1 %", worst_miss < 1e-3, f"worst {worst_miss:.3%}"),
         ("periods left out (deferred) < 0.1 %", worst_left_out < 1e-3, f"worst {worst_left_out:.3%}"),
         ("jitter p99 ≤ 200 µs", worst_jit <= 2e-4, f"worst {us(worst_jit)} µs"),
-        ("jitter p99 ≤ 1.5 × floor p99", worst_ratio <= 1.5, f"worst {worst_ratio:.2f}×"),
+        (
+            "jitter p99 ≤ 1.5 × floor's jitter p99",
+            worst_ratio <= 1.5,
+            f"worst {worst_ratio:.2f}× (wake-up lateness p99 against the floor's: {worst_wake:.2f}×)",
+        ),
         ("SYNC→last command p99 < period", worst_lat < period, f"worst {us(worst_lat)} µs"),
         (
             "telemetry lossless after the dashboard joined",

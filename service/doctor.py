@@ -39,7 +39,7 @@ P99_FRACTION = 0.1
 
 @dataclass(frozen=True)
 class Floor:
-    """Wake-up lateness of an empty loop on the daemon's clock [s]."""
+    """Wake-up lateness of an empty loop on the daemon's clock [s], and its period jitter."""
 
     scheduling: str
     seconds: float
@@ -48,10 +48,18 @@ class Floor:
     p999_s: float
     max_s: float
     stalls: int  # periods woken later than STALL_FRACTION of a period
+    # |period − nominal| between consecutive wake-ups: what the daemon's statistics call jitter,
+    # so a run's jitter can be set beside the floor's measured the same way (bench_realtime.py)
+    jitter_p99_s: float = float("nan")
 
     @classmethod
-    def of(cls, scheduling: str, late_s: np.ndarray, period_s: float) -> Floor:
+    def of(
+        cls, scheduling: str, late_s: np.ndarray, period_s: float, woke_s: np.ndarray | None = None
+    ) -> Floor:
         p50, p99, p999 = (float(x) for x in np.percentile(late_s, [50, 99, 99.9]))
+        jitter_p99 = float("nan")
+        if woke_s is not None and woke_s.size > 1:
+            jitter_p99 = float(np.percentile(np.abs(np.diff(woke_s) - period_s), 99))
         return cls(
             scheduling,
             float(late_s.size * period_s),
@@ -60,6 +68,7 @@ class Floor:
             p999,
             float(late_s.max()),
             int(np.count_nonzero(late_s > STALL_FRACTION * period_s)),
+            jitter_p99,
         )
 
 
@@ -82,18 +91,19 @@ def _empty_loop(period_s: float, seconds: float, priority: int) -> Floor:
         apply_realtime(priority)
     clock = RealtimeClock(period_s, 0.0 if fifo else 2e-4)
     n = max(int(seconds / period_s), 10)
-    late = np.zeros(n)
+    late, woke = np.zeros(n), np.zeros(n)
     gc.collect()
     gc.disable()
     try:
         clock.start()
         for k in range(n):
             late[k] = clock.wait()
+            woke[k] = time.perf_counter()
     finally:
         gc.enable()
         if fifo:
             leave_realtime()
-    return Floor.of(f"SCHED_FIFO {priority}" if fifo else "normal", late, period_s)
+    return Floor.of(f"SCHED_FIFO {priority}" if fifo else "normal", late, period_s, woke)
 
 
 @dataclass

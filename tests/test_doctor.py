@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -166,3 +167,14 @@ def test_floor_only_prints_json_for_the_bench() -> None:
     assert r.returncode == 0, r.stderr
     fl = json.loads(r.stdout.strip().splitlines()[-1])
     assert fl["scheduling"] == "normal" and fl["p99_s"] >= 0
+
+
+def test_the_floor_s_jitter_is_the_period_s_as_the_daemon_s_statistics_measure_it() -> None:
+    """Every wake-up equally late is no jitter at all; lateness that alternates is, twice over."""
+    start = np.arange(1000) * PERIOD
+    steady = Floor.of("x", np.full(1000, 30e-6), PERIOD, start + 30e-6)
+    assert steady.p99_s == pytest.approx(30e-6) and steady.jitter_p99_s == pytest.approx(0.0, abs=1e-12)
+    late = np.where(np.arange(1000) % 2 == 0, 0.0, 30e-6)
+    alternating = Floor.of("x", late, PERIOD, start + late)
+    assert alternating.jitter_p99_s == pytest.approx(30e-6)
+    assert math.isnan(Floor.of("x", late, PERIOD).jitter_p99_s)  # no wake times, no jitter
