@@ -29,7 +29,12 @@ from hypothesis import strategies as st
 from support import make_sample
 
 from service.telemetry import client, schema
-from service.telemetry.publisher import ZenohTelemetry
+from service.telemetry.publisher import (
+    WAIT_BEFORE_DROP_KEY,
+    WAIT_BEFORE_DROP_US,
+    ZenohTelemetry,
+    publisher_overrides,
+)
 from service.telemetry.session import (
     CLIENT_LOOPBACK,
     PEER_LOOPBACK,
@@ -246,6 +251,15 @@ def test_opt_in_and_overrides() -> None:
     assert is_loopback_endpoint("tcp/[::1]:7447") and is_loopback_endpoint("tls/localhost:1#iface=lo")
     assert is_loopback_endpoint("unixsock-stream//tmp/x.sock")
     assert not is_loopback_endpoint("tcp/[::]:7447") and not is_loopback_endpoint("garbage")
+
+
+def test_the_publisher_waits_for_room_before_zenoh_drops_a_batch_unless_told_otherwise() -> None:
+    """Zenoh's own 1 ms lost a batch to a dashboard held up a few ms (one of ten 60 s runs): the
+    publisher's session waits 50 ms. The key must exist in this Zenoh (an unknown one raises)."""
+    config = load_config(PEER_LOOPBACK, overrides=publisher_overrides(None))
+    assert config.get_json(WAIT_BEFORE_DROP_KEY) == str(WAIT_BEFORE_DROP_US)
+    mine = load_config(PEER_LOOPBACK, overrides=publisher_overrides({WAIT_BEFORE_DROP_KEY: 1000}))
+    assert mine.get_json(WAIT_BEFORE_DROP_KEY) == "1000"
 
 
 # --------------------------------------------------------------------------- in-process publisher behaviour

@@ -4,7 +4,8 @@ WHY a thread behind a bounded queue: the loop must never wait for the network. `
 length check and a deque append (no lock, no allocation beyond the deque slot); when the queue is
 full the sample is dropped and counted, and the count travels in every batch (`dropped_total`).
 JSON encoding and `put` happen on the publisher thread with CongestionControl.DROP, so a stalled
-subscriber (SIGSTOP) cannot stall the publisher either; subscribers see any loss as a seq gap.
+subscriber (SIGSTOP) cannot stall the publisher either (a put waits at most WAIT_BEFORE_DROP_US
+for room); subscribers see any loss as a seq gap.
 
 Events (faults, state changes) go through a second bounded queue and are published with
 CongestionControl.BLOCK (reliable) from the same thread: an event is never dropped by Zenoh, and
@@ -35,6 +36,14 @@ StatusProvider = Callable[[], Mapping[str, Any]]
 
 _EventItem = tuple[float, float, str, str, dict[str, object]]
 _JOIN_TIMEOUT_S: Final = 5.0
+# How long a batch may wait for room in Zenoh's transmission queue before Zenoh drops it [µs].
+# WHY: Zenoh's default is 1 ms, and its data queue holds two batches: a dashboard that read
+# nothing for a few ms on this VM lost a batch (a 3-sample gap in one of ten pinned 60 s runs,
+# bench_realtime.py). 50 ms rides out such hold-ups; the wait is on the publisher thread (in the
+# daemon, a process of its own: `service/telemetry/worker.py`), whose queue holds 20 s of samples,
+# and a subscriber stopped for longer still costs a gap, counted, never a stalled publisher.
+WAIT_BEFORE_DROP_KEY: Final = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+WAIT_BEFORE_DROP_US: Final = 50_000
 
 
 @dataclass(slots=True)
@@ -54,6 +63,11 @@ class TelemetryStats:
 
 def _default_status() -> Mapping[str, Any]:
     return {"state": "disabled", "controller": "unknown", "cycles": 0, "stats": {}}
+
+
+def publisher_overrides(overrides: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The publisher's own session settings under the user's `overrides` (which win)."""
+    return {WAIT_BEFORE_DROP_KEY: WAIT_BEFORE_DROP_US, **(overrides or {})}
 
 
 class ZenohTelemetry(TelemetrySink):
@@ -104,7 +118,9 @@ class ZenohTelemetry(TelemetrySink):
         self.stats_counters = TelemetryStats()
 
         self._owns_session = session is None
-        self.session = session if session is not None else open_session(zenoh_config, overrides=overrides)
+        if session is None:
+            session = open_session(zenoh_config, overrides=publisher_overrides(overrides))
+        self.session = session
         try:
             self._pub = self.session.declare_publisher(
                 schema.telemetry_key(robot),
