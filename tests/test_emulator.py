@@ -6,7 +6,7 @@ import math
 import multiprocessing as mp
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import can
@@ -212,6 +212,67 @@ def test_estimator_matches_true_torque_within_quantisation(tmp_path: Path) -> No
     assert np.all(err <= bound), f"max error {err.max(axis=0)} vs bound {bound.min(axis=0)}"
 
 
+class _WallRig:
+    """An emulator in wall time on a virtual channel, serving in a thread, and a host whose frames
+    carry the time the bus carried them (`put`)."""
+
+    def __init__(self, channel: str) -> None:
+        self.emu_bus = open_bus(BusConfig("virtual", channel))
+        self.host = can.Bus(
+            interface="virtual", channel=channel, preserve_timestamps=True, ignore_config=True
+        )
+        self.emu = make_emulator(_cfg('emulator.time_source="wall"'), self.emu_bus)
+        self.stop = threading.Event()
+        self._thread = threading.Thread(target=self.emu.run, args=(self.stop,), daemon=True)
+        self.emu.boot()
+
+    def put(self, frame: tuple[int, bytes], at_s: float) -> None:
+        arbitration_id, data = frame
+        self.host.send(
+            can.Message(timestamp=at_s, arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        )
+
+    def command(self, seq: int, at_s: float) -> None:
+        """Every module's command `seq`, then SYNC `seq + 1` (a command acts at the next SYNC)."""
+        for m in self.emu.modules:
+            self.put(encode_current_cmd(m.node, 0.1, seq), at_s)
+        self.put(encode_sync(seq + 1), at_s + 1e-3 - 1e-5)
+
+    def enable(self, at_s: float) -> None:
+        """ENABLE, SYNC 1 and the first command."""
+        self.put(encode_nmt(NmtCommand.ENABLE), at_s)
+        self.put(encode_sync(1), at_s)
+        self.command(1, at_s)
+
+    def serve(self) -> None:
+        self._thread.start()
+
+    def wait_for(self, done: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not done() and time.monotonic() < deadline:
+            time.sleep(0.005)  # polling the emulator's state with a deadline
+        return done()
+
+    def __enter__(self) -> _WallRig:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        if self._thread.is_alive():
+            self._thread.join(10)
+        self.emu.arm.close()
+        self.emu_bus.shutdown()
+        self.host.shutdown()
+
+
+def _watchdog_trips_after_the_last_command(emu: Emulator) -> None:
+    trips = [tr for tr in emu.transitions if tr.new is ModuleState.FAULT]
+    assert {tr.node for tr in trips} == {m.node for m in emu.modules}, emu.transitions
+    for tr in trips:  # 20 ms of the modules' time after the last command
+        assert tr.faults & FaultFlag.WATCHDOG
+        assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
+
+
 def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
     """The emulator process stalls 70 ms while the host keeps commanding every 1 ms (bus times).
 
@@ -219,65 +280,34 @@ def test_a_stalled_wall_emulator_applies_each_command_at_its_bus_time() -> None:
     trip: each frame acts at its bus timestamp, not when the stalled process reads it. (Before,
     the emulator caught up 70 ms of physics first and every enabled module tripped its watchdog.)
     """
-    cfg = _cfg('emulator.time_source="wall"')
-    emu_bus = open_bus(BusConfig("virtual", "emu-stall-test"))
-    host = can.Bus(
-        interface="virtual", channel="emu-stall-test", preserve_timestamps=True, ignore_config=True
-    )
-    emu = make_emulator(cfg, emu_bus)
-    stalled, resume, stop = threading.Event(), threading.Event(), threading.Event()
+    stalled, resume = threading.Event(), threading.Event()
     stall_epoch_s: list[float] = []
-
-    def put(frame: tuple[int, bytes], at_s: float) -> None:
-        arbitration_id, data = frame
-        host.send(can.Message(timestamp=at_s, arbitration_id=arbitration_id, data=data, is_extended_id=False))
-
-    def stall_once_enabled(e: Emulator) -> None:  # the first tick after every module took a command
-        if not stall_epoch_s and all(t.last_applied_seq == 1 for t in e.twins):
-            stall_epoch_s.append(time.time())
-            stalled.set()
-            resume.wait(10)
-
-    emu.boot()
-    advance = emu._advance
-
-    def advance_then_stall(duration_s: float) -> None:  # the stall, inside the emulator's own thread
-        advance(duration_s)
-        stall_once_enabled(emu)
-
-    emu._advance = advance_then_stall  # type: ignore[method-assign]
-    now = time.time()
-    put(encode_nmt(NmtCommand.ENABLE), now)
-    put(encode_sync(1), now)
-    for m in emu.modules:
-        put(encode_current_cmd(m.node, 0.1, 1), now)
-    put(encode_sync(2), now)  # commands act at the next SYNC
-    th = threading.Thread(target=emu.run, args=(stop,), daemon=True)
-    th.start()
     commands = 60
-    try:
-        assert stalled.wait(10), "the modules never took their first command"
-        t0 = stall_epoch_s[0]
-        for seq in range(2, commands + 1):  # what the host sent while the emulator was stalled
-            at_s = t0 + seq * 1e-3
-            for m in emu.modules:
-                put(encode_current_cmd(m.node, 0.1, seq), at_s)
-            put(encode_sync(seq + 1), at_s + 1e-3 - 1e-5)
-        while time.time() < t0 + 0.070:  # the stall outlasts the frames' bus times (the stimulus)
-            time.sleep(0.005)
-        resume.set()
-        deadline = time.monotonic() + 10
+    with _WallRig("emu-stall-test") as rig:
+        emu = rig.emu
+        advance = emu._advance
+
+        def advance_then_stall(duration_s: float) -> None:  # the stall, inside the emulator's own thread
+            advance(duration_s)
+            if not stall_epoch_s and all(t.last_applied_seq == 1 for t in emu.twins):
+                stall_epoch_s.append(time.time())
+                stalled.set()
+                resume.wait(10)
+
+        emu._advance = advance_then_stall  # type: ignore[method-assign]
+        rig.enable(time.time())
+        rig.serve()
+        try:
+            assert stalled.wait(10), "the modules never took their first command"
+            t0 = stall_epoch_s[0]
+            for seq in range(2, commands + 1):  # what the host sent while the emulator was stalled
+                rig.command(seq, t0 + seq * 1e-3)
+            while time.time() < t0 + 0.070:  # the stall outlasts the frames' bus times (the stimulus)
+                time.sleep(0.005)
+        finally:
+            resume.set()
         expected = 1 + (1 + len(emu.modules)) + 1 + (commands - 1) * (1 + len(emu.modules))
-        while emu.stats.frames_in < expected and time.monotonic() < deadline:
-            time.sleep(0.005)  # polling the emulator's counter with a deadline
-        assert emu.stats.frames_in >= expected
-    finally:
-        resume.set()
-        stop.set()
-        th.join(10)
-        emu.arm.close()
-        emu_bus.shutdown()
-        host.shutdown()
+        assert rig.wait_for(lambda: emu.stats.frames_in >= expected)
     for twin in emu.twins:
         assert twin.last_applied_seq == commands, f"node {twin.node} stopped at seq {twin.last_applied_seq}"
     for tr in emu.transitions:
@@ -297,80 +327,50 @@ def test_a_freeze_of_the_whole_chain_is_left_out_and_a_silent_host_still_trips_t
     time): left out, they take every command. When the host then falls silent for real, they
     trip 20 ms of their time after its last command, as before. Frozen in the wait for a frame
     (where the serve loop spends most of its time) or in its work (a physics step)."""
-    cfg = _cfg('emulator.time_source="wall"')
-    emu_bus = open_bus(BusConfig("virtual", f"emu-freeze-{frozen_in}"))
-    host = can.Bus(
-        interface="virtual", channel=f"emu-freeze-{frozen_in}", preserve_timestamps=True, ignore_config=True
-    )
-    emu = make_emulator(cfg, emu_bus)
-    frozen, resume, stop = threading.Event(), threading.Event(), threading.Event()
+    frozen, resume = threading.Event(), threading.Event()
     freeze_epoch_s: list[float] = []
-
-    def put(frame: tuple[int, bytes], at_s: float) -> None:
-        arbitration_id, data = frame
-        host.send(can.Message(timestamp=at_s, arbitration_id=arbitration_id, data=data, is_extended_id=False))
-
-    def freeze_once_enabled() -> None:  # in the emulator's own thread
-        if not freeze_epoch_s and all(t.last_applied_seq == 1 for t in emu.twins):
-            freeze_epoch_s.append(time.time())
-            frozen.set()
-            resume.wait(10)
-
-    emu.boot()
-    if frozen_in == "work":
-        advance = emu._advance
-
-        def advance_then_freeze(duration_s: float) -> None:
-            advance(duration_s)
-            freeze_once_enabled()
-
-        emu._advance = advance_then_freeze  # type: ignore[method-assign]
-    else:
-        recv = emu_bus.recv
-
-        def freeze_then_recv(timeout: float | None = None) -> can.Message | None:
-            freeze_once_enabled()
-            return recv(timeout)
-
-        emu_bus.recv = freeze_then_recv  # type: ignore[method-assign]
-    now = time.time()
-    put(encode_nmt(NmtCommand.ENABLE), now)
-    put(encode_sync(1), now)
-    for m in emu.modules:
-        put(encode_current_cmd(m.node, 0.1, 1), now)
-    put(encode_sync(2), now)
-    th = threading.Thread(target=emu.run, args=(stop,), daemon=True)
-    th.start()
     commands = 30
-    try:
-        assert frozen.wait(10), "the modules never took their first command"
-        t0 = freeze_epoch_s[0] + 0.060  # the host's first frame after the freeze
-        for seq in range(2, commands + 1):  # sent after the freeze, before this process reads them
-            at_s = t0 + (seq - 2) * 1e-3
-            for m in emu.modules:
-                put(encode_current_cmd(m.node, 0.1, seq), at_s)
-            put(encode_sync(seq + 1), at_s + 1e-3 - 1e-5)
-        while time.time() < t0 + commands * 1e-3:  # the process resumes once they are all sent
-            time.sleep(0.005)
-        resume.set()
-        deadline = time.monotonic() + 10
-        while not all(t.state is ModuleState.FAULT for t in emu.twins) and time.monotonic() < deadline:
-            time.sleep(0.005)  # polling the twins with a deadline: the host is silent from now on
-    finally:
-        resume.set()
-        stop.set()
-        th.join(10)
-        emu.arm.close()
-        emu_bus.shutdown()
-        host.shutdown()
+    with _WallRig(f"emu-freeze-{frozen_in}") as rig:
+        emu = rig.emu
+
+        def freeze_once_enabled() -> None:  # in the emulator's own thread
+            if not freeze_epoch_s and all(t.last_applied_seq == 1 for t in emu.twins):
+                freeze_epoch_s.append(time.time())
+                frozen.set()
+                resume.wait(10)
+
+        if frozen_in == "work":
+            advance = emu._advance
+
+            def advance_then_freeze(duration_s: float) -> None:
+                advance(duration_s)
+                freeze_once_enabled()
+
+            emu._advance = advance_then_freeze  # type: ignore[method-assign]
+        else:
+            recv = rig.emu_bus.recv
+
+            def freeze_then_recv(timeout: float | None = None) -> can.Message | None:
+                freeze_once_enabled()
+                return recv(timeout)
+
+            rig.emu_bus.recv = freeze_then_recv  # type: ignore[method-assign]
+        rig.enable(time.time())
+        rig.serve()
+        try:
+            assert frozen.wait(10), "the modules never took their first command"
+            t0 = freeze_epoch_s[0] + 0.060  # the host's first frame after the freeze
+            for seq in range(2, commands + 1):  # sent after the freeze, before this process reads them
+                rig.command(seq, t0 + (seq - 2) * 1e-3)
+            while time.time() < t0 + commands * 1e-3:  # the process resumes once they are all sent
+                time.sleep(0.005)
+        finally:
+            resume.set()
+        rig.wait_for(lambda: all(t.state is ModuleState.FAULT for t in emu.twins))  # the host silent now
     for twin in emu.twins:
         assert twin.last_applied_seq == commands, f"node {twin.node} stopped at seq {twin.last_applied_seq}"
     assert 0.055 <= emu.stats.dropped_s <= 0.060 + 0.03  # the freeze (and the odd hold-up of this machine's)
-    trips = [tr for tr in emu.transitions if tr.new is ModuleState.FAULT]
-    assert {tr.node for tr in trips} == {m.node for m in emu.modules}, emu.transitions
-    for tr in trips:  # after the last command, 20 ms of the modules' time
-        assert tr.faults & FaultFlag.WATCHDOG
-        assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
+    _watchdog_trips_after_the_last_command(emu)
 
 
 @pytest.mark.wall_time
@@ -379,45 +379,21 @@ def test_an_emulator_held_up_at_every_wake_up_still_trips_the_watchdogs_of_a_sil
     first command: both modules still trip, 20 ms of their time after the command, and the
     process lives at least as much time as it leaves out (HoldUps' guard: without it, 0.42 s were
     left out against 0.02 s lived)."""
-    cfg = _cfg('emulator.time_source="wall"')
-    emu_bus = open_bus(BusConfig("virtual", "emu-starved-test"))
-    host = open_bus(BusConfig("virtual", "emu-starved-test"))
-    emu = make_emulator(cfg, emu_bus)
-    recv = emu_bus.recv
+    with _WallRig("emu-starved-test") as rig:
+        emu = rig.emu
+        recv = rig.emu_bus.recv
 
-    def late_recv(timeout: float | None = None) -> can.Message | None:
-        time.sleep(0.005)  # the stimulus: this process held up at every wake-up
-        return recv(timeout)
+        def late_recv(timeout: float | None = None) -> can.Message | None:
+            time.sleep(0.005)  # the stimulus: this process held up at every wake-up
+            return recv(timeout)
 
-    emu_bus.recv = late_recv  # type: ignore[method-assign]
-    emu.boot()
-    physics0_s = emu.now_s
-    for frame in (
-        encode_nmt(NmtCommand.ENABLE),
-        encode_sync(1),
-        *(encode_current_cmd(m.node, 0.1, 1) for m in emu.modules),
-        encode_sync(2),
-    ):
-        host.send(can.Message(arbitration_id=frame[0], data=frame[1], is_extended_id=False))
-    stop = threading.Event()
-    th = threading.Thread(target=emu.run, args=(stop,), daemon=True)
-    th.start()
-    try:
-        deadline = time.monotonic() + 10
-        while not all(t.state is ModuleState.FAULT for t in emu.twins) and time.monotonic() < deadline:
-            time.sleep(0.01)  # polling the twins with a deadline
-    finally:
-        stop.set()
-        th.join(10)
-        emu.arm.close()
-        emu_bus.shutdown()
-        host.shutdown()
+        rig.emu_bus.recv = late_recv  # type: ignore[method-assign]
+        physics0_s = emu.now_s
+        rig.enable(time.time())
+        rig.serve()
+        rig.wait_for(lambda: all(t.state is ModuleState.FAULT for t in emu.twins))
     assert 0.0 < emu.stats.dropped_s <= (emu.now_s - physics0_s) + emu.watchdog_s  # the guard
-    trips = [tr for tr in emu.transitions if tr.new is ModuleState.FAULT]
-    assert {tr.node for tr in trips} == {m.node for m in emu.modules}, emu.transitions
-    for tr in trips:
-        assert tr.faults & FaultFlag.WATCHDOG
-        assert 0.019 <= tr.t_s - tr.watchdog_reference_s <= 0.0205
+    _watchdog_trips_after_the_last_command(emu)
 
 
 def test_a_late_sync_is_answered_with_its_own_sequence() -> None:
