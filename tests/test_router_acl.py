@@ -28,6 +28,7 @@ from typing import Any
 
 import pytest
 import zenoh
+from support import wait_until
 from test_security import (
     CONTROLLERS,
     LIMITS,
@@ -173,6 +174,14 @@ def deploy(
         )
         stack.callback(telemetry.close)
         loop.sink = telemetry
+
+        def known_to_the_router() -> bool:  # the daemon's declarations reach it asynchronously
+            try:
+                return client.status_on(sessions["viewer"], robot=ROBOT, timeout_s=WAIT_S).robot == ROBOT
+            except TimeoutError:
+                return False
+
+        wait_until(known_to_the_router, 30, "the daemon's status queryable, through the router")
         loop.start()
         stack.callback(loop.stop)
         yield Deployment(router, daemon, sessions["operator"], sessions["viewer"], loop, server, telemetry)
