@@ -256,13 +256,15 @@ class _WallRig:
     def __enter__(self) -> _WallRig:
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, *exc: object) -> None:
         self.stop.set()
-        if self._thread.is_alive():
+        if self._thread.ident is not None:
             self._thread.join(10)
+        stuck = self._thread.is_alive()
         self.emu.arm.close()
         self.emu_bus.shutdown()
         self.host.shutdown()
+        assert exc_type is not None or not stuck, "the serve loop did not stop"
 
 
 def _watchdog_trips_after_the_last_command(emu: Emulator) -> None:
@@ -366,7 +368,7 @@ def test_a_freeze_of_the_whole_chain_is_left_out_and_a_silent_host_still_trips_t
                 time.sleep(0.005)
         finally:
             resume.set()
-        rig.wait_for(lambda: all(t.state is ModuleState.FAULT for t in emu.twins))  # the host silent now
+        assert rig.wait_for(lambda: all(t.state is ModuleState.FAULT for t in emu.twins))  # host silent now
     for twin in emu.twins:
         assert twin.last_applied_seq == commands, f"node {twin.node} stopped at seq {twin.last_applied_seq}"
     assert 0.055 <= emu.stats.dropped_s <= 0.060 + 0.03  # the freeze (and the odd hold-up of this machine's)
@@ -391,7 +393,7 @@ def test_an_emulator_held_up_at_every_wake_up_still_trips_the_watchdogs_of_a_sil
         physics0_s = emu.now_s
         rig.enable(time.time())
         rig.serve()
-        rig.wait_for(lambda: all(t.state is ModuleState.FAULT for t in emu.twins))
+        assert rig.wait_for(lambda: all(t.state is ModuleState.FAULT for t in emu.twins)), emu.transitions
     assert 0.0 < emu.stats.dropped_s <= (emu.now_s - physics0_s) + emu.watchdog_s  # the guard
     _watchdog_trips_after_the_last_command(emu)
 

@@ -19,6 +19,7 @@ import threading
 import time
 from array import array
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -253,13 +254,26 @@ def test_opt_in_and_overrides() -> None:
     assert not is_loopback_endpoint("tcp/[::]:7447") and not is_loopback_endpoint("garbage")
 
 
-def test_the_publisher_waits_for_room_before_zenoh_drops_a_batch_unless_told_otherwise() -> None:
+def test_the_publisher_waits_for_room_before_zenoh_drops_a_batch_unless_told_otherwise(
+    tmp_path: Path,
+) -> None:
     """Zenoh's own 1 ms lost a batch to a dashboard held up a few ms (one of ten 60 s runs): the
-    publisher's session waits 50 ms. The key must exist in this Zenoh (an unknown one raises)."""
-    config = load_config(PEER_LOOPBACK, overrides=publisher_overrides(None))
+    publisher's session waits 50 ms, unless the user's file, dict or overrides name the setting.
+    The key must exist in this Zenoh (an unknown one raises)."""
+    config = load_config(PEER_LOOPBACK, overrides=publisher_overrides(PEER_LOOPBACK, None))
     assert config.get_json(WAIT_BEFORE_DROP_KEY) == str(WAIT_BEFORE_DROP_US)
-    mine = load_config(PEER_LOOPBACK, overrides=publisher_overrides({WAIT_BEFORE_DROP_KEY: 1000}))
+    mine = load_config(
+        PEER_LOOPBACK, overrides=publisher_overrides(PEER_LOOPBACK, {WAIT_BEFORE_DROP_KEY: 1000})
+    )
     assert mine.get_json(WAIT_BEFORE_DROP_KEY) == "1000"
+    wait = {"congestion_control": {"drop": {"wait_before_drop": 2000}}}
+    users = {**loopback_peer(free_port()), "transport": {"link": {"tx": {"queue": wait}}}}
+    assert publisher_overrides(users, None) == {}
+    assert load_config(users).get_json(WAIT_BEFORE_DROP_KEY) == "2000"
+    file = tmp_path / "daemon.json5"
+    file.write_text(json.dumps(users))
+    assert publisher_overrides(file, None) == {}
+    assert WAIT_BEFORE_DROP_KEY in publisher_overrides(loopback_peer(free_port()), None)
 
 
 # --------------------------------------------------------------------------- in-process publisher behaviour

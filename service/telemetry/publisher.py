@@ -22,6 +22,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any, Final
 
 import zenoh
@@ -41,7 +42,9 @@ _JOIN_TIMEOUT_S: Final = 5.0
 # nothing for a few ms on this VM lost a batch (a 3-sample gap in one of ten pinned 60 s runs,
 # bench_realtime.py). 50 ms rides out such hold-ups; the wait is on the publisher thread (in the
 # daemon, a process of its own: `service/telemetry/worker.py`), whose queue holds 20 s of samples,
-# and a subscriber stopped for longer still costs a gap, counted, never a stalled publisher.
+# and a subscriber stopped for longer still costs a gap, counted, never a stalled publisher. A
+# config that names the setting keeps its own value. Behind a router, the router's own setting
+# decides for its link to the subscriber (config/zenoh/router-tls.json5 sets the same 50 ms).
 WAIT_BEFORE_DROP_KEY: Final = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
 WAIT_BEFORE_DROP_US: Final = 50_000
 
@@ -65,9 +68,28 @@ def _default_status() -> Mapping[str, Any]:
     return {"state": "disabled", "controller": "unknown", "cycles": 0, "stats": {}}
 
 
-def publisher_overrides(overrides: Mapping[str, Any] | None) -> dict[str, Any]:
-    """The publisher's own session settings under the user's `overrides` (which win)."""
-    return {WAIT_BEFORE_DROP_KEY: WAIT_BEFORE_DROP_US, **(overrides or {})}
+def publisher_overrides(source: ZenohConfigSource, overrides: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The publisher's own session settings, unless the user's config or `overrides` set them."""
+    mine = dict(overrides or {})
+    if WAIT_BEFORE_DROP_KEY not in mine and not _sets_wait_before_drop(source):
+        mine[WAIT_BEFORE_DROP_KEY] = WAIT_BEFORE_DROP_US
+    return mine
+
+
+def _sets_wait_before_drop(source: ZenohConfigSource) -> bool:
+    """Whether a config file or dict names the setting (a zenoh.Config cannot say: it has a value
+    for every key, so it is taken as the user's whole choice)."""
+    if isinstance(source, zenoh.Config):
+        return True
+    if isinstance(source, Mapping):
+        node: Any = source
+        for part in WAIT_BEFORE_DROP_KEY.split("/"):
+            if not isinstance(node, Mapping) or part not in node:
+                return False
+            node = node[part]
+        return True
+    path = Path(source)
+    return path.is_file() and WAIT_BEFORE_DROP_KEY.rsplit("/", 1)[1] in path.read_text()
 
 
 class ZenohTelemetry(TelemetrySink):
@@ -119,7 +141,7 @@ class ZenohTelemetry(TelemetrySink):
 
         self._owns_session = session is None
         if session is None:
-            session = open_session(zenoh_config, overrides=publisher_overrides(overrides))
+            session = open_session(zenoh_config, overrides=publisher_overrides(zenoh_config, overrides))
         self.session = session
         try:
             self._pub = self.session.declare_publisher(
@@ -244,6 +266,7 @@ class ZenohTelemetry(TelemetrySink):
             self._publish_events()
             while len(self._samples) >= self._batch:
                 self._publish_samples(self._batch)
+                self._publish_events()  # an event never waits behind a backlog of batches
             now = time.monotonic()
             if self._samples:
                 pending_since = now if pending_since is None else pending_since
