@@ -14,7 +14,7 @@ WATCHDOG_S = 0.020
 def test_a_hold_up_with_nothing_on_the_bus_is_left_out_up_to_now() -> None:
     h = HoldUps(WATCHDOG_S)
     h.held(10.000, 10.060)  # 60 ms, longer than the watchdog
-    assert h.left_out(physics_s=5.0, from_s=10.000, to_s=10.0605) == pytest.approx(0.060)
+    assert h.leave_out_between(physics_s=5.0, from_s=10.000, to_s=10.0605) == pytest.approx(0.060)
 
 
 def test_a_frame_sent_before_the_hold_up_leaves_it_for_the_next_frame() -> None:
@@ -22,9 +22,9 @@ def test_a_frame_sent_before_the_hold_up_leaves_it_for_the_next_frame() -> None:
     freeze is settled by the next one, stamped after it."""
     h = HoldUps(WATCHDOG_S)
     h.held(10.000, 10.060)
-    assert h.left_out(5.0, from_s=10.001, to_s=9.9995) == 0.0  # older than the physics
-    assert h.left_out(5.0, from_s=9.998, to_s=9.9995) == 0.0  # newer, but before the hold-up
-    assert h.left_out(5.0, from_s=9.9995, to_s=10.0602) == pytest.approx(0.060)
+    assert h.leave_out_between(5.0, from_s=10.001, to_s=9.9995) == 0.0  # older than the physics
+    assert h.leave_out_between(5.0, from_s=9.998, to_s=9.9995) == 0.0  # newer, but before the hold-up
+    assert h.leave_out_between(5.0, from_s=9.9995, to_s=10.0602) == pytest.approx(0.060)
 
 
 def test_frames_the_bus_carried_during_the_hold_up_act_at_their_times() -> None:
@@ -32,15 +32,15 @@ def test_frames_the_bus_carried_during_the_hold_up_act_at_their_times() -> None:
     the frames after it are caught up one by one, and no later gap counts as the hold-up."""
     h = HoldUps(WATCHDOG_S)
     h.held(10.000, 10.070)
-    assert h.left_out(5.0, from_s=10.000, to_s=10.002) == pytest.approx(0.002)
-    assert h.left_out(5.01, from_s=10.002, to_s=10.003) == 0.0  # settled (the guard would allow it)
+    assert h.leave_out_between(5.0, from_s=10.000, to_s=10.002) == pytest.approx(0.002)
+    assert h.leave_out_between(5.01, from_s=10.002, to_s=10.003) == 0.0  # settled (the guard would allow it)
 
 
 def test_a_hold_up_the_physics_passed_leaves_nothing_out_later() -> None:
     h = HoldUps(WATCHDOG_S)
     h.held(1.000, 1.030)
-    assert h.left_out(5.0, from_s=2.000, to_s=2.050) == 0.0  # a later gap is the host's own
-    assert h.left_out(5.0, from_s=2.050, to_s=2.100) == 0.0
+    assert h.leave_out_between(5.0, from_s=2.000, to_s=2.050) == 0.0  # a later gap is the host's own
+    assert h.leave_out_between(5.0, from_s=2.050, to_s=2.100) == 0.0
 
 
 def test_after_a_hold_up_left_out_the_physics_lives_as_long_again_before_the_next() -> None:
@@ -69,7 +69,7 @@ def test_hold_ups_not_yet_settled_merge() -> None:
     h = HoldUps(WATCHDOG_S)
     h.held(1.000, 1.010)
     h.held(1.010, 1.050)  # seen again by the wait that followed
-    assert h.left_out(0.5, 1.000, 1.060) == pytest.approx(0.050)
+    assert h.leave_out_between(0.5, 1.000, 1.060) == pytest.approx(0.050)
 
 
 times = st.floats(0.0, 1.0, allow_nan=False)
@@ -81,6 +81,6 @@ def test_never_more_than_the_hold_up_nor_the_gap_to_catch_up(
 ) -> None:
     h = HoldUps(WATCHDOG_S)
     h.held(start, start + length)
-    left = h.left_out(physics_s, from_s, to_s)
+    left = h.leave_out_between(physics_s, from_s, to_s)
     assert 0.0 <= left <= length + 1e-12
     assert left <= max(to_s - from_s, 0.0) + 1e-12

@@ -378,7 +378,7 @@ class Emulator:
                     until = min(until, bus_s)
                 physics_wall_s = wall0 + (self.now_s - sim0)
                 # time held up with nothing on the bus (up to this frame, or now): not lived
-                left_out_s = self.hold_ups.left_out(self.now_s, physics_wall_s, until)
+                left_out_s = self.hold_ups.leave_out_between(self.now_s, physics_wall_s, until)
                 wall0 += left_out_s
                 self.stats.dropped_s += left_out_s
                 self.catch_up(until - physics_wall_s - left_out_s)

@@ -29,12 +29,12 @@ class HoldUps:
     _held: tuple[float, float] | None = None  # a hold-up (wall times) not yet settled
 
     def held(self, start_s: float, end_s: float) -> None:
-        """This process did not run from `start_s` to `end_s` (monotonic; `left_out` takes it)."""
+        """This process did not run from `start_s` to `end_s` (monotonic; `leave_out_between` takes it)."""
         if self._held is not None:
             start_s, end_s = min(start_s, self._held[0]), max(end_s, self._held[1])
         self._held = (start_s, end_s)
 
-    def left_out(self, physics_s: float, from_s: float, to_s: float) -> float:
+    def leave_out_between(self, physics_s: float, from_s: float, to_s: float) -> float:
         """Of the wall time from `from_s` to `to_s` the physics is about to catch up (up to the
         next frame's bus time, or now), what to leave out: the part this process was held up
         (`held`). A frame the bus carried before the hold-up began, or older than the physics,
