@@ -440,7 +440,8 @@ def main() -> None:
         print(
             f"run {i:2d}: floor wake p99 {us(fl['p99_s'])} µs, jitter p99 {us(floor_jitter_s(fl))} µs, max "
             f"{fl['max_s'] * 1e3:.2f} ms | jitter p99 {us(s['jitter_p99_s'])} µs, wake p99 "
-            f"{us(s['wake_late_p99_s'])} µs | SYNC→last command p50 "
+            f"{us(s['wake_late_p99_s'])} µs, wake jitter p99 {us(s.get('wake_jitter_p99_s', math.nan))} µs | "
+            f"SYNC→last command p50 "
             f"{us(s['latency_p50_s'])} p99 {us(s['latency_p99_s'])} max {us(s['latency_max_s'])} µs | misses "
             f"{s['deadline_misses']} ({s['deadline_miss_fraction']:.3%}; enabled "
             f"{s.get('cycles_enabled', 0) * PERIOD_S:.1f} s, "

@@ -403,7 +403,10 @@ class ControlLoop:
             approach = self.core.approach
             how = f", blending in over {approach.duration_s:.2f} s" if approach else ""
             self._set_state(RobotState.ENABLED, "enable requested" + how)
-        self.bus.drain()  # first, so a hold-up while draining is caught up with too
+        # No drain first: what queued since the last window (late FEEDBACK, STATUS, EMCY) is read
+        # by `collect` while the modules answer, by the same rules. WHY: the SYNC's cadence is what
+        # the modules latch on; a drain before it put its spread into every period (its jitter p99
+        # 84 µs against 53 µs of the wake-ups alone, bench/bench_realtime.py, 2026-12-18).
         self.clock.catch_up()
         start_s = time.perf_counter()
         # FEEDBACK may come until the window closes; what is left of the period is for compute and commands

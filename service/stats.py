@@ -87,6 +87,18 @@ class CycleStats:
             self.n += 1
         return period
 
+    def _wake_jitter(self, k: int) -> np.ndarray:
+        """|Δ wake-up lateness| between consecutive cycles: the period jitter of the wake-ups alone.
+
+        WHY beside the period's: a period is stamped once the loop drained the bus, right before
+        its SYNC, so its jitter also holds the drain's and the command API's spread; an empty
+        loop's (the doctor's floor) holds only its wake-ups'. Wake-ups sit on a grid of whole
+        periods, so the difference of two latenesses is their period's deviation."""
+        if k < 2:
+            return np.empty(0)
+        late = self._late[:k] if self.n <= self._cap else np.roll(self._late, -(self.n % self._cap))
+        return np.abs(np.diff(late))
+
     def summary(self, nominal_period_s: float) -> dict[str, float | int]:
         k = min(self.n, self._cap)
         jitter = np.abs(self._period[:k] - nominal_period_s)
@@ -95,6 +107,7 @@ class CycleStats:
             for a in (self._period[:k], self._latency[:k], self._late[:k], self._compute[:k])
         )
         jit = Percentiles.of(jitter)
+        wake_jit = Percentiles.of(self._wake_jitter(k))
         return {
             "cycles": self.cycles,
             "period_p50_s": per.p50,
@@ -103,6 +116,7 @@ class CycleStats:
             "jitter_p50_s": jit.p50,
             "jitter_p99_s": jit.p99,
             "jitter_max_s": jit.max,
+            "wake_jitter_p99_s": wake_jit.p99,
             "wake_late_p50_s": late.p50,
             "wake_late_p99_s": late.p99,
             "latency_p50_s": lat.p50,

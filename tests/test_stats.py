@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from support import lockstep_sim
 
@@ -39,3 +40,15 @@ def test_a_deferred_period_is_counted_apart_not_as_jitter() -> None:
     summary = stats.summary(0.001)
     assert summary["deferred_periods"] == 1
     assert summary["jitter_max_s"] == pytest.approx(1e-4)
+
+
+def test_wake_jitter_is_the_spread_of_consecutive_wake_ups_in_order_after_the_ring_wraps() -> None:
+    stats = CycleStats(capacity=4)
+    # the first cycle has no period and is not kept; the ring then wraps and holds the last four
+    for k, late_us in enumerate([0, 10, 30, 20, 60, 61, 62]):
+        stats.record(k * 1e-3 + late_us * 1e-6, late_us * 1e-6, 0.0, False, 0)
+    summary = stats.summary(1e-3)
+    # oldest first: 20, 60, 61, 62 µs late -> |Δ| 40, 1, 1 µs (in ring order it would be 1, 42, 40)
+    assert summary["wake_jitter_p99_s"] == pytest.approx(float(np.percentile([40e-6, 1e-6, 1e-6], 99)))
+    # the periods themselves: the ring's last four, whose jitter holds the same steps (and one more)
+    assert summary["jitter_p99_s"] == pytest.approx(float(np.percentile([10e-6, 40e-6, 1e-6, 1e-6], 99)))
