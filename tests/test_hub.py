@@ -26,7 +26,8 @@ from hypothesis import strategies as st
 from support import wait_until
 
 from drivers.busload import frame_time_s
-from virtual_bus.hub import HubConfig, HubStats, HubThread
+from drivers.socketcand import unix_socket_path
+from virtual_bus.hub import HubConfig, HubStats, HubThread, _Client
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -75,11 +76,11 @@ def seq_msg(arb_id: int, seq: int, extended: bool = False) -> can.Message:
 class RawClient:
     """A hand-driven TCP client, for what python-can would never send."""
 
-    def __init__(self, port: int, rcvbuf: int | None = None) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    def __init__(self, port: int, rcvbuf: int | None = None, *, unix: bool = False) -> None:
+        self.sock = socket.socket(socket.AF_UNIX if unix else socket.AF_INET, socket.SOCK_STREAM)
         if rcvbuf is not None:
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
-        self.sock.connect(("127.0.0.1", port))
+        self.sock.connect(str(unix_socket_path(port)) if unix else ("127.0.0.1", port))
         self.buf = b""
         self.eof = False
 
@@ -417,6 +418,45 @@ def test_slow_client_is_dropped_without_stalling_others() -> None:
             slow.close()
             a.shutdown()
             b.shutdown()
+
+
+def test_a_receiver_behind_the_bus_waits_in_one_backlog_and_gets_every_frame_in_order() -> None:
+    """WHY one backlog: queued as one transport write per fan-out, 4 MB of a receiver's frames
+    cost the others 6-10 ms when the hub dropped it (bench/bench_hub_drop.py)."""
+    with HubThread(HubConfig(port=0)) as h:
+        behind = RawClient(h.port, rcvbuf=4096, unix=True)  # a unix socket: a fixed, small kernel buffer
+        behind.handshake()
+        a = open_bus(h.port)
+        try:
+            a.send(seq_msg(0x3FF, 0))
+            behind.read_until(lambda buf: b"< frame 3FF" in buf)  # live: past its join grace
+            behind.buf = b""
+            hub = h._hub
+            assert hub is not None
+            (client,) = [c for c in hub._raw if isinstance(c, _Client) and c.kind == "unix"]
+            i = 0
+            deadline = time.monotonic() + 20
+            while not client._write_paused:  # until the transport is full and frames back up
+                assert time.monotonic() < deadline, "the receiver's transport never filled"
+                for _ in range(100):
+                    a.send(seq_msg(0x400, i))
+                    i += 1
+            for _ in range(2000):  # these wait in the hub's backlog
+                a.send(seq_msg(0x400, i))
+                i += 1
+            wait_until(lambda: len(client._backlog) > 0, 10.0, "a backlog")
+            # the transport holds what it held when it paused, the rest is one buffer
+            assert client.transport.get_write_buffer_size() < 2 * 64 * 1024
+            behind.read_until(lambda buf: buf.count(b"< frame 400") == i, timeout_s=20)
+            data = [
+                bytes.fromhex(m.group(1).decode())
+                for m in re.finditer(rb"< frame 400 \S+ (\w+) >", behind.buf)
+            ]
+            assert [int.from_bytes(d, "little") for d in data] == list(range(i))
+            assert (h.stats.dropped_clients, len(client._backlog)) == (0, 0)
+        finally:
+            behind.close()
+            a.shutdown()
 
 
 # -- hypothesis: any valid spelling of a frame arrives exactly; any junk harms no one ----

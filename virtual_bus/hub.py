@@ -27,7 +27,9 @@ Fairness, as on a wire, where one node cannot take the others off the bus:
   8–16 k frames/s); beyond a burst of `burst_frames` the hub stops reading that client until its
   budget refills, so its frames wait (TCP holds them) and nobody else's do;
 - a receiver is dropped only when its own backlog passes `client_buffer_bytes`, i.e. when it
-  does not read; never because another client flooded.
+  does not read; never because another client flooded. The backlog is one buffer of the hub's
+  own past a small transport buffer (`_WRITE_HIGH_WATER_BYTES`), so the drop costs the others
+  nothing.
 
 Bus load: every frame is counted once with its worst-case stuffed length (drivers.busload).
 """
@@ -58,6 +60,11 @@ T = TypeVar("T")
 MAX_LINE_BYTES = 256  # an unterminated line longer than this is garbage (longest real one ≈ 50)
 _SEND_RE = re.compile(rb"\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0-9A-Fa-f]{1,2})*)\s*")
 _MAX_STD_ID = 0x7FF
+# WHY so small: past it a receiver's frames wait in one bytearray of the hub's, not as one queued
+# write per fan-out in the transport. uvloop frees those one by one when the hub drops a client:
+# 4 MB of them held every other client up for milliseconds (6.8-10.7 ms round trips at the drop,
+# a 25-cycle FEEDBACK gap in the storm run of bench/bench_realtime.py, 2026-12-18).
+_WRITE_HIGH_WATER_BYTES = 64 * 1024
 _MAX_EXT_ID = 0x1FFFFFFF
 _LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
@@ -151,6 +158,8 @@ class _Client(asyncio.Protocol):
         self.uid: int | None = None
         self._pending: list[bytes] = []
         self._pending_bytes = 0
+        self._backlog = bytearray()  # frames for a receiver whose transport is full (pause_writing)
+        self._write_paused = False
         self._buf = b""
         self._tokens = float(hub.config.burst_frames)
         self._refill_t = time.monotonic()
@@ -160,6 +169,9 @@ class _Client(asyncio.Protocol):
     # -- connection ---------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport
+        high = min(_WRITE_HIGH_WATER_BYTES, self.hub.config.client_buffer_bytes)
+        with contextlib.suppress(AttributeError, NotImplementedError):  # a transport without flow control
+            transport.set_write_buffer_limits(high=high)  # type: ignore[attr-defined]
         sock: socket.socket | None = transport.get_extra_info("socket")
         if sock is not None and self.kind == "tcp":
             with contextlib.suppress(OSError):
@@ -188,6 +200,7 @@ class _Client(asyncio.Protocol):
         if self.closed:
             return
         self.closed = True
+        self._backlog = bytearray()
         self.hub._client_gone(self)
         if self.transport is not None:
             self.transport.abort()
@@ -206,12 +219,26 @@ class _Client(asyncio.Protocol):
                 self.drop()
                 return False
             return True
+        if self._write_paused:
+            self._backlog += payload
+            if len(self._backlog) > limit:
+                self.hub._dropped += 1
+                self.drop()
+                return False
+            return True
         self.transport.write(payload)
-        if self.transport.get_write_buffer_size() > limit:
-            self.hub._dropped += 1
-            self.drop()
-            return False
         return True
+
+    def pause_writing(self) -> None:
+        """The transport's buffer passed its high-water mark: the receiver is behind the bus."""
+        self._write_paused = True
+
+    def resume_writing(self) -> None:
+        """The receiver caught up below the low-water mark: its backlog goes out in one write."""
+        self._write_paused = False
+        if self._backlog and not self.closed and self.transport is not None:
+            data, self._backlog = self._backlog, bytearray()  # the transport may keep `data`
+            self.transport.write(data)
 
     def go_live(self) -> None:
         if self.closed or self.transport is None:
