@@ -111,6 +111,10 @@ def storm(port: int, rate_hz: float, seconds: float) -> None:
             except can.CanOperationError:  # the chain stopped (and its hub with it) before we did
                 break
             k += due
+        # It reads what the bus carries, as a node on a wire does: a sender that never read was
+        # dropped by the hub after ~33 s (its 4 MB backlog), and the storm ended with it.
+        while bus.recv(0.0) is not None:
+            pass
         time.sleep(5e-4)  # the storm's pacing, not synchronisation
     bus.shutdown()
     print(f"storm: {k} frames in {seconds:g} s", flush=True)
