@@ -10,7 +10,7 @@ WHY: a storm sender that never read was dropped by the hub after 33 s of the cha
 in that moment both modules' FEEDBACK went missing for 25 cycles (bench/bench_realtime.py
 --storm-hz 10000, docs/realtime.md, eleventh round).
 
-    .venv/bin/python bench/bench_hub_drop.py [--seconds 12] [--port 50991]
+    .venv/bin/python bench/bench_hub_drop.py [--seconds 20] [--port 50991]
 """
 
 from __future__ import annotations
@@ -49,6 +49,14 @@ def silent_receiver(port: int) -> socket.socket:
     return s
 
 
+def wait_for(bus: can.BusABC, arbitration_id: int, data: bytes) -> bool:
+    """Until this ping's own frame arrives (False: lost, 1 s); others' frames are skipped."""
+    while (m := bus.recv(1.0)) is not None:
+        if m.arbitration_id == arbitration_id and bytes(m.data) == data:
+            return True
+    return False
+
+
 def watch_drops(lines: object, seen: list[float]) -> None:
     """The monotonic time of the first status line that counts a dropped client."""
     for line in lines:  # type: ignore[attr-defined]
@@ -58,7 +66,7 @@ def watch_drops(lines: object, seen: list[float]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seconds", type=float, default=12.0)
+    ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--port", type=int, default=50991)
     args = ap.parse_args()
     hub = subprocess.Popen(
@@ -79,22 +87,25 @@ def main() -> None:
         cfg = BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=args.port)
         a, b = open_bus(cfg), open_bus(cfg)
         assert isinstance(a, SocketcandBus)
-        bulk = [can.Message(arbitration_id=0x600, data=bytes(8), is_extended_id=False)] * 20
+        # ~13 frames per ping: under the hub's budget of 20 k frames/s per client, so the pinger is
+        # never throttled (a throttle's pause would show in the round trips)
+        bulk = [can.Message(arbitration_id=0x600, data=bytes(8), is_extended_id=False)] * 11
         a.send(can.Message(arbitration_id=0x101, data=b"warm", is_extended_id=False))
         while (m := b.recv(2.0)) is not None and m.data != b"warm":  # b is past its join grace
             pass
         rtts: list[tuple[float, float]] = []
         t0 = time.monotonic()
-        k = 0
+        k = lost = 0
         while (now := time.monotonic() - t0) < args.seconds:
             k += 1
             sent = time.perf_counter()
-            a.send(can.Message(arbitration_id=0x100, data=k.to_bytes(4, "little"), is_extended_id=False))
-            while (m := b.recv(1.0)) is not None and m.arbitration_id != 0x100:
-                pass
-            b.send(can.Message(arbitration_id=0x102, data=k.to_bytes(4, "little"), is_extended_id=False))
-            while (m := a.recv(1.0)) is not None and m.arbitration_id != 0x102:
-                pass
+            ping = k.to_bytes(4, "little")
+            a.send(can.Message(arbitration_id=0x100, data=ping, is_extended_id=False))
+            if wait_for(b, 0x100, ping):
+                b.send(can.Message(arbitration_id=0x102, data=ping, is_extended_id=False))
+            if not wait_for(a, 0x102, ping):
+                lost += 1
+                continue
             rtts.append((now, time.perf_counter() - sent))
             a.send_many(bulk)
             while b.recv(0) is not None:
@@ -110,7 +121,7 @@ def main() -> None:
     r = np.array([x[1] for x in rtts]) * 1e3
     top = np.argsort(r)[::-1][:5]
     print(
-        f"{len(r)} round trips through the hub; longest (ms at s): "
+        f"{len(r)} round trips through the hub ({lost} lost); longest (ms at s): "
         + ", ".join(f"{r[i]:.2f} at {t[i]:.2f}" for i in top)
     )
     if not seen:
@@ -118,6 +129,9 @@ def main() -> None:
         return
     line_s = seen[0] - t0
     near = (t >= line_s - STATUS_S) & (t <= line_s)
+    if not near.any() or near.all():
+        print(f"dropped at about {line_s:.2f} s, with no round trip on one side of it")
+        return
     print(
         f"dropped in {line_s - STATUS_S:.2f}-{line_s:.2f} s: longest round trip in that second "
         f"{r[near].max():.2f} ms; outside it p99 {np.percentile(r[~near], 99):.2f} ms, "

@@ -424,7 +424,7 @@ def test_a_receiver_behind_the_bus_waits_in_one_backlog_and_gets_every_frame_in_
     """WHY one backlog: queued as one transport write per fan-out, 4 MB of a receiver's frames
     cost the others 6-10 ms when the hub dropped it (bench/bench_hub_drop.py)."""
     with HubThread(HubConfig(port=0)) as h:
-        behind = RawClient(h.port, rcvbuf=4096, unix=True)  # a unix socket: a fixed, small kernel buffer
+        behind = RawClient(h.port, unix=True)  # a unix socket: a fixed kernel buffer (no autotuning)
         behind.handshake()
         a = open_bus(h.port)
         try:
@@ -436,17 +436,22 @@ def test_a_receiver_behind_the_bus_waits_in_one_backlog_and_gets_every_frame_in_
             (client,) = [c for c in hub._raw if isinstance(c, _Client) and c.kind == "unix"]
             i = 0
             deadline = time.monotonic() + 20
-            while not client._write_paused:  # until the transport is full and frames back up
+            while not client._backlog:  # until the transport is full and frames back up
                 assert time.monotonic() < deadline, "the receiver's transport never filled"
                 for _ in range(100):
                     a.send(seq_msg(0x400, i))
                     i += 1
-            for _ in range(2000):  # these wait in the hub's backlog
+            queued_s = client.transport.get_write_buffer_size()
+            backlog = len(client._backlog)
+            for _ in range(2000):
                 a.send(seq_msg(0x400, i))
                 i += 1
-            wait_until(lambda: len(client._backlog) > 0, 10.0, "a backlog")
-            # the transport holds what it held when it paused, the rest is one buffer
-            assert client.transport.get_write_buffer_size() < 2 * 64 * 1024
+            line = len(b"< frame 400 0.000000 00000000 >")
+            wait_until(
+                lambda: len(client._backlog) >= backlog + 2000 * line, 10.0, "2000 more in the backlog"
+            )
+            # they went to the backlog, not to the transport (nothing drains: the receiver reads nothing)
+            assert client.transport.get_write_buffer_size() <= queued_s
             behind.read_until(lambda buf: buf.count(b"< frame 400") == i, timeout_s=20)
             data = [
                 bytes.fromhex(m.group(1).decode())

@@ -192,6 +192,7 @@ class _Client(asyncio.Protocol):
     def connection_lost(self, exc: Exception | None) -> None:
         was_closed, self.closed = self.closed, True
         self._buf = b""  # a half line of a vanished client is never forwarded
+        self._backlog = bytearray()
         if not was_closed or self in self.hub._clients:
             self.hub._client_gone(self)
 
@@ -219,15 +220,20 @@ class _Client(asyncio.Protocol):
                 self.drop()
                 return False
             return True
-        if self._write_paused:
-            self._backlog += payload
-            if len(self._backlog) > limit:
-                self.hub._dropped += 1
-                self.drop()
-                return False
-            return True
-        self.transport.write(payload)
+        self._write(payload)
+        if self._write_paused and len(self._backlog) + self.transport.get_write_buffer_size() > limit:
+            self.hub._dropped += 1
+            self.drop()
+            return False
         return True
+
+    def _write(self, data: bytes) -> None:
+        """Everything the client gets after its join goes through here: one ordered stream, as
+        from upstream socketcand (a reply never overtakes frames in the backlog)."""
+        if self._write_paused:
+            self._backlog += data
+        else:
+            self.transport.write(data)
 
     def pause_writing(self) -> None:
         """The transport's buffer passed its high-water mark: the receiver is behind the bus."""
@@ -353,7 +359,7 @@ class _Client(asyncio.Protocol):
                 self.transport.close()  # socketcand terminates on a refused open
             else:
                 self.state = self.OPEN
-                self.transport.write(b"< ok >")
+                self._write(b"< ok >")
         elif cmd == b"rawmode":
             if self.state == self.NO_BUS:
                 self._bad("rawmode before open")
@@ -361,9 +367,9 @@ class _Client(asyncio.Protocol):
                 if self.state == self.OPEN:
                     self.state = self.RAW
                     self.hub._client_raw(self)
-                self.transport.write(b"< ok >")
+                self._write(b"< ok >")
         elif cmd == b"echo":
-            self.transport.write(b"< echo >")
+            self._write(b"< echo >")
         elif cmd == b"send":
             self._bad("send before open" if self.state == self.NO_BUS else "malformed send")
         else:
@@ -371,7 +377,7 @@ class _Client(asyncio.Protocol):
 
     def _reply_error(self, reason: str) -> None:
         if self.transport is not None and not self.closed:
-            self.transport.write(b"< error 0 " + format_ts(time.time()) + b" " + _reason(reason) + b" >")
+            self._write(b"< error 0 " + format_ts(time.time()) + b" " + _reason(reason) + b" >")
 
     def _bad(self, reason: str) -> None:
         self.hub._bad_lines += 1
