@@ -105,16 +105,16 @@ def storm(port: int, rate_hz: float, seconds: float) -> None:
     k = 0
     while (now := time.monotonic() - t0) < seconds:
         due = int(now * rate_hz) - k  # absolute schedule: a stall is caught up, never lost
-        if due > 0:
-            try:
+        try:
+            if due > 0:
                 bus.send_many([storm_frame(rng, wrong_dlc_share=0.2) for _ in range(due)])
-            except can.CanOperationError:  # the chain stopped (and its hub with it) before we did
-                break
-            k += due
-        # It reads what the bus carries, as a node on a wire does: a sender that never read was
-        # dropped by the hub after ~33 s (its 4 MB backlog), and the storm ended with it.
-        while bus.recv(0.0) is not None:
-            pass
+                k += due
+            # It reads what the bus carries, as a node on a wire does: a sender that never read was
+            # dropped by the hub after ~33 s (its 4 MB backlog), and the storm ended with it.
+            while bus.recv(0.0) is not None:
+                pass
+        except can.CanOperationError:  # the chain stopped (and its hub with it) before we did
+            break
         time.sleep(5e-4)  # the storm's pacing, not synchronisation
     bus.shutdown()
     print(f"storm: {k} frames in {seconds:g} s", flush=True)

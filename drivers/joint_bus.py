@@ -291,7 +291,8 @@ class JointBus:
         self.send_sync(seq)
 
     def send_sync(self, seq: int | None = None) -> None:
-        """SYNC(seq) now, without draining first: for a caller that drained, then chose `seq`."""
+        """SYNC(seq) now, without draining first: what is queued is read by `collect`, by the same
+        rules (the daemon's loop: its SYNC goes out on time, whatever queued)."""
         self._seq = (self._seq + 1) % SEQ_MODULO if seq is None else seq % SEQ_MODULO
         self._sync_sent_s = self._clock()
         self._send(encode_sync(self._seq))

@@ -201,7 +201,7 @@ class _Replayer:
             if cycle is None or cycle.commands_seen or cycle.motor[i] is not None or frame.seq != cycle.seq:
                 self.late_feedback += 1
                 # the module is there: the daemon saw this frame in this cycle's collect, or (after
-                # the commands) in the next cycle's drain
+                # the commands) in the next cycle's (a drain before its SYNC, in logs before 74b58a4)
                 (self.heard_next if cycle is None or cycle.commands_seen else self.heard_now)[i] = True
                 if self.prev.wants(i, frame.seq):  # unwrapped now, as the daemon does
                     motor = self.unwrap_motor[i].update(frame.motor_count)

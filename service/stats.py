@@ -87,17 +87,19 @@ class CycleStats:
             self.n += 1
         return period
 
-    def _wake_jitter(self, k: int) -> np.ndarray:
+    def _wake_jitter(self, k: int, nominal_period_s: float) -> np.ndarray:
         """|Δ wake-up lateness| between consecutive cycles: the period jitter of the wake-ups alone.
 
-        WHY beside the period's: a period is stamped once the loop drained the bus, right before
-        its SYNC, so its jitter also holds the drain's and the command API's spread; an empty
-        loop's (the doctor's floor) holds only its wake-ups'. Wake-ups sit on a grid of whole
-        periods, so the difference of two latenesses is their period's deviation."""
+        WHY beside the period's: a period is stamped right before its SYNC, after the command API
+        ran, so its jitter also holds that spread; an empty loop's (the doctor's floor) holds only
+        its wake-ups'. Wake-ups sit on a grid of whole periods, so the difference of two latenesses
+        is their period's deviation; a pair with a lateness of a period or more (the clock skipped
+        ahead after it) is left out, its grid moved."""
         if k < 2:
             return np.empty(0)
         late = self._late[:k] if self.n <= self._cap else np.roll(self._late, -(self.n % self._cap))
-        return np.abs(np.diff(late))
+        on_grid = (late[:-1] < nominal_period_s) & (late[1:] < nominal_period_s)
+        return np.abs(np.diff(late))[on_grid]
 
     def summary(self, nominal_period_s: float) -> dict[str, float | int]:
         k = min(self.n, self._cap)
@@ -107,7 +109,7 @@ class CycleStats:
             for a in (self._period[:k], self._latency[:k], self._late[:k], self._compute[:k])
         )
         jit = Percentiles.of(jitter)
-        wake_jit = Percentiles.of(self._wake_jitter(k))
+        wake_jit = Percentiles.of(self._wake_jitter(k, nominal_period_s))
         return {
             "cycles": self.cycles,
             "period_p50_s": per.p50,

@@ -213,10 +213,11 @@ class _HandBus:
     def cycle(
         self, before: list[tuple[int, int, int]], after: list[tuple[int, int, int]], seq: int | None = None
     ) -> CycleReadout:
-        """FEEDBACK (node, seq, counts) queued before this cycle's SYNC(seq), then after it; its readout."""
+        """FEEDBACK (node, seq, counts) queued before this cycle's SYNC(seq), then after it; its readout.
+
+        As the daemon's loop: no drain before the SYNC, what queued is read by `collect`."""
         for f in before:
             self.feedback(*f)
-        self.jb.drain()
         self.jb.send_sync(seq)
         for f in after:
             self.feedback(*f)
@@ -232,7 +233,7 @@ def test_a_set_completed_late_is_the_next_cycles_delayed_sample_once_and_never_m
     try:
         r = hb.cycle([], [(1, 1, 10)])  # node 2 late: no earlier set to fall back on
         assert r.missing_nodes == (2,) and not r.delayed and not r.has_sample
-        # node 2's reply to SYNC 1 comes before SYNC 2 (the daemon's drain); SYNC 2's is late again
+        # node 2's reply to SYNC 1 comes before SYNC 2 (read in its collect); SYNC 2's is late again
         r = hb.cycle([(2, 1, 20)], [(1, 2, 11)])
         assert r.missing_nodes == (2,) and r.delayed and r.has_sample
         assert r.seq == 2 and r.sample_seq == 1

@@ -3,7 +3,7 @@
 The log is what the daemon's LoggingBus saw, in the order it handled it. Lateness is whatever
 this machine produced, plus a burst the emulator injects (node 2's FEEDBACK 1.2 ms late for
 10 ms, node 1's dropped for 2 ms): replies after the window, stale ones in the next cycle's
-drain, and a disable and a second enable in the middle. Replay must give every enabled cycle's
+collect, and a disable and a second enable in the middle. Replay must give every enabled cycle's
 currents back to one wire step: it runs the loop's own cycle step (service.cycle), so only the
 log's reading could differ.
 """
