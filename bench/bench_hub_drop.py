@@ -21,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import can
@@ -57,9 +58,9 @@ def wait_for(bus: can.BusABC, arbitration_id: int, data: bytes) -> bool:
     return False
 
 
-def watch_drops(lines: object, seen: list[float]) -> None:
+def watch_drops(lines: Iterable[str], seen: list[float]) -> None:
     """The monotonic time of the first status line that counts a dropped client."""
-    for line in lines:  # type: ignore[attr-defined]
+    for line in lines:
         if not seen and "dropped 1" in line:
             seen.append(time.monotonic())
 

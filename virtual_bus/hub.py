@@ -60,13 +60,13 @@ T = TypeVar("T")
 MAX_LINE_BYTES = 256  # an unterminated line longer than this is garbage (longest real one ≈ 50)
 _SEND_RE = re.compile(rb"\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0-9A-Fa-f]{1,2})*)\s*")
 _MAX_STD_ID = 0x7FF
+_MAX_EXT_ID = 0x1FFFFFFF
+_LOOPBACK = ("127.0.0.1", "::1", "localhost")
 # WHY so small: past it a receiver's frames wait in one bytearray of the hub's, not as one queued
 # write per fan-out in the transport. uvloop frees those one by one when the hub drops a client:
 # 4 MB of them held every other client up for milliseconds (6.8-10.7 ms round trips at the drop,
 # a 25-cycle FEEDBACK gap in the storm run of bench/bench_realtime.py, 2026-12-18).
 _WRITE_HIGH_WATER_BYTES = 64 * 1024
-_MAX_EXT_ID = 0x1FFFFFFF
-_LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
 
 def _hex_table() -> dict[bytes, bytes]:
