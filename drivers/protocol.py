@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import enum
 
+from can.typechecking import CanFilter
+
 PROTOCOL_VERSION = 2
 MAX_NODE_ID = 127
 
@@ -36,6 +38,23 @@ def is_host_id(arbitration_id: int) -> bool:
     return arbitration_id in (NMT_ID, SYNC_ID) or (
         CURRENT_CMD_BASE < arbitration_id <= CURRENT_CMD_BASE + MAX_NODE_ID
     )
+
+
+def host_acceptance_filters() -> list[CanFilter]:
+    """What a host's CAN controller lets through: every identifier of this protocol, by function
+    code (the modules' EMCY, FEEDBACK, STATUS and ANNOUNCE, and the NMT, SYNC and CURRENT_CMD of
+    another master, which the daemon must see), and no other 11-bit or any 29-bit ID.
+
+    WHY: on a bus shared with other equipment, or under a storm, a frame for nobody here should
+    cost the 1 kHz loop nothing (with SocketCAN the kernel drops it, with the userspace hub the
+    hub does: drivers/acceptance.py)."""
+    return [
+        CanFilter(can_id=NMT_ID, can_mask=0x7FF, extended=False),
+        CanFilter(can_id=SYNC_ID, can_mask=0x780, extended=False),  # SYNC and EMCY 0x081..0x0FF
+        CanFilter(can_id=FEEDBACK_BASE, can_mask=0x780, extended=False),
+        CanFilter(can_id=CURRENT_CMD_BASE, can_mask=0x700, extended=False),  # and STATUS 0x280..0x2FF
+        CanFilter(can_id=ANNOUNCE_BASE, can_mask=0x780, extended=False),
+    ]
 
 
 STATUS_EVERY_SYNCS = 10  # a module's STATUS cadence unless configured (`loop.status_every`)

@@ -30,6 +30,8 @@ from typing import Any
 
 import can
 
+from drivers.acceptance import AcceptFilter, frame_key
+
 DEFAULT_PORT = 29536  # the userspace hub's default (`mrm-hil bus`), everywhere the port has a default
 
 _FRAME_RE = re.compile(rb"<\s*frame\s+([0-9A-Fa-f]{1,8})\s+(\d+(?:\.\d+)?)\s+([0-9A-Fa-f]*)\s*>")
@@ -81,7 +83,8 @@ class SocketcandBus(can.BusABC):
         self._buf = b""
         self._queue: collections.deque[can.Message] = collections.deque()
         self.malformed_lines = 0  # `< frame >` lines whose data is no whole number of bytes: skipped
-        self._accept: tuple[tuple[int, int, bool | None], ...] | None = None  # (id, mask, extended)
+        self._accept: AcceptFilter | None = None  # python-can's can_filters (None: every frame)
+        self._hub_filters = False  # a `< rawfilter >` with pairs was sent
         self.filtered_frames = 0  # frames no acceptance filter took: dropped before they were parsed
         path = unix_socket_path(port)
         local = prefer_unix and host in _LOOPBACK and path.exists()
@@ -134,21 +137,22 @@ class SocketcandBus(can.BusABC):
 
     # ------------------------------------------------------------------ receiving
     def _apply_filters(self, filters: Any) -> None:
-        """python-can's `can_filters`, applied here as a CAN controller's acceptance filter does:
-        a frame no filter takes is dropped before a Message is made for it. WHY: the emulated
-        modules listen to three identifiers, and a storm of 5 k foreign frames a second cost the
-        emulator a tenth of a CPU in parsing and dispatch alone. Error frames always pass."""
+        """python-can's `can_filters`, applied as a CAN controller's acceptance filter is: a frame
+        no filter takes is never read. The project's hub applies it before sending
+        (`< rawfilter >`, drivers/acceptance.py); this client filters again, before a Message is
+        made, so a server without the command (upstream socketcand) changes nothing but the cost.
+        WHY: the emulated modules listen to three identifiers, and a storm of 10 k foreign frames
+        a second cost them a wake-up, a read and a parse each. Error frames always pass."""
         if not filters:
             self._accept = None
+            if self._hub_filters:  # never said to a server that was given no filter
+                self._hub_filters = False
+                self._write(b"< rawfilter >")
             return
-        self._accept = tuple((int(f["can_id"]), int(f["can_mask"]), f.get("extended")) for f in filters)
-
-    def _accepts(self, can_id: int, extended: bool) -> bool:
-        assert self._accept is not None
-        return any(
-            (can_id & mask) == (want & mask) and (ext is None or ext == extended)
-            for want, mask, ext in self._accept
-        )
+        self._accept = AcceptFilter.from_can_filters(filters)
+        if not self._accept.takes_nothing:  # on the wire no pair at all reads as every frame
+            self._hub_filters = True
+            self._write(self._accept.rawfilter_line())
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         filtered = self._accept is not None  # then python-can need not filter again
@@ -189,7 +193,7 @@ class SocketcandBus(can.BusABC):
         for m in _FRAME_RE.finditer(complete):
             ident, stamp, data = m.groups()
             can_id, extended = int(ident, 16), len(ident) != 3
-            if self._accept is not None and not self._accepts(can_id, extended):
+            if self._accept is not None and not self._accept.accepts(frame_key(can_id, extended)):
                 self.filtered_frames += 1
                 continue
             try:

@@ -714,3 +714,61 @@ def test_an_infinite_receive_timeout_blocks_until_a_frame(hub: HubThread) -> Non
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_a_receivers_filter_is_applied_at_the_hub_so_foreign_frames_never_reach_it(hub: HubThread) -> None:
+    """`can_filters` on the project's client go to the hub (`< rawfilter >`): a storm of foreign
+    frames is not even sent to the filtered receiver, as SocketCAN drops them in the kernel."""
+    from drivers.bus import BusConfig
+    from drivers.bus import open_bus as open_ours
+    from drivers.socketcand import SocketcandBus
+
+    sender = open_bus(hub.port)
+    listener = open_ours(BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=hub.port))
+    everyone = RawClient(hub.port)
+    try:
+        assert isinstance(listener, SocketcandBus)
+        everyone.handshake()
+        listener.set_filters([{"can_id": 0x200, "can_mask": 0x780, "extended": False}])
+        listener.send(seq_msg(0x7FF, 0))  # read by the hub after the filter: once seen, it holds
+        everyone.read_until(lambda b: b"< frame 7FF " in b)
+        everyone.buf = b""
+        out_before = hub.stats.frames_out
+        foreign = [seq_msg(0x123, k) for k in range(200)] + [seq_msg(0x201, 0, extended=True)]
+        for m in [*foreign[:100], seq_msg(0x201, 1), *foreign[100:], seq_msg(0x27F, 2)]:
+            sender.send(m)
+        got = recv_n(listener, 2)
+        assert [(m.arbitration_id, m.is_extended_id) for m in got] == [(0x201, False), (0x27F, False)]
+        everyone.read_until(lambda b: b.count(b"< frame ") >= 203)  # the unfiltered one got all
+        assert listener.recv(timeout=0.2) is None
+        assert listener.filtered_frames == 0  # nothing foreign arrived to be dropped here
+        assert hub.stats.frames_out - out_before == 203 + 2
+    finally:
+        everyone.close()
+        listener.shutdown()
+        sender.shutdown()
+
+
+def test_rawfilter_on_the_wire_bad_lines_keep_the_filter_and_no_pairs_lift_it(hub: HubThread) -> None:
+    raw = RawClient(hub.port)
+    sender = open_bus(hub.port)
+    try:
+        raw.handshake()
+        raw.send(b"< rawfilter 181 7FF >")
+        raw.read_until(lambda b: b.endswith(b"< ok >"))
+        raw.send(b"< rawfilter 181 >< rawfilter 800 7FF >")
+        raw.read_until(lambda b: b.count(b"< error ") == 2)
+        assert b"pairs" in raw.buf and b"out of range" in raw.buf
+        raw.buf = b""
+        for arb in (0x182, 0x181):
+            sender.send(seq_msg(arb, 1))
+        raw.read_until(lambda b: b.count(b"< frame ") == 1)
+        assert raw.buf.startswith(b"< frame 181 ")  # the first filter still holds
+        raw.send(b"< rawfilter >")
+        raw.read_until(lambda b: b.endswith(b"< ok >"))
+        sender.send(seq_msg(0x182, 2))
+        raw.read_until(lambda b: b.count(b"< frame ") == 2)
+        assert b"< frame 182 " in raw.buf
+    finally:
+        raw.close()
+        sender.shutdown()

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 
 import can
 
+from drivers.acceptance import AcceptFilter, frame_key
 from virtual_bus.emulator import STALL_S, Emulator, is_sync
 from virtual_bus.hub import Hub, format_ts
 
@@ -56,8 +57,10 @@ class HostedEmulator:
         self._deferred = False  # a held-up timer let the socket be read before catching up
         self._in_hold_up = False
         self._catching_up = False  # a hold-up not left out is being caught up: to the end
-        # the modules' acceptance filter, as `mrm-hil emulate` sets it on its bus (11-bit IDs)
+        # the modules' acceptance filter, as `mrm-hil emulate` sets it on its bus (11-bit IDs):
+        # the hub hands this member only those frames
         self._accepted = emulator.accepted_ids()
+        self.accept: AcceptFilter | None = AcceptFilter.of((i, 0x7FF, False) for i in self._accepted)
         emulator.bus = self  # type: ignore[assignment]  # its sends come back here
         hub.attach(self)
         self._arm_timer()
@@ -73,8 +76,8 @@ class HostedEmulator:
             if len(id_tok) == 8:
                 continue  # 29-bit: the modules' filter takes only 11-bit IDs
             can_id = int(id_tok, 16)
-            if can_id not in self._accepted:
-                continue  # for nobody here: a CAN controller's filter drops it
+            if can_id not in self._accepted:  # the hub filtered already: this holds the modules' rule
+                continue
             msg = can.Message(
                 arbitration_id=can_id,
                 is_extended_id=False,
@@ -86,11 +89,12 @@ class HostedEmulator:
     # -- the emulator's bus ------------------------------------------------------------
     def send_frames(self, frames: Sequence[tuple[int, bytes]]) -> None:
         ts = format_ts(time.time())
-        lines = []
+        lines, keys = [], []
         for arbitration_id, data in frames:
             self.hub.meter_frame(len(data), extended=False)
+            keys.append(frame_key(arbitration_id, False))
             lines.append(b"< frame %03X %s %s >" % (arbitration_id, ts, data.hex().upper().encode()))
-        self.hub.fanout(self, lines)
+        self.hub.fanout(self, lines, keys)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.send_frames([(msg.arbitration_id, bytes(msg.data))])

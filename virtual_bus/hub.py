@@ -17,7 +17,9 @@ Wire format (socketcand raw mode, as upstream socketcand and python-can 4.6 spea
                    `< frame ID SEC.USEC HEXDATA >` per frame (ID as 3 hex digits for 11-bit,
                    8 for 29-bit; data contiguous hex, two spaces before `>` when DLC = 0).
   client → server  `< send ID DLC B0 B1 .. >` (hex, padding optional; an ID of exactly 8 digits
-                   is 29-bit, as upstream socketcand decides), `< echo >`.
+                   is 29-bit, as upstream socketcand decides), `< echo >`, and, ours only,
+                   `< rawfilter ID MASK ... >`: the client's acceptance filter, applied here
+                   (drivers/acceptance.py; upstream answers `< error unknown command >`).
 Errors: a bad line gets `< error 0 SEC.USEC REASON >` (reasons never contain `<` or `>`) and the
 client is kept (python-can reads that as an error frame); a client with more than
 `max_bad_lines` bad lines is dropped.
@@ -51,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, TypeVar
 
+from drivers.acceptance import AcceptFilter, frame_key, parse_rawfilter
 from drivers.busload import BusLoadMeter
 from drivers.socketcand import DEFAULT_PORT, unix_socket_path
 from virtual_bus.peers import JoinPolicy, tcp_peer_uid, unix_peer_uid
@@ -114,7 +117,7 @@ class HubConfig:
 @dataclass(frozen=True)
 class HubStats:
     frames_in: int = 0  # valid frames received from clients (each counted once on the bus)
-    frames_out: int = 0  # frame deliveries handed to receiving clients (frames × receivers)
+    frames_out: int = 0  # frame deliveries handed to receiving clients (each receiver's filter taken)
     bad_lines: int = 0  # lines answered with `< error ... >`
     clients_now: int = 0
     clients_total: int = 0
@@ -138,6 +141,8 @@ def _reason(text: str) -> bytes:
 class Member(Protocol):
     """What the hub fans frames out to: a TCP/unix client, or a member in this process."""
 
+    accept: AcceptFilter | None  # the frames it takes (None: every frame)
+
     def deliver(self, payload: bytes) -> bool: ...
 
 
@@ -155,6 +160,7 @@ class _Client(asyncio.Protocol):
         self.closed = False
         self.bad = 0
         self.live = False  # receives frames now (False during the join grace)
+        self.accept: AcceptFilter | None = None  # `< rawfilter >`: what it takes of the fan-out
         self.uid: int | None = None
         self._pending: list[bytes] = []
         self._pending_bytes = 0
@@ -281,6 +287,7 @@ class _Client(asyncio.Protocol):
     def data_received(self, data: bytes) -> None:
         buf = self._buf + data if self._buf else data
         frames: list[bytes] = []
+        keys: list[int] = []  # each frame's identifier and format (acceptance filters)
         ts: bytes | None = None
         pos = 0
         n = len(buf)
@@ -309,9 +316,10 @@ class _Client(asyncio.Protocol):
             if m is not None and self.state != self.NO_BUS:
                 if ts is None:
                     ts = format_ts(time.time())
-                line = self._frame_line(m, ts)
-                if line is not None:
-                    frames.append(line)
+                framed = self._frame_line(m, ts)
+                if framed is not None:
+                    keys.append(framed[0])
+                    frames.append(framed[1])
             else:
                 self._command(body)
             pos = end + 1
@@ -323,10 +331,11 @@ class _Client(asyncio.Protocol):
             rest = b""
         self._buf = rest
         if frames:
-            self.hub.fanout(self, frames)
+            self.hub.fanout(self, frames, keys)
             self._spend(len(frames))
 
-    def _frame_line(self, m: re.Match[bytes], ts: bytes) -> bytes | None:
+    def _frame_line(self, m: re.Match[bytes], ts: bytes) -> tuple[int, bytes] | None:
+        """(key, `< frame >` line) of a valid `< send >`; None (and an error reply) otherwise."""
         id_tok, dlc_tok, data_toks = m[1], m[2], m[3].split()
         can_id = int(id_tok, 16)
         extended = len(id_tok) == 8  # upstream socketcand: 29-bit exactly for 8 hex digits
@@ -343,7 +352,7 @@ class _Client(asyncio.Protocol):
         self.hub.meter_frame(dlc, extended=extended)
         id_out = b"%08X" % can_id if extended else b"%03X" % can_id
         data_hex = b"".join([_HEX[t] for t in data_toks])
-        return b"< frame " + id_out + b" " + ts + b" " + data_hex + b" >"
+        return frame_key(can_id, extended), b"< frame " + id_out + b" " + ts + b" " + data_hex + b" >"
 
     def _command(self, body: bytes) -> None:
         parts = body.split()
@@ -370,6 +379,16 @@ class _Client(asyncio.Protocol):
                 self._write(b"< ok >")
         elif cmd == b"echo":
             self._write(b"< echo >")
+        elif cmd == b"rawfilter":
+            if self.state == self.NO_BUS:
+                self._bad("rawfilter before open")
+                return
+            try:
+                self.accept = parse_rawfilter(parts[1:])
+            except ValueError as exc:
+                self._bad(str(exc))  # the filter it had stays
+                return
+            self._write(b"< ok >")
         elif cmd == b"send":
             self._bad("send before open" if self.state == self.NO_BUS else "malformed send")
         else:
@@ -399,7 +418,7 @@ class Hub:
         self._servers: list[asyncio.AbstractServer] = []
         self._clients: set[_Client] = set()
         self._raw: dict[Member, None] = {}  # insertion-ordered set of raw-mode receivers
-        self._fanout_queue: collections.deque[tuple[Member, list[bytes]]] = collections.deque()
+        self._fanout_queue: collections.deque[tuple[Member, list[bytes], list[int]]] = collections.deque()
         self._fanning = False
         self._frames_out = 0
         self._bad_lines = 0
@@ -501,29 +520,41 @@ class Hub:
         self._clients.discard(c)
         self._raw.pop(c, None)
 
-    def fanout(self, src: Member, frames: list[bytes]) -> None:
-        """Every raw-mode member but `src` gets the frame lines, in one write each.
+    def fanout(self, src: Member, frames: list[bytes], keys: list[int]) -> None:
+        """Every raw-mode member but `src` gets the frame lines its filter takes, in one write each.
+
+        `keys[i]`: frame i's identifier and format (`acceptance.frame_key`).
 
         A member in this process answers inside `deliver` (the hosted modules reply to a SYNC
         there): its frames wait until every member has this one, so all see one order.
         """
         if self._fanning:  # called from inside a `deliver`: after the frames being delivered
-            self._fanout_queue.append((src, frames))
+            self._fanout_queue.append((src, frames, keys))
             return
         self._fanning = True
         try:
-            self._deliver(src, frames)
+            self._deliver(src, frames, keys)
             while self._fanout_queue:  # empty unless a member in this process answered
                 self._deliver(*self._fanout_queue.popleft())
         finally:
             self._fanning = False
 
-    def _deliver(self, src: Member, frames: list[bytes]) -> None:
-        payload = frames[0] if len(frames) == 1 else b"".join(frames)
+    def _deliver(self, src: Member, frames: list[bytes], keys: list[int]) -> None:
+        everything: bytes | None = None  # the payload of the members without a filter, made once
         n = len(frames)
         for c in tuple(self._raw):
-            if c is not src and c.deliver(payload):
-                self._frames_out += n
+            if c is src:
+                continue
+            accept = c.accept
+            if accept is None:
+                if everything is None:
+                    everything = frames[0] if n == 1 else b"".join(frames)
+                if c.deliver(everything):
+                    self._frames_out += n
+                continue
+            mine = [f for f, k in zip(frames, keys, strict=True) if accept.accepts(k)]
+            if mine and c.deliver(mine[0] if len(mine) == 1 else b"".join(mine)):
+                self._frames_out += len(mine)
 
     def meter_frame(self, dlc: int, *, extended: bool) -> None:
         """Count a frame put on the bus (the bus-load figure) by a member."""

@@ -17,6 +17,7 @@ import can
 from drivers.bus import open_bus
 from drivers.console import console
 from drivers.identity import IdentityMismatch
+from drivers.protocol import host_acceptance_filters
 from drivers.traffic_log import LoggingBus, open_logged_bus
 from service import keep_awake
 from service.cli import enter_realtime, with_consoles
@@ -55,6 +56,11 @@ def _run(args: argparse.Namespace) -> int:
     logged: list[LoggingBus] = []  # one traffic log for the whole run, across bus reopens
 
     def make_bus() -> can.BusABC:
+        bus = _make_bus()
+        bus.set_filters(host_acceptance_filters())  # foreign frames stop at the controller (or the hub)
+        return bus
+
+    def _make_bus() -> can.BusABC:
         if args.bus_log is None:
             return open_bus(cfg.bus.to_bus_config())
         if logged:  # a reopen after a loss: the same log goes on
