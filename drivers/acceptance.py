@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 EFF_FLAG = 0x8000_0000  # a frame's key: its identifier, with this bit set for a 29-bit one
@@ -32,31 +31,44 @@ def frame_key(can_id: int, extended: bool) -> int:
     return can_id | EFF_FLAG if extended else can_id
 
 
-@dataclass(frozen=True)
 class AcceptFilter:
-    """Which frames one receiver takes. `exact`: keys every bit of which the filter fixes (a set
-    look-up: the usual case, a node listening to its own IDs); `masked`: (key & mask, mask)."""
+    """Which frames one receiver takes.
 
-    exact: frozenset[int]
-    masked: tuple[tuple[int, int], ...]
+    `entries`: (key & mask, mask) per filter, the format bit in both. For the hub's fan-out and
+    the client's parser, every 11-bit key taken is in one set (`taken`, at most 2048 keys), and
+    so is every 29-bit key an entry fixes in full: a set look-up per frame; only a 29-bit entry
+    with a partial mask is tried one by one (`masked_ext`)."""
+
+    __slots__ = ("entries", "masked_ext", "taken")
+
+    def __init__(self, entries: Iterable[tuple[int, int]]) -> None:
+        self.entries = tuple(entries)
+        taken: set[int] = set()
+        masked_ext: list[tuple[int, int]] = []
+        for k, m in self.entries:
+            if k & EFF_FLAG:
+                if m == EXT_MASK | EFF_FLAG:
+                    taken.add(k)
+                else:
+                    masked_ext.append((k, m))
+            elif m == STD_MASK | EFF_FLAG:
+                taken.add(k)
+            else:
+                taken.update(i for i in range(STD_MASK + 1) if (i & m) == k)
+        self.taken = frozenset(taken)
+        self.masked_ext = tuple(masked_ext)
 
     @classmethod
     def of(cls, entries: Iterable[tuple[int, int, bool]]) -> AcceptFilter:
         """From (id, mask, extended) per entry; an 11-bit entry whose ID has masked bits above
         the 11 takes no frame and is left out."""
-        exact: set[int] = set()
-        masked: list[tuple[int, int]] = []
+        out: list[tuple[int, int]] = []
         for can_id, mask, extended in entries:
             width = EXT_MASK if extended else STD_MASK
             if can_id & mask & ~width:
                 continue  # no frame of this format has those bits set
-            m = (mask & width) | EFF_FLAG  # the format always counts
-            k = frame_key(can_id & mask & width, extended)
-            if m == width | EFF_FLAG:
-                exact.add(k)
-            else:
-                masked.append((k, m))
-        return cls(frozenset(exact), tuple(masked))
+            out.append((frame_key(can_id & mask & width, extended), (mask & width) | EFF_FLAG))
+        return cls(out)
 
     @classmethod
     def from_can_filters(cls, filters: Iterable[Mapping[str, Any]]) -> AcceptFilter:
@@ -76,19 +88,18 @@ class AcceptFilter:
 
     @property
     def takes_nothing(self) -> bool:
-        return not self.exact and not self.masked
+        return not self.entries
 
     def accepts(self, key: int) -> bool:
-        if key in self.exact:
+        if key in self.taken:
             return True
-        return any((key & m) == k for k, m in self.masked)
+        return any((key & m) == k for k, m in self.masked_ext)
 
     def rawfilter_line(self) -> bytes:
         """`< rawfilter ... >` for the hub. Not for a filter that takes nothing: on the wire that
         reads as every frame."""
-        args = [_pair(k, EXT_MASK if k & EFF_FLAG else STD_MASK) for k in sorted(self.exact)]
-        args += [_pair(k, m & ~EFF_FLAG) for k, m in self.masked]
-        return b"< rawfilter " + b" ".join(args) + b" >"
+        pairs = [_pair(k, m & ~EFF_FLAG) for k, m in self.entries]
+        return b"< rawfilter " + b" ".join(pairs) + b" >"
 
 
 def _pair(key: int, mask: int) -> bytes:

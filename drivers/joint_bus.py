@@ -94,7 +94,7 @@ class BusCounters:
     stale_feedback: int = 0  # FEEDBACK for an earlier SYNC (arrived after its cycle's window)
     delayed_samples: int = 0  # cycles that ran on the previous SYNC's set, completed late
     duplicate_feedback: int = 0
-    foreign_frames: int = 0  # not of this protocol, or from unconfigured nodes
+    foreign_frames: int = 0  # not of this protocol, or from unconfigured nodes (past the acceptance filter)
     malformed_frames: int = 0
     send_errors: int = 0
     consecutive_send_errors: int = 0

@@ -39,6 +39,7 @@ _ERROR_RE = re.compile(rb"<\s*error\s+([0-9A-Fa-f]{1,8})\s+(\d+(?:\.\d+)?)[^>]*>
 _HEX = [b"%x" % i for i in range(256)]
 _LOOPBACK = ("127.0.0.1", "::1", "localhost")
 _MAX_BUFFER = 1 << 20  # an unterminated line this long is garbage, not a frame
+_RAWFILTER_MAX_BYTES = 256  # the hub's bound on a line it has not seen the end of yet
 _SEND_STALL_S = 0.05  # a server that takes nothing for this long is not reading: a bus error
 
 
@@ -150,9 +151,15 @@ class SocketcandBus(can.BusABC):
                 self._write(b"< rawfilter >")
             return
         self._accept = AcceptFilter.from_can_filters(filters)
-        if not self._accept.takes_nothing:  # on the wire no pair at all reads as every frame
+        line = self._accept.rawfilter_line()
+        # on the wire no pair at all reads as every frame; a line the hub might take for garbage
+        # (past its 256 bytes when split between reads) is not sent: this client filters alone then
+        if not self._accept.takes_nothing and len(line) <= _RAWFILTER_MAX_BYTES:
             self._hub_filters = True
-            self._write(self._accept.rawfilter_line())
+            self._write(line)
+        elif self._hub_filters:  # the hub's previous filter might take less than this one
+            self._hub_filters = False
+            self._write(b"< rawfilter >")
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         filtered = self._accept is not None  # then python-can need not filter again

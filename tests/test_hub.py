@@ -772,3 +772,24 @@ def test_rawfilter_on_the_wire_bad_lines_keep_the_filter_and_no_pairs_lift_it(hu
     finally:
         raw.close()
         sender.shutdown()
+
+
+def test_a_filter_too_long_for_one_hub_line_is_kept_by_the_client_alone(hub: HubThread) -> None:
+    from drivers.bus import BusConfig
+    from drivers.bus import open_bus as open_ours
+    from drivers.socketcand import SocketcandBus
+
+    sender = open_bus(hub.port)
+    listener = open_ours(BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=hub.port))
+    try:
+        assert isinstance(listener, SocketcandBus)
+        many = [{"can_id": 0x10000000 + 7 * i, "can_mask": 0x1FFFFFFF, "extended": True} for i in range(40)]
+        listener.set_filters([*many, {"can_id": 0x181, "can_mask": 0x7FF, "extended": False}])
+        for arb in (0x182, 0x181):
+            sender.send(seq_msg(arb, 1))
+        got = recv_n(listener, 1)
+        assert [m.arbitration_id for m in got] == [0x181]
+        assert listener.filtered_frames == 1  # the hub sent it everything; the client kept its filter
+    finally:
+        listener.shutdown()
+        sender.shutdown()

@@ -552,7 +552,11 @@ class Hub:
                 if c.deliver(everything):
                     self._frames_out += n
                 continue
-            mine = [f for f, k in zip(frames, keys, strict=True) if accept.accepts(k)]
+            if accept.masked_ext:
+                mine = [f for f, k in zip(frames, keys, strict=True) if accept.accepts(k)]
+            else:  # the usual filter: one set look-up a frame, no call
+                taken = accept.taken
+                mine = [f for f, k in zip(frames, keys, strict=True) if k in taken]
             if mine and c.deliver(mine[0] if len(mine) == 1 else b"".join(mine)):
                 self._frames_out += len(mine)
 
