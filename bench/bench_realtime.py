@@ -34,7 +34,7 @@ from typing import Any
 
 import can
 from chain import ROOT, Chain, daemon_stats, wait_dashboard
-from procstat import CpuWatch, Sampler, StealWatch
+from procstat import CpuWatch, Sampler, SpeedWatch, StealWatch
 from sched_trace import Hold, SchedTrace, Wait, describe, holds, summary, waits
 from vcpu_probe import Stall, StallWatch
 
@@ -68,6 +68,7 @@ class Run:
     holds: list[Hold] = field(default_factory=list)  # its stretches of running that lost CPU time
     names: dict[int, str] = field(default_factory=dict)  # pid → chain process
     trace_note: str = ""  # why there is no trace, or what it lost
+    speed_ms: float = math.nan  # CPU time of the doctor's work unit, median over the run (SpeedWatch)
 
 
 class FaultStamps(Sampler):
@@ -242,6 +243,7 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         with (
             StealWatch() as steal,
             CpuWatch(pids) as cpu,
+            SpeedWatch() as speed,
             StallWatch(enabled=args.stall_watch) as stalls,
             SchedTrace(enabled=args.sched_trace) as trace,
             FaultStamps(daemon.log) as ft,
@@ -255,6 +257,7 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         faults = [ln for ln in daemon.log.read_text().splitlines() if ln.startswith("[fault]")]
         run = Run(floor, stats, faults, prog, 0, 0, steal.total_ms, cpu.shares(), stalls.stalls)
         run.fault_times_s, run.stalls_fifo = ft.times_s, stalls.fifo
+        run.speed_ms = speed.p50_ms()
         if trace.available:
             run.names = {pid: name for name, pid in pids.items()}
             chain_pids = {pid for name, pid in pids.items() if name in REAL_TIME}
@@ -452,7 +455,8 @@ def main() -> None:
             f"{s.get('deadline_miss_fraction_enabled', 0.0):.3%}) | "
             f"missing {s['missing_replies']}, deferred {s.get('deferred_periods', 0)}, "
             f"streak max {s['missing_streak_max']} | faults {len(r.faults)} | steal {r.steal_ms:.0f} ms | "
-            f"CPU {' '.join(f'{name} {share:.0%}' for name, share in r.cpu.items())} | "
+            f"CPU {' '.join(f'{name} {share:.0%}' for name, share in r.cpu.items())}, "
+            f"work unit {r.speed_ms:.2f} ms | "
             f"tracking {s['tracking_rms_deg']} ° | "
             f"telemetry {tel.get('offered')} offered, dashboard {r.dash.get('samples')} samples, "
             f"{r.dash.get('gaps')} gaps"

@@ -8,6 +8,8 @@ import time
 from pathlib import Path
 from typing import Self
 
+import numpy as np
+
 PAGE_B = os.sysconf("SC_PAGE_SIZE")
 TICK_HZ = os.sysconf("SC_CLK_TCK")
 
@@ -110,3 +112,25 @@ class CpuWatch(Sampler):
             if t1 > t0:
                 out[name] = (c1 - c0) / (t1 - t0)
         return out
+
+
+class SpeedWatch(Sampler):
+    """How fast the CPUs execute while it runs: the CPU time of one fixed piece of interpreter work
+    (`service.doctor.work_unit_s`), sampled every `every_s` (about 0.5 % of a CPU).
+
+    WHY: on the reference VM the same work took 1.75x longer for minutes at a time, with no steal
+    to show for it; every process of the chain then needs that much more CPU. Two runs compare
+    only beside their speeds.
+    """
+
+    def __init__(self, every_s: float = 0.5) -> None:
+        super().__init__(every_s)
+        self.took_s: list[float] = []
+
+    def sample(self) -> None:
+        from service.doctor import work_unit_s
+
+        self.took_s.append(work_unit_s())
+
+    def p50_ms(self) -> float:
+        return float(np.median(self.took_s)) * 1e3 if self.took_s else float("nan")

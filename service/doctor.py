@@ -106,6 +106,61 @@ def _empty_loop(period_s: float, seconds: float, priority: int) -> Floor:
     return Floor.of(f"SCHED_FIFO {priority}" if fifo else "normal", late, period_s, woke)
 
 
+# A CPU whose p90 time for the same work is this many times its best changes speed under the chain.
+SPEED_SPREAD_WARN = 1.4
+_UNIT_ITERATIONS = 20_000  # ≈ 2 ms of the interpreter at full speed on the reference VM
+
+
+def work_unit_s() -> float:
+    """CPU time [s] this thread needs for a fixed piece of interpreter work, now.
+
+    WHY CPU time, not wall time: time the thread was preempted or the vCPU not run (steal) does not
+    count, so what is left is how fast the CPU executes right now. On the reference VM that swung
+    1.75x within minutes (another tenant on the host's cores, or frequency scaling), unseen by
+    the steal counters, and a chain sized for the fast phase needs 1.75x its CPU in the slow one."""
+    t = time.thread_time()
+    acc = 0.0
+    for i in range(_UNIT_ITERATIONS):
+        acc += (i & 7) * 1.0001
+    return time.thread_time() - t
+
+
+@dataclass(frozen=True)
+class CpuSpeed:
+    """How long the same work took on one CPU [s]: its best, median and 90th percentile."""
+
+    cpu: int
+    samples: int
+    best_s: float
+    p50_s: float
+    p90_s: float
+
+    @property
+    def spread(self) -> float:
+        """p90 over best: 1.0 for a CPU that runs at one speed."""
+        return self.p90_s / self.best_s if self.best_s > 0 else float("nan")
+
+
+def measure_cpu_speed(seconds: float, cpus: list[int] | None = None, every_s: float = 0.02) -> list[CpuSpeed]:
+    """`work_unit_s` on each CPU in turn (this thread pinned there), for `seconds` in all."""
+    cpus = sorted(os.sched_getaffinity(0)) if cpus is None else cpus
+    before = os.sched_getaffinity(0)
+    out = []
+    try:
+        for cpu in cpus:
+            os.sched_setaffinity(0, {cpu})
+            took: list[float] = []
+            end = time.monotonic() + seconds / len(cpus)
+            while time.monotonic() < end or len(took) < 5:
+                took.append(work_unit_s())
+                time.sleep(every_s)  # the probe's pace: a duty cycle of a few per cent
+            a = np.sort(np.array(took))
+            out.append(CpuSpeed(cpu, a.size, float(a[0]), float(np.median(a)), float(np.percentile(a, 90))))
+    finally:
+        os.sched_setaffinity(0, before)
+    return out
+
+
 @dataclass
 class Facts:
     """What doctor found; every field is plain data, so `verdict` can be tested without a machine."""
@@ -128,6 +183,7 @@ class Facts:
     keep_cpus_awake: str = "auto"  # realtime.keep_cpus_awake; the real-time floor was measured so
     chain_cpu: str = "off"  # realtime.chain_cpu: "off", "auto" or a CPU number
     watchdog_s: float = WATCHDOG_S  # the modules' (the protocol's default)
+    cpu_speed: list[CpuSpeed] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -212,6 +268,21 @@ def verdict(f: Facts) -> tuple[bool, list[Finding]]:
             Finding("ok", "no cpuidle driver; the daemon keeps the CPUs awake with idle-class pollers")
         )
     out.append(Finding("ok", f"bus: {f.bus}") if f.bus.startswith("ok") else Finding("warn", f"bus: {f.bus}"))
+    if f.cpu_speed:
+        worst = max(f.cpu_speed, key=lambda c: c.spread)
+        what = (
+            f"CPU speed: the same work took up to {worst.spread:.2f}x its best time (p90, CPU {worst.cpu};"
+            f" {', '.join(f'CPU {c.cpu} {c.spread:.2f}x, p50 {c.p50_s * 1e3:.2f} ms' for c in f.cpu_speed)})"
+        )
+        if worst.spread > SPEED_SPREAD_WARN:
+            fix = (
+                "the host runs these vCPUs slower at times (another tenant, frequency scaling; no steal "
+                "shows it): the chain then needs that much more CPU, so leave it the headroom "
+                "(docs/realtime.md, twelfth round)"
+            )
+            out.append(Finding("warn", what + ": the CPUs change speed", fix))
+        else:
+            out.append(Finding("ok", what))
     rt_floor = next((fl for fl in f.floors if fl.scheduling.startswith("SCHED_FIFO")), None)
     hold = f.fifo_allowed and f.cpus >= 2
     if rt_floor is None:
@@ -354,6 +425,7 @@ def gather(
         chain_cpu=str(chain_cpu),
     )
     period = 1.0 / rate_hz
+    facts.cpu_speed = measure_cpu_speed(min(2.0, seconds / 5))
     facts.floors.append(measure_floor(period, seconds / 2, 0))
     if fifo:  # as the daemon runs: with the CPUs kept awake where its setting says so
         facts.floors.append(measure_floor(period, seconds / 2, priority, keep_cpus_awake))

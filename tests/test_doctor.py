@@ -12,7 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.doctor import Facts, Floor, measure_floor, preemption_model, thp_mode, verdict
+from service.doctor import (
+    CpuSpeed,
+    Facts,
+    Floor,
+    measure_cpu_speed,
+    measure_floor,
+    preemption_model,
+    thp_mode,
+    verdict,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 PERIOD = 1e-3
@@ -178,3 +187,24 @@ def test_the_floor_s_jitter_is_the_period_s_as_the_daemon_s_statistics_measure_i
     alternating = Floor.of("x", late, PERIOD, start + late)
     assert alternating.jitter_p99_s == pytest.approx(30e-6)
     assert math.isnan(Floor.of("x", late, PERIOD).jitter_p99_s)  # no wake times, no jitter
+
+
+def test_cpus_that_change_speed_warn_with_the_figure_and_never_fail() -> None:
+    steady = [CpuSpeed(0, 50, 2e-3, 2.1e-3, 2.3e-3), CpuSpeed(1, 50, 2e-3, 2.0e-3, 2.2e-3)]
+    hold, findings = verdict(good_machine(cpu_speed=steady))
+    assert hold and next(f for f in findings if f.what.startswith("CPU speed")).level == "ok"
+    swinging = [steady[0], CpuSpeed(1, 50, 2e-3, 3.4e-3, 3.5e-3)]  # the reference VM's slow phase
+    hold, findings = verdict(good_machine(cpu_speed=swinging))
+    speed = next(f for f in findings if f.what.startswith("CPU speed"))
+    assert hold and speed.level == "warn" and "1.75x" in speed.what and "CPU 1" in speed.what
+    assert "headroom" in speed.fix
+
+
+def test_the_cpu_speed_is_measured_on_every_cpu_and_the_affinity_restored() -> None:
+    import os
+
+    before = os.sched_getaffinity(0)
+    speeds = measure_cpu_speed(0.2, every_s=0.001)
+    assert [c.cpu for c in speeds] == sorted(before) and os.sched_getaffinity(0) == before
+    for c in speeds:
+        assert c.samples >= 5 and 0.0 < c.best_s <= c.p50_s <= c.p90_s and c.spread >= 1.0
