@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from support import free_port, make_sample, wait_until
@@ -20,7 +21,10 @@ from support import free_port, make_sample, wait_until
 from service.telemetry import client, schema
 from service.telemetry.commands import Verb
 from service.telemetry.link import RemoteCommand, TelemetryLink, TelemetryStartError, WorkerSpec
+from service.telemetry.ring import RowLayout
+from service.telemetry.rows import sample_layout
 from service.telemetry.session import close_session, loopback_connector, open_session, undeclare
+from service.telemetry.worker import RunningStats
 
 ROBOT = "lnk"
 
@@ -87,7 +91,8 @@ def test_status_is_answered_by_the_worker_without_the_loop(
         s = make_sample(k, k * 1e-3)
         s.deadline_missed = k < 5
         link.offer(s)
-    wait_until(lambda: _status(session).cycles == 500, 10, "status to see 500 cycles")
+    # the percentiles follow the counters within PERCENTILES_EVERY_S
+    wait_until(lambda: _status(session).stats["window_cycles"] == 500, 10, "status to see 500 cycles")
     st = _status(session)
     assert st.state == "enabled" and st.controller == "rbf_robust"
     assert st.stats["deadline_misses"] == 5 and st.stats["window_cycles"] == 500
@@ -154,3 +159,44 @@ def test_an_unsafe_zenoh_config_is_a_start_error(tmp_path: Path) -> None:
     cfg.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": ["tcp/0.0.0.0:7447"]}}))
     with pytest.raises(TelemetryStartError, match=r"multicast|loopback"):
         TelemetryLink(spec(cfg)).start()
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _rows(layout: RowLayout, first: int, periods_s: list[float]) -> np.ndarray:
+    rows = np.zeros((len(periods_s), layout.width))
+    rows[:, layout.offset("seq")] = np.arange(first, first + len(periods_s))
+    rows[:, layout.offset("period_s")] = periods_s
+    rows[:, layout.offset("deadline_missed")] = 1.0
+    return rows
+
+
+def test_status_counters_are_live_and_its_percentiles_are_refreshed_at_most_twice_a_second() -> None:
+    """A query at any rate costs microseconds: the percentiles (6.7 ms of CPU over a full window)
+    are recomputed only when rows came and their refresh interval passed."""
+    layout = sample_layout(2, {"w_z": (2, 5)})
+    clock = _Clock()
+    stats = RunningStats(layout, 1e-3, percentiles_every_s=0.5, clock=clock)
+    assert "period_p99_s" not in stats.snapshot()["stats"]  # no rows: no percentiles
+    stats.add(_rows(layout, 0, [1e-3] * 100))
+    first = stats.snapshot()["stats"]
+    assert first["window_cycles"] == 100 and first["period_p99_s"] == pytest.approx(1e-3)
+    assert first["percentiles_age_s"] == 0.0
+    stats.add(_rows(layout, 100, [3e-3] * 100))
+    clock.t += 0.2
+    early = stats.snapshot()["stats"]
+    assert early["cycles"] == 200 and early["deadline_misses"] == 200  # the counters: live
+    assert early["window_cycles"] == 100 and early["period_p99_s"] == pytest.approx(1e-3)
+    assert early["percentiles_age_s"] == pytest.approx(0.2)
+    clock.t += 0.3
+    late = stats.snapshot()["stats"]
+    assert late["window_cycles"] == 200 and late["period_p99_s"] == pytest.approx(3e-3)
+    assert late["jitter_max_s"] == pytest.approx(2e-3) and late["percentiles_age_s"] == 0.0
+    clock.t += 5.0  # no rows since: nothing to recompute, the figures only age
+    assert stats.snapshot()["stats"]["percentiles_age_s"] == pytest.approx(5.0)

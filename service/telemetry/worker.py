@@ -19,7 +19,7 @@ import select
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Final
 
 import numpy as np
@@ -34,6 +34,10 @@ from service.telemetry.ring import RingReader, RowLayout
 from service.telemetry.rows import samples_from_rows
 
 _WINDOW: Final = 1 << 16  # cycles the status percentiles cover (65 s at 1 kHz)
+# WHY: the percentiles over a full window cost 6.7 ms of CPU; computed for every query, a viewer
+# polling `status` at 100/s took two thirds of a CPU from a 2-CPU machine that runs the chain
+# (the poller reached only 26-60 queries/s, bench/bench_realtime.py --status-hz 100, 2026-12-18)
+PERCENTILES_EVERY_S: Final = 0.5
 _POLL_S: Final = 0.01
 _DEADLINE_MARGIN: Final = 0.25  # the loop must answer a quarter of the timeout before the caller gives up
 
@@ -41,9 +45,21 @@ _DEADLINE_MARGIN: Final = 0.25  # the loop must answer a quarter of the timeout 
 class RunningStats:
     """What `status` reports, from the rows this process has read (the loop computes none of it)."""
 
-    def __init__(self, layout: RowLayout, period_s: float) -> None:
+    def __init__(
+        self,
+        layout: RowLayout,
+        period_s: float,
+        *,
+        percentiles_every_s: float = PERCENTILES_EVERY_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.layout = layout
         self.period_s = period_s
+        self._every_s = percentiles_every_s
+        self._clock = clock
+        self._pct: dict[str, float] = {}  # the last percentiles, over `_pct_n` rows
+        self._pct_n = 0
+        self._pct_at: float | None = None
         self._lock = threading.Lock()
         self._win = {
             k: np.zeros(_WINDOW) for k in ("period_s", "compute_latency_s", "compute_s", "wake_late_s")
@@ -80,15 +96,21 @@ class RunningStats:
             self.loop.update({k: v for k, v in snapshot.items() if k != "t"})
 
     def snapshot(self) -> dict[str, Any]:
+        """The counters as of now; the percentiles as of at most `percentiles_every_s` ago (their
+        window: `window_cycles`, their age: `percentiles_age_s`), so a query costs microseconds."""
+        now = self._clock()
         with self._lock:
-            k = min(self._n, _WINDOW)
+            due = self._n != self._pct_n and (self._pct_at is None or now - self._pct_at >= self._every_s)
+            if due:  # copied here, computed outside the lock: `add` never waits for the percentiles
+                k = min(self._n, _WINDOW)
+                windows = {name: win[:k].copy() for name, win in self._win.items()}
+                n_then = self._n
             stats: dict[str, Any] = {
                 "cycles": self.cycles,
                 "deadline_misses": self.deadline_misses,
                 "deadline_miss_fraction": self.deadline_misses / max(self.cycles, 1),
                 "missing_replies": self.missing_replies,
                 "enabled_s": self.enabled_cycles * self.period_s,
-                "window_cycles": k,
                 "fault": self.loop.get("fault", ""),
                 "last_cycle_age_s": (
                     None
@@ -96,24 +118,32 @@ class RunningStats:
                     else time.monotonic() - self.last_row_monotonic_s
                 ),
             }
-            if k:
-                for name, win in self._win.items():
-                    v = win[:k]
-                    key = name.removesuffix("_s")
-                    p50, p99 = np.percentile(v, [50.0, 99.0])
-                    stats[f"{key}_p50_s"], stats[f"{key}_p99_s"] = float(p50), float(p99)
-                    stats[f"{key}_max_s"] = float(v.max())
-                jitter = np.abs(self._win["period_s"][:k] - self.period_s)
-                stats["jitter_p50_s"], stats["jitter_p99_s"] = (
-                    float(x) for x in np.percentile(jitter, [50, 99])
-                )
-                stats["jitter_max_s"] = float(jitter.max())
-            return {
-                "state": self.loop.get("state", "disabled"),
-                "controller": self.loop.get("controller", "unknown"),
-                "cycles": self.cycles,
-                "stats": stats,
-            }
+            state = self.loop.get("state", "disabled")
+            controller = self.loop.get("controller", "unknown")
+        if due:
+            pct = self._percentiles(windows)
+            with self._lock:
+                if n_then >= self._pct_n:  # a slower concurrent query must not put older figures back
+                    self._pct, self._pct_n, self._pct_at = pct, n_then, now
+        with self._lock:
+            stats.update(self._pct)
+            stats["window_cycles"] = min(self._pct_n, _WINDOW)
+            stats["percentiles_age_s"] = None if self._pct_at is None else now - self._pct_at
+        return {"state": state, "controller": controller, "cycles": stats["cycles"], "stats": stats}
+
+    def _percentiles(self, windows: Mapping[str, NDArray[np.float64]]) -> dict[str, float]:
+        out: dict[str, float] = {}
+        if not windows["period_s"].size:
+            return out
+        for name, v in windows.items():
+            key = name.removesuffix("_s")
+            p50, p99 = np.percentile(v, [50.0, 99.0])
+            out[f"{key}_p50_s"], out[f"{key}_p99_s"] = float(p50), float(p99)
+            out[f"{key}_max_s"] = float(v.max())
+        jitter = np.abs(windows["period_s"] - self.period_s)
+        out["jitter_p50_s"], out["jitter_p99_s"] = (float(x) for x in np.percentile(jitter, [50, 99]))
+        out["jitter_max_s"] = float(jitter.max())
+        return out
 
 
 class ForwardingInbox(CommandInbox):
