@@ -11,7 +11,10 @@ The hub's dialect, ours only: `< rawfilter ID MASK [ID MASK ...] >` in raw mode,
 frame's format is the pair's: an ID of 8 hex digits is a 29-bit filter, of fewer an 11-bit one
 (the rule `< send >` uses). `< rawfilter >` alone lets every frame through again (the default).
 Upstream socketcand answers `< error unknown command >`, which the clients ignore: they filter
-again themselves, so a hub's filter saves work and never changes what a client sees.
+again themselves, so a hub's filter saves work and never changes what a client sees. At most
+`RAWFILTER_MAX_PAIRS` pairs in one line of at most `RAWFILTER_MAX_BYTES`. The hub also takes the
+command between `< open >` and `< rawmode >`. Frames it had already queued for a client that is
+still joining (`join_grace_s`) go out unfiltered, after the `< ok >`.
 """
 
 from __future__ import annotations
@@ -20,10 +23,15 @@ import re
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+import numpy as np
+
 EFF_FLAG = 0x8000_0000  # a frame's key: its identifier, with this bit set for a 29-bit one
 STD_MASK = 0x7FF
 EXT_MASK = 0x1FFF_FFFF
 _HEX_TOKEN = re.compile(rb"[0-9A-Fa-f]{1,8}")
+RAWFILTER_MAX_PAIRS = 64  # a filter's cost at the hub is bounded: it runs on the bus's event loop
+RAWFILTER_MAX_BYTES = 256  # the hub's bound on a line it has not seen the end of yet (≈ 30 pairs)
+_STD_IDS = np.arange(STD_MASK + 1)
 
 
 def frame_key(can_id: int, extended: bool) -> int:
@@ -42,7 +50,7 @@ class AcceptFilter:
     __slots__ = ("entries", "masked_ext", "taken")
 
     def __init__(self, entries: Iterable[tuple[int, int]]) -> None:
-        self.entries = tuple(entries)
+        self.entries = tuple(dict.fromkeys(entries))  # in order, each once
         taken: set[int] = set()
         masked_ext: list[tuple[int, int]] = []
         for k, m in self.entries:
@@ -54,7 +62,7 @@ class AcceptFilter:
             elif m == STD_MASK | EFF_FLAG:
                 taken.add(k)
             else:
-                taken.update(i for i in range(STD_MASK + 1) if (i & m) == k)
+                taken.update(np.flatnonzero((_STD_IDS & (m & STD_MASK)) == k).tolist())
         self.taken = frozenset(taken)
         self.masked_ext = tuple(masked_ext)
 
@@ -73,8 +81,9 @@ class AcceptFilter:
     @classmethod
     def from_can_filters(cls, filters: Iterable[Mapping[str, Any]]) -> AcceptFilter:
         """python-can's filter dicts (`can_id`, `can_mask`, optional `extended`), with exactly
-        python-can's meaning (`BusABC._matches_filters`): without `extended` either format, with
-        it only the format it equals (so `extended: None` takes no frame)."""
+        python-can's meaning (`BusABC._matches_filters`) for every identifier in its format's
+        range: without `extended` either format, with it only the format it equals (so
+        `extended: None` takes no frame)."""
         entries: list[tuple[int, int, bool]] = []
         for f in filters:
             can_id, mask = int(f["can_id"]), int(f["can_mask"])
@@ -116,6 +125,8 @@ def parse_rawfilter(args: list[bytes]) -> AcceptFilter | None:
         raise ValueError("rawfilter takes ID MASK pairs")
     if not args:
         return None
+    if len(args) > 2 * RAWFILTER_MAX_PAIRS:
+        raise ValueError(f"rawfilter takes at most {RAWFILTER_MAX_PAIRS} pairs")
     entries = []
     for id_tok, mask_tok in zip(args[0::2], args[1::2], strict=True):
         if not (_HEX_TOKEN.fullmatch(id_tok) and _HEX_TOKEN.fullmatch(mask_tok)):

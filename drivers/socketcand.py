@@ -10,7 +10,9 @@ a bare OSError on send, so a dead hub looked like a silent bus).
 
 Wire format (socketcand raw mode, the same as python-can 4.6 speaks): `< hi >`, `< open CH >`,
 `< rawmode >` (each answered `< ok >`), then `< send ID DLC B0 .. >` out and
-`< frame ID SEC.USEC HEX >` in; `< error ... >` becomes an error frame.
+`< frame ID SEC.USEC HEX >` in; `< error ... >` becomes an error frame. Beside these, with
+`can_filters` set, the project's `< rawfilter ID MASK ... >` (drivers/acceptance.py), which
+upstream socketcand refuses harmlessly.
 """
 
 from __future__ import annotations
@@ -30,7 +32,14 @@ from typing import Any
 
 import can
 
-from drivers.acceptance import AcceptFilter, frame_key
+from drivers.acceptance import (
+    EXT_MASK,
+    RAWFILTER_MAX_BYTES,
+    RAWFILTER_MAX_PAIRS,
+    STD_MASK,
+    AcceptFilter,
+    frame_key,
+)
 
 DEFAULT_PORT = 29536  # the userspace hub's default (`mrm-hil bus`), everywhere the port has a default
 
@@ -39,7 +48,6 @@ _ERROR_RE = re.compile(rb"<\s*error\s+([0-9A-Fa-f]{1,8})\s+(\d+(?:\.\d+)?)[^>]*>
 _HEX = [b"%x" % i for i in range(256)]
 _LOOPBACK = ("127.0.0.1", "::1", "localhost")
 _MAX_BUFFER = 1 << 20  # an unterminated line this long is garbage, not a frame
-_RAWFILTER_MAX_BYTES = 256  # the hub's bound on a line it has not seen the end of yet
 _SEND_STALL_S = 0.05  # a server that takes nothing for this long is not reading: a bus error
 
 
@@ -144,22 +152,26 @@ class SocketcandBus(can.BusABC):
         made, so a server without the command (upstream socketcand) changes nothing but the cost.
         WHY: the emulated modules listen to three identifiers, and a storm of 10 k foreign frames
         a second cost them a wake-up, a read and a parse each. Error frames always pass."""
-        if not filters:
-            self._accept = None
-            if self._hub_filters:  # never said to a server that was given no filter
-                self._hub_filters = False
-                self._write(b"< rawfilter >")
-            return
-        self._accept = AcceptFilter.from_can_filters(filters)
-        line = self._accept.rawfilter_line()
-        # on the wire no pair at all reads as every frame; a line the hub might take for garbage
-        # (past its 256 bytes when split between reads) is not sent: this client filters alone then
-        if not self._accept.takes_nothing and len(line) <= _RAWFILTER_MAX_BYTES:
-            self._hub_filters = True
-            self._write(line)
-        elif self._hub_filters:  # the hub's previous filter might take less than this one
+        self._accept = AcceptFilter.from_can_filters(filters) if filters else None
+        line = self._hub_line(self._accept)
+        if line is None and not self._hub_filters:
+            return  # `< rawfilter >` is never said to a server that was given no filter
+        try:
+            self._write(line or b"< rawfilter >")
+        except can.CanOperationError:  # the hub went away: the next recv or send says so
             self._hub_filters = False
-            self._write(b"< rawfilter >")
+            return
+        self._hub_filters = line is not None
+
+    @staticmethod
+    def _hub_line(accept: AcceptFilter | None) -> bytes | None:
+        """The `< rawfilter >` line for the hub, or None where the hub should send every frame: no
+        filter, one that takes nothing (no pair on the wire reads as every frame), or one past the
+        hub's bounds (this client then filters alone)."""
+        if accept is None or accept.takes_nothing or len(accept.entries) > RAWFILTER_MAX_PAIRS:
+            return None
+        line = accept.rawfilter_line()
+        return line if len(line) <= RAWFILTER_MAX_BYTES else None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         filtered = self._accept is not None  # then python-can need not filter again
@@ -200,7 +212,9 @@ class SocketcandBus(can.BusABC):
         for m in _FRAME_RE.finditer(complete):
             ident, stamp, data = m.groups()
             can_id, extended = int(ident, 16), len(ident) != 3
-            if self._accept is not None and not self._accept.accepts(frame_key(can_id, extended)):
+            # the ID at its width for the filter, as python-can compares (a server's 3 digits may say FFF)
+            width_id = can_id & (EXT_MASK if extended else STD_MASK)
+            if self._accept is not None and not self._accept.accepts(frame_key(width_id, extended)):
                 self.filtered_frames += 1
                 continue
             try:

@@ -138,19 +138,23 @@ class CpuSpeed:
     @property
     def spread(self) -> float:
         """p90 over best: 1.0 for a CPU that runs at one speed."""
-        return self.p90_s / self.best_s if self.best_s > 0 else float("nan")
+        return self.p90_s / self.best_s if self.best_s > 0 else 1.0  # a clock too coarse to see it
 
 
 def measure_cpu_speed(seconds: float, cpus: list[int] | None = None, every_s: float = 0.02) -> list[CpuSpeed]:
-    """`work_unit_s` on each CPU in turn (this thread pinned there), for `seconds` in all."""
-    cpus = sorted(os.sched_getaffinity(0)) if cpus is None else cpus
+    """`work_unit_s` on each CPU in turn (this thread pinned there), `seconds` split between them
+    (at least 5 samples each). A CPU this thread may not be moved to is left out."""
     before = os.sched_getaffinity(0)
+    cpus = sorted(before) if cpus is None else cpus
     out = []
     try:
         for cpu in cpus:
-            os.sched_setaffinity(0, {cpu})
+            try:
+                os.sched_setaffinity(0, {cpu})
+            except OSError:  # not ours to run on (a container's cpuset): no figure for it
+                continue
             took: list[float] = []
-            end = time.monotonic() + seconds / len(cpus)
+            end = time.monotonic() + seconds / max(len(cpus), 1)
             while time.monotonic() < end or len(took) < 5:
                 took.append(work_unit_s())
                 time.sleep(every_s)  # the probe's pace: a duty cycle of a few per cent

@@ -732,6 +732,8 @@ def test_a_receivers_filter_is_applied_at_the_hub_so_foreign_frames_never_reach_
         listener.set_filters([{"can_id": 0x200, "can_mask": 0x780, "extended": False}])
         listener.send(seq_msg(0x7FF, 0))  # read by the hub after the filter: once seen, it holds
         everyone.read_until(lambda b: b"< frame 7FF " in b)
+        everyone.send(b"< echo >")  # once answered, the hub has counted that fan-out too
+        everyone.read_until(lambda b: b.endswith(b"< echo >"))
         everyone.buf = b""
         out_before = hub.stats.frames_out
         foreign = [seq_msg(0x123, k) for k in range(200)] + [seq_msg(0x201, 0, extended=True)]
@@ -774,7 +776,7 @@ def test_rawfilter_on_the_wire_bad_lines_keep_the_filter_and_no_pairs_lift_it(hu
         sender.shutdown()
 
 
-def test_a_filter_too_long_for_one_hub_line_is_kept_by_the_client_alone(hub: HubThread) -> None:
+def test_a_filter_past_the_hubs_bound_is_kept_by_the_client_alone(hub: HubThread) -> None:
     from drivers.bus import BusConfig
     from drivers.bus import open_bus as open_ours
     from drivers.socketcand import SocketcandBus
@@ -783,7 +785,7 @@ def test_a_filter_too_long_for_one_hub_line_is_kept_by_the_client_alone(hub: Hub
     listener = open_ours(BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=hub.port))
     try:
         assert isinstance(listener, SocketcandBus)
-        many = [{"can_id": 0x10000000 + 7 * i, "can_mask": 0x1FFFFFFF, "extended": True} for i in range(40)]
+        many = [{"can_id": 0x10000000 + 7 * i, "can_mask": 0x1FFFFFFF, "extended": True} for i in range(70)]
         listener.set_filters([*many, {"can_id": 0x181, "can_mask": 0x7FF, "extended": False}])
         for arb in (0x182, 0x181):
             sender.send(seq_msg(arb, 1))

@@ -158,3 +158,20 @@ def test_the_filter_takes_exactly_what_python_cans_own_filtering_takes(
             done.set()
             bus.shutdown()
     assert got == want
+
+
+def test_setting_a_filter_on_a_server_that_went_away_does_not_raise_and_the_next_recv_does(
+    listener: socket.socket,
+) -> None:
+    """The hub's filter is a saving: losing it must not turn `set_filters` (a reopen path calls it
+    on a fresh bus) into a failure; the lost server is reported where a bus reports it."""
+    bus, done = client_reading(listener, b"")
+    try:
+        done.set()  # the server closes its end
+        with pytest.raises(can.CanOperationError, match="closed"):
+            bus.recv(timeout=5.0)
+        for can_id in (0x181, 0x182, 0x183):  # the first write may still be taken; the later ones fail
+            bus.set_filters([{"can_id": can_id, "can_mask": 0x7FF, "extended": False}])
+        assert bus._hub_filters is False
+    finally:
+        bus.shutdown()

@@ -53,14 +53,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, TypeVar
 
-from drivers.acceptance import AcceptFilter, frame_key, parse_rawfilter
+from drivers.acceptance import RAWFILTER_MAX_BYTES, AcceptFilter, frame_key, parse_rawfilter
 from drivers.busload import BusLoadMeter
 from drivers.socketcand import DEFAULT_PORT, unix_socket_path
 from virtual_bus.peers import JoinPolicy, tcp_peer_uid, unix_peer_uid
 
 T = TypeVar("T")
 
-MAX_LINE_BYTES = 256  # an unterminated line longer than this is garbage (longest real one ≈ 50)
+# an unterminated line longer than this is garbage (a frame's ≈ 50 bytes; a `< rawfilter >` the
+# project's client sends stays within it)
+MAX_LINE_BYTES = RAWFILTER_MAX_BYTES
 _SEND_RE = re.compile(rb"\s*send\s+([0-9A-Fa-f]{1,8})\s+([0-9A-Fa-f]{1,2})((?:\s+[0-9A-Fa-f]{1,2})*)\s*")
 _MAX_STD_ID = 0x7FF
 _MAX_EXT_ID = 0x1FFFFFFF
@@ -383,6 +385,7 @@ class _Client(asyncio.Protocol):
             if self.state == self.NO_BUS:
                 self._bad("rawfilter before open")
                 return
+            self._spend(1)  # a filter costs the hub as a frame does, at least
             try:
                 self.accept = parse_rawfilter(parts[1:])
             except ValueError as exc:

@@ -307,7 +307,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--telemetry", action="store_true", help="publish telemetry over Zenoh (telemetry.enabled)"
     )
     p.add_argument(
-        "--bus-log", type=_bus_log_path, default=None, help="log every frame (.log candump, .blf, .asc)"
+        "--bus-log",
+        type=_bus_log_path,
+        default=None,
+        help="log every frame sent and every frame of the protocol received (.log candump, .blf, .asc)",
     )
     p.add_argument("--bus-log-max-bytes", type=_byte_count, default=0, help="rotate the bus log at this size")
     p.set_defaults(handler=_lazy("service.cli.run", "main"))

@@ -60,6 +60,7 @@ class RunningStats:
         self._pct: dict[str, float] = {}  # the last percentiles, over `_pct_n` rows
         self._pct_n = 0
         self._pct_at: float | None = None
+        self._computing = False  # a query is computing the percentiles: the others use the last
         self._lock = threading.Lock()
         self._win = {
             k: np.zeros(_WINDOW) for k in ("period_s", "compute_latency_s", "compute_s", "wake_late_s")
@@ -100,8 +101,13 @@ class RunningStats:
         window: `window_cycles`, their age: `percentiles_age_s`), so a query costs microseconds."""
         now = self._clock()
         with self._lock:
-            due = self._n != self._pct_n and (self._pct_at is None or now - self._pct_at >= self._every_s)
-            if due:  # copied here, computed outside the lock: `add` never waits for the percentiles
+            due = (
+                not self._computing
+                and self._n != self._pct_n
+                and (self._pct_at is None or now - self._pct_at >= self._every_s)
+            )
+            if due:  # copied here (≈ 0.3 ms), computed outside the lock (6.7 ms), by one query at a time
+                self._computing = True
                 k = min(self._n, _WINDOW)
                 windows = {name: win[:k].copy() for name, win in self._win.items()}
                 n_then = self._n
@@ -121,14 +127,17 @@ class RunningStats:
             state = self.loop.get("state", "disabled")
             controller = self.loop.get("controller", "unknown")
         if due:
-            pct = self._percentiles(windows)
+            try:
+                pct = self._percentiles(windows)
+            finally:
+                with self._lock:
+                    self._computing = False
             with self._lock:
-                if n_then >= self._pct_n:  # a slower concurrent query must not put older figures back
-                    self._pct, self._pct_n, self._pct_at = pct, n_then, now
+                self._pct, self._pct_n, self._pct_at = pct, n_then, now
         with self._lock:
             stats.update(self._pct)
             stats["window_cycles"] = min(self._pct_n, _WINDOW)
-            stats["percentiles_age_s"] = None if self._pct_at is None else now - self._pct_at
+            stats["percentiles_age_s"] = None if self._pct_at is None else max(0.0, now - self._pct_at)
         return {"state": state, "controller": controller, "cycles": stats["cycles"], "stats": stats}
 
     def _percentiles(self, windows: Mapping[str, NDArray[np.float64]]) -> dict[str, float]:
