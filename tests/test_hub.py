@@ -21,6 +21,7 @@ from typing import Any
 
 import can
 import pytest
+from can.typechecking import CanFilter
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from support import wait_until
@@ -785,8 +786,8 @@ def test_a_filter_past_the_hubs_bound_is_kept_by_the_client_alone(hub: HubThread
     listener = open_ours(BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=hub.port))
     try:
         assert isinstance(listener, SocketcandBus)
-        many = [{"can_id": 0x10000000 + 7 * i, "can_mask": 0x1FFFFFFF, "extended": True} for i in range(70)]
-        listener.set_filters([*many, {"can_id": 0x181, "can_mask": 0x7FF, "extended": False}])
+        many = [CanFilter(can_id=0x10000000 + 7 * i, can_mask=0x1FFFFFFF, extended=True) for i in range(70)]
+        listener.set_filters([*many, CanFilter(can_id=0x181, can_mask=0x7FF, extended=False)])
         for arb in (0x182, 0x181):
             sender.send(seq_msg(arb, 1))
         got = recv_n(listener, 1)
