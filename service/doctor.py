@@ -4,10 +4,11 @@ It measures the floor (an empty loop at the configured rate on the daemon's own 
 normal scheduler and under SCHED_FIFO, a few seconds each), reads what the OS allows (real-time
 priority, memory locking, RT throttling, preemption model, transparent huge pages, CPUs), how
 steadily each CPU executes (the same work timed again and again: a host that runs the vCPUs
-slower at times) and whether the bus answers, then says what to change. Exit code 0 only when the machine can hold
-the rate: real-time scheduling granted and the real-time floor's worst wake-up well inside the
-FEEDBACK rule (a stall of `missing_cycles_limit` periods is a fault), or, with the chain on one
-CPU (`realtime.chain_cpu`), inside the modules' watchdog (a stall then freezes the whole chain).
+slower at times) and whether the bus answers, then says what to change. Exit code 0 only when
+the machine can hold the rate: real-time scheduling granted and the real-time floor's worst
+wake-up well inside the FEEDBACK rule (a stall of `missing_cycles_limit` periods is a fault),
+or, with the chain on one CPU (`realtime.chain_cpu`), inside the modules' watchdog (a stall then
+freezes the whole chain).
 
 The verdict logic (`verdict`) is separate from the measurements, so it is tested on given facts.
 """

@@ -26,8 +26,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from support import wait_until
 
+from drivers.bus import BusConfig
+from drivers.bus import open_bus as open_ours
 from drivers.busload import frame_time_s
-from drivers.socketcand import unix_socket_path
+from drivers.socketcand import SocketcandBus, unix_socket_path
 from virtual_bus.hub import HubConfig, HubStats, HubThread, _Client
 
 REPO = Path(__file__).resolve().parents[1]
@@ -47,6 +49,13 @@ def hub() -> Iterator[HubThread]:
 
 def open_bus(port: int, channel: str = "vcan0") -> can.BusABC:
     return can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel=channel, tcp_tune=True)
+
+
+def open_lean(port: int) -> SocketcandBus:
+    """The project's own client (`mrm_socketcand`), opened as the daemon opens its bus."""
+    bus = open_ours(BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=port))
+    assert isinstance(bus, SocketcandBus)
+    return bus
 
 
 def recv_n(bus: can.BusABC, n: int, timeout_s: float = 10.0) -> list[can.Message]:
@@ -700,11 +709,8 @@ def test_a_10_mb_burst_from_one_client_drops_nobody() -> None:
 
 def test_an_infinite_receive_timeout_blocks_until_a_frame(hub: HubThread) -> None:
     """A lockstep cycle waits for FEEDBACK with deadline inf: the client must block, not overflow."""
-    from drivers.bus import BusConfig
-    from drivers.bus import open_bus as open_ours
-
     a = open_bus(hub.port)
-    b = open_ours(BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=hub.port))
+    b = open_lean(hub.port)
     try:
         got: list[can.Message | None] = []
         waiter = threading.Thread(target=lambda: got.append(b.recv(timeout=math.inf)))
@@ -720,15 +726,10 @@ def test_an_infinite_receive_timeout_blocks_until_a_frame(hub: HubThread) -> Non
 def test_a_receivers_filter_is_applied_at_the_hub_so_foreign_frames_never_reach_it(hub: HubThread) -> None:
     """`can_filters` on the project's client go to the hub (`< rawfilter >`): a storm of foreign
     frames is not even sent to the filtered receiver, as SocketCAN drops them in the kernel."""
-    from drivers.bus import BusConfig
-    from drivers.bus import open_bus as open_ours
-    from drivers.socketcand import SocketcandBus
-
     sender = open_bus(hub.port)
-    listener = open_ours(BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=hub.port))
+    listener = open_lean(hub.port)
     everyone = RawClient(hub.port)
     try:
-        assert isinstance(listener, SocketcandBus)
         everyone.handshake()
         listener.set_filters([{"can_id": 0x200, "can_mask": 0x780, "extended": False}])
         listener.send(seq_msg(0x7FF, 0))  # read by the hub after the filter: once seen, it holds
@@ -778,14 +779,9 @@ def test_rawfilter_on_the_wire_bad_lines_keep_the_filter_and_no_pairs_lift_it(hu
 
 
 def test_a_filter_past_the_hubs_bound_is_kept_by_the_client_alone(hub: HubThread) -> None:
-    from drivers.bus import BusConfig
-    from drivers.bus import open_bus as open_ours
-    from drivers.socketcand import SocketcandBus
-
     sender = open_bus(hub.port)
-    listener = open_ours(BusConfig("mrm_socketcand", channel="vcan0", host="127.0.0.1", port=hub.port))
+    listener = open_lean(hub.port)
     try:
-        assert isinstance(listener, SocketcandBus)
         many = [CanFilter(can_id=0x10000000 + 7 * i, can_mask=0x1FFFFFFF, extended=True) for i in range(70)]
         listener.set_filters([*many, CanFilter(can_id=0x181, can_mask=0x7FF, extended=False)])
         for arb in (0x182, 0x181):
