@@ -34,7 +34,7 @@ from typing import Any
 
 import can
 from chain import ROOT, Chain, daemon_stats, wait_dashboard
-from procstat import CpuWatch, Sampler, SpeedWatch, StealWatch
+from procstat import CpuWatch, ProcessNames, Sampler, SpeedWatch, StealWatch
 from sched_trace import Hold, SchedTrace, Wait, describe, holds, summary, waits
 from vcpu_probe import Stall, StallWatch
 
@@ -244,6 +244,7 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
             StealWatch() as steal,
             CpuWatch(pids) as cpu,
             SpeedWatch() as speed,
+            ProcessNames() as family,
             StallWatch(enabled=args.stall_watch) as stalls,
             SchedTrace(enabled=args.sched_trace) as trace,
             FaultStamps(daemon.log) as ft,
@@ -259,7 +260,7 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
         run.fault_times_s, run.stalls_fifo = ft.times_s, stalls.fifo
         run.speed_ms = speed.p50_ms()
         if trace.available:
-            run.names = {pid: name for name, pid in pids.items()}
+            run.names = {**family.names, **{pid: name for name, pid in pids.items()}}
             chain_pids = {pid for name, pid in pids.items() if name in REAL_TIME}
             events = trace.events()
             run.waits = waits(events, chain_pids, min_s=WAIT_S / 4)

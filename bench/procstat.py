@@ -134,3 +134,57 @@ class SpeedWatch(Sampler):
 
     def p50_ms(self) -> float:
         return float(np.median(self.took_s)) * 1e3 if self.took_s else float("nan")
+
+
+def process_label(cmdline: list[str]) -> str:
+    """A short name for a process of a bench run, from its command line."""
+    joined = " ".join(cmdline)
+    if "service.cli" in cmdline or "mrm-hil" in joined:
+        sub = next((a for a in cmdline if a in ("bus", "emulate", "run", "dashboard", "doctor")), "mrm-hil")
+        return sub
+    for needle, label in (
+        ("service.telemetry.worker", "telemetry publisher"),
+        ("--storm-child", "storm sender"),
+        ("--status-child", "status poller"),
+        ("--slow-cpu-child", "slow-cpu load"),
+        ("--freeze-child", "freezer"),
+        ("vcpu_probe", "stall probe"),
+    ):
+        if needle in joined:
+            return label
+    if "-c" in cmdline and len(cmdline) >= 2 and cmdline[0].endswith(("python", "python3")):
+        return "keep-awake poller"  # service/keep_awake.py: `python -S -E -c POLLER cpu parent`
+    return os.path.basename(cmdline[0]) if cmdline else "?"
+
+
+class ProcessNames(Sampler):
+    """Every process descended from this one, by pid, with `process_label`, sampled every `every_s`.
+
+    WHY: a scheduler trace names the process a chain's wake-up waited behind only by pid; by the
+    end of a run the telemetry publisher, the pollers and the bench's children are gone."""
+
+    def __init__(self, every_s: float = 1.0) -> None:
+        super().__init__(every_s)
+        self.names: dict[int, str] = {}
+
+    def sample(self) -> None:
+        parent: dict[int, int] = {}
+        cmd: dict[int, list[str]] = {}
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit():
+                continue
+            try:
+                stat = (entry / "stat").read_text()
+                raw = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue  # gone meanwhile
+            pid = int(entry.name)
+            parent[pid] = int(stat.rsplit(")", 1)[1].split()[1])
+            cmd[pid] = [a.decode(errors="replace") for a in raw.split(b"\0") if a]
+        me = os.getpid()
+        for pid in parent:
+            p, hops = pid, 0
+            while p in parent and p != me and hops < 32:
+                p, hops = parent[p], hops + 1
+            if p == me and pid != me:
+                self.names.setdefault(pid, process_label(cmd[pid]))
