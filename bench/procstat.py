@@ -10,6 +10,8 @@ from typing import Self
 
 import numpy as np
 
+from service.doctor import work_unit_s
+
 PAGE_B = os.sysconf("SC_PAGE_SIZE")
 TICK_HZ = os.sysconf("SC_CLK_TCK")
 
@@ -128,8 +130,6 @@ class SpeedWatch(Sampler):
         self.took_s: list[float] = []
 
     def sample(self) -> None:
-        from service.doctor import work_unit_s
-
         self.took_s.append(work_unit_s())
 
     def p50_ms(self) -> float:

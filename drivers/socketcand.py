@@ -33,12 +33,12 @@ from typing import Any
 import can
 
 from drivers.acceptance import (
+    EFF_FLAG,
     EXT_MASK,
     RAWFILTER_MAX_BYTES,
     RAWFILTER_MAX_PAIRS,
     STD_MASK,
     AcceptFilter,
-    frame_key,
 )
 
 DEFAULT_PORT = 29536  # the userspace hub's default (`mrm-hil bus`), everywhere the port has a default
@@ -209,12 +209,14 @@ class SocketcandBus(can.BusABC):
             self._buf = b""
         if not complete:
             return
+        accept = self._accept
         for m in _FRAME_RE.finditer(complete):
             ident, stamp, data = m.groups()
             can_id, extended = int(ident, 16), len(ident) != 3
-            # the ID at its width for the filter, as python-can compares (a server's 3 digits may say FFF)
-            width_id = can_id & (EXT_MASK if extended else STD_MASK)
-            if self._accept is not None and not self._accept.accepts(frame_key(width_id, extended)):
+            # the key of the ID at its width, as python-can compares (a server's 3 digits may say FFF)
+            if accept is not None and not accept.accepts(
+                (can_id & EXT_MASK) | EFF_FLAG if extended else can_id & STD_MASK
+            ):
                 self.filtered_frames += 1
                 continue
             try:

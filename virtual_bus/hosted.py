@@ -59,25 +59,21 @@ class HostedEmulator:
         self._catching_up = False  # a hold-up not left out is being caught up: to the end
         # the modules' acceptance filter, as `mrm-hil emulate` sets it on its bus (11-bit IDs):
         # the hub hands this member only those frames
-        self._accepted = emulator.accepted_ids()
-        self.accept: AcceptFilter | None = AcceptFilter.of((i, 0x7FF, False) for i in self._accepted)
+        self.accept: AcceptFilter | None = AcceptFilter.of((i, 0x7FF, False) for i in emulator.accepted_ids())
         emulator.bus = self  # type: ignore[assignment]  # its sends come back here
         hub.attach(self)
         self._arm_timer()
 
     # -- the hub's side --------------------------------------------------------------
     def deliver(self, payload: bytes) -> bool:
-        """Frames the hub fans out: `< frame ID ts DATA >` lines, as a TCP member would read them."""
+        """Frames the hub fans out: `< frame ID ts DATA >` lines, as a TCP member would read them,
+        only those `accept` takes (the hub filtered them: no 29-bit, no foreign ID)."""
         for line in payload.split(b">"):
             fields = line.split()
             if len(fields) < 4 or fields[1] != b"frame":
                 continue
             id_tok, data_hex = fields[2], fields[4] if len(fields) > 4 else b""
-            if len(id_tok) == 8:
-                continue  # 29-bit: the modules' filter takes only 11-bit IDs
             can_id = int(id_tok, 16)
-            if can_id not in self._accepted:  # the hub filtered already: this holds the modules' rule
-                continue
             msg = can.Message(
                 arbitration_id=can_id,
                 is_extended_id=False,
