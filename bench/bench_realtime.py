@@ -5,8 +5,8 @@ Per run: `mrm-hil bus`, `mrm-hil emulate --time wall`, `mrm-hil dashboard --save
 from the config); before the daemon starts, the floor: the daemon's own clock on an empty loop at
 its priority, beside the other processes already running (`mrm-hil doctor --floor-only`).
 Optional: a storm of random frames from another process (`--storm-hz`), status queries from a
-viewer (`--status-hz`), a CPU that slows down on purpose (`--slow-cpu 0.65`: the pinned chain's
-CPU loses that share of each ms for 30 ms every 1.5 s), the whole chain frozen at once
+viewer (`--status-hz`), a CPU that slows down on purpose (`--slow-cpu 0.65`: the last CPU, the
+pinned chain's or, by default, the host's side's, loses that share of each ms for 30 ms every 1.5 s), the whole chain frozen at once
 (`--freeze-ms 50`: SIGSTOP, every 5 s, as the hypervisor froze this VM in noisy hours). Prints
 each run and whether the issue's goals hold over all runs.
 
@@ -221,7 +221,8 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
                 )
             )
         if args.slow_cpu > 0:
-            chain_cpu = max(os.sched_getaffinity(0))  # where realtime.chain_cpu=auto puts the chain
+            # where chain_cpu 'auto' puts the chain, and 'host' (the default) the bus and the daemon
+            chain_cpu = max(os.sched_getaffinity(0))
             burst = [str(args.slow_cpu), "0.03", "1.5"]  # duty, 30 ms, every 1.5 s
             helpers.append(
                 subprocess.Popen(

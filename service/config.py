@@ -168,14 +168,15 @@ class RealtimeSection(Strict):
     bus_priority: int = Field(75, ge=0, le=99, description="`mrm-hil bus`")
     emulator_priority: int = Field(70, ge=0, le=99, description="`mrm-hil emulate`")
     lock_memory: StrictBool = Field(True, description="mlockall: no page faults in the loop")
-    chain_cpu: int | Literal["auto", "off"] = Field(
-        "off",
+    chain_cpu: int | Literal["auto", "host", "off"] = Field(
+        "host",
         description=(
-            "under SCHED_FIFO, one CPU for every real-time process of the chain (bus, emulate, "
-            "run), so a stall of that CPU freezes the whole chain at once instead of silencing the "
-            "modules while the daemon runs; the daemon's telemetry publisher keeps off it. 'auto' = "
-            "the last CPU when "
-            "there are two or more; 'off' = wherever the kernel puts them (docs/realtime.md)"
+            "under SCHED_FIFO, where the chain's processes run. 'host' = the host's side (run, bus) "
+            "on the last CPU when there are two or more, emulate free, so each side keeps its caches "
+            "warm; 'auto' = every real-time process of the chain (bus, emulate, run) on the last "
+            "CPU, so a stall of that CPU freezes the whole chain at once instead of silencing the "
+            "modules while the daemon runs, and the daemon's telemetry publisher keeps off it; a "
+            "number = that CPU, as 'auto'; 'off' = wherever the kernel puts them (docs/realtime.md)"
         ),
     )
 
@@ -184,8 +185,8 @@ class RealtimeSection(Strict):
         description=(
             "while the daemon runs: 'auto' = under SCHED_FIFO, a PM QoS request of 0 µs and, "
             "where there is no cpuidle driver to honour it (a VM halts idle vCPUs), one "
-            "idle-class process spinning per CPU the daemon may run on (with chain_cpu, the "
-            "chain's only), so no hop of the chain waits for a CPU to wake "
+            "idle-class process spinning per CPU the chain may run on (with chain_cpu 'auto' or a "
+            "number, that CPU only), so no hop of the chain waits for a CPU to wake "
             "(service/keep_awake.py); 'on' = both, always; 'off' = neither"
         ),
     )

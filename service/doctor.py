@@ -187,7 +187,7 @@ class Facts:
     floors: list[Floor] = field(default_factory=list)
     cpuidle: str = "unknown"  # the kernel's cpuidle driver; "none": an idle CPU halts
     keep_cpus_awake: str = "auto"  # realtime.keep_cpus_awake; the real-time floor was measured so
-    chain_cpu: str = "off"  # realtime.chain_cpu: "off", "auto" or a CPU number
+    chain_cpu: str = "host"  # realtime.chain_cpu: "host", "auto", "off" or a CPU number
     watchdog_s: float = WATCHDOG_S  # the modules' (the protocol's default)
     cpu_speed: list[CpuSpeed] = field(default_factory=list)
 
@@ -230,7 +230,8 @@ def verdict(f: Facts) -> tuple[bool, list[Finding]]:
         out.append(Finding("ok", f"{f.cpus} CPUs"))
     if f.rt_runtime_us is not None and f.rt_period_us and f.rt_runtime_us >= 0:
         share = f.rt_runtime_us / f.rt_period_us
-        pinned = f.chain_cpu != "off" and f.rt_runtime_us < f.rt_period_us  # else nothing is throttled
+        # 'host' shares a CPU only between the daemon and the hub (about half of it here): not counted
+        pinned = f.chain_cpu not in ("off", "host") and f.rt_runtime_us < f.rt_period_us
         level = "ok" if share >= 0.9 and not pinned else "warn"
         # WHY pinned: the throttle counts per CPU; the chain on one CPU reaches it in a catch-up, and
         # then every process of the chain stops for the rest of the second (traced: 22 and 52 ms)
@@ -299,7 +300,7 @@ def verdict(f: Facts) -> tuple[bool, list[Finding]]:
         # while the daemon runs on (3 silent cycles: a fault); with the chain on one CPU a stall
         # freezes all of it, the daemon's clock skips the frozen periods, and only a real module's
         # watchdog could see it
-        pinned = f.chain_cpu != "off"
+        pinned = f.chain_cpu not in ("off", "host")  # host: the modules are not with it
         silence_limit = (f.missing_cycles_limit - 1) * period
         stall_limit = f.watchdog_s if pinned else silence_limit
         p99_ok = rt_floor.p99_s <= P99_FRACTION * period
@@ -408,7 +409,7 @@ def gather(
     seconds: float,
     bus: tuple[str, int, str],
     keep_cpus_awake: Setting = "auto",
-    chain_cpu: int | str = "off",
+    chain_cpu: int | str = "host",
 ) -> Facts:
     fifo, fifo_err = probe_fifo(priority)
     mem_ok, mem_err = probe_memlock()

@@ -102,8 +102,8 @@ class KeepAwake:
         self.pollers_started = 0  # how many `start` began (they stay counted after `stop`)
 
     def start(self, p: Plan, cpus: set[int] | None = None) -> str:
-        """Do what `p` says on `cpus` (default: every CPU this thread may use, so with
-        `realtime.chain_cpu` only the chain's); returns what was done, for the log ('' when nothing
+        """Do what `p` says on `cpus` (default: every CPU this thread may use; the daemon passes
+        `rtsched.reach_cpus`, every CPU of the chain); returns what was done, for the log ('' when nothing
         was asked). A poller that cannot be started is said, never raised: the daemon runs on."""
         said: list[str] = []
         if p.pm_qos:

@@ -23,6 +23,7 @@ import gc
 import os
 import resource
 from dataclasses import dataclass
+from typing import Literal
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_THP_DISABLE = 41
@@ -148,27 +149,61 @@ def enter_realtime(priority: int, *, lock: bool) -> RealtimeState:
     return RealtimeState(True, priority, locked, what)
 
 
+Side = Literal["host", "modules"]
+
+
 def chain_cpus(setting: int | str) -> set[int] | None:
-    """The CPU set `realtime.chain_cpu` names for this machine; None: do not pin."""
+    """The CPU `realtime.chain_cpu` puts the whole chain on, on this machine; None: not one CPU."""
     allowed = os.sched_getaffinity(0)
-    if setting == "off" or (setting == "auto" and len(allowed) < 2):
+    if setting in ("off", "host") or (setting == "auto" and len(allowed) < 2):
         return None
     return {max(allowed)} if setting == "auto" else {int(setting)}
 
 
-def pin_chain(cpus: set[int] | None) -> str:
-    """The calling thread onto the chain's CPU; returns what was done, for the log line.
+def side_cpus(setting: int | str, side: Side) -> set[int] | None:
+    """The CPUs one side of the chain is pinned to: the host's (`run`, `bus`) or the modules'
+    (`emulate`, with the bus it serves under --serve-bus); None: not pinned.
+
+    'host' pins the host's side to the last CPU and leaves the modules free. WHY: on this VM a
+    process's CPU time depends on what ran on its CPU since it last slept (512 KiB of L2 per
+    vCPU). Left to the kernel, the daemon, the hub and the emulator hop between the two vCPUs
+    and each finds the others' data in its cache: the emulator's period of physics took 157-170
+    µs of CPU instead of 96-105 µs, and the chain 92-101 % of a CPU instead of 75-78 %. With the
+    host's side on one CPU the emulator settles on the other by itself (a woken FIFO task leaves
+    a CPU that runs a higher priority), yet may still move; pinned there too, it stalled more
+    often and the chain stopped in 3 of 8 runs against 0 of 3 (docs/realtime.md, thirteenth
+    round). The host's side is one pipeline (the daemon waits while the hub forwards), so
+    sharing a CPU costs it no latency.
+    """
+    if setting == "host":
+        allowed = os.sched_getaffinity(0)
+        return {max(allowed)} if side == "host" and len(allowed) >= 2 else None
+    return chain_cpus(setting)
+
+
+def reach_cpus(setting: int | str) -> set[int]:
+    """Every CPU a process of the chain may run on: the chain's one CPU, else all this thread may
+    use. Call it before this thread is pinned (pinning narrows what it may use)."""
+    return chain_cpus(setting) or os.sched_getaffinity(0)
+
+
+def pin_chain(cpus: set[int] | None, *, whole_chain: bool = True) -> str:
+    """The calling thread onto its CPU of the chain; returns what was done, for the log line.
 
     WHY one CPU for the chain: on a VM the host can stall a vCPU for milliseconds. With the bus,
     the emulator and the daemon on different vCPUs, a stall of one silences the modules while
     the daemon runs on and counts the silence (a FEEDBACK fault); on one vCPU they freeze
     together and the daemon's clock skips the frozen periods. The cost: their CPU time adds up
-    on one CPU (docs/realtime.md has both, measured).
+    on one CPU (docs/realtime.md has both, measured). `whole_chain` False: only the host's side
+    goes there ('host').
     """
     if cpus is None:
         return ""
     os.sched_setaffinity(0, cpus)
-    return f", on CPU {','.join(map(str, sorted(cpus)))} with the rest of the chain"
+    where = ",".join(map(str, sorted(cpus)))
+    if not whole_chain:
+        return f", on CPU {where} with the host's side of the chain (realtime.chain_cpu = host)"
+    return f", on CPU {where} with the rest of the chain"
 
 
 def keep_off(cpus: set[int] | None) -> None:

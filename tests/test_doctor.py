@@ -89,9 +89,11 @@ def test_a_floor_that_stalls_past_the_feedback_rule_fails() -> None:
     assert next(f for f in findings if f.what.startswith("real-time floor")).level == "fail"
 
 
-def test_with_the_chain_on_one_cpu_only_the_watchdog_limits_a_stall() -> None:
-    """A stall then freezes the daemon with its modules: the 3-cycle rule never sees it."""
-    spread = good_machine(floors=[floor("SCHED_FIFO 80", 4e-5, 6e-3)])
+@pytest.mark.parametrize("placement", ["off", "host"])
+def test_with_the_chain_on_one_cpu_only_the_watchdog_limits_a_stall(placement: str) -> None:
+    """A stall then freezes the daemon with its modules: the 3-cycle rule never sees it. With the
+    modules off the daemon's CPU ('host', 'off') a stall silences them: a fault."""
+    spread = good_machine(chain_cpu=placement, floors=[floor("SCHED_FIFO 80", 4e-5, 6e-3)])
     hold, findings = verdict(spread)
     found = next(f for f in findings if f.what.startswith("real-time floor"))
     assert not hold and found.level == "fail" and "--serve-bus" in found.fix and "chain_cpu" in found.fix
@@ -130,6 +132,9 @@ def test_rt_throttling_warns_when_the_chain_shares_one_cpu() -> None:
     assert not any("RT throttling" in f.what for f in findings)
     _, findings = verdict(good_machine(chain_cpu="auto", rt_runtime_us=1_000_000))  # all of it: none
     assert next(f for f in findings if "RT throttling" in f.what).level == "ok"
+    for apart in ("host", "off"):  # the modules are not on the daemon's CPU: 95 % is not reached
+        _, findings = verdict(good_machine(chain_cpu=apart))
+        assert next(f for f in findings if "RT throttling" in f.what).level == "ok"
 
 
 def test_the_floor_measures_a_real_clock() -> None:

@@ -20,6 +20,7 @@ from drivers.tomlconf import ConfigError
 from service import keep_awake
 from service.config import load_config
 from service.keep_awake import PM_QOS_PATH, KeepAwake, Plan, plan
+from service.rtsched import reach_cpus, side_cpus
 
 CONFIG = ROOT / "config" / "mrm2.toml"
 
@@ -125,16 +126,45 @@ def test_the_pm_qos_request_holds_while_kept() -> None:
             assert struct.unpack("i", f.read(4))[0] == 0
 
 
-def test_the_daemon_keeps_the_cpus_awake_under_fifo_and_leaves_nothing(tmp_path: Path) -> None:
-    """As a user runs it on this machine: `mrm-hil run` on the userspace bus, defaults."""
-    with user_chain(tmp_path) as port:
+def _processes(port: int, command: str) -> list[int]:
+    """The pids of `mrm-hil COMMAND ... --set bus.port=PORT`, read from /proc as a user would look."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if command.encode() in argv and f"bus.port={port}".encode() in argv:
+                found.append(int(entry.name))
+    return found
+
+
+@pytest.mark.parametrize("chain_cpu", ["off", "host"])
+def test_the_daemon_keeps_the_cpus_awake_under_fifo_and_leaves_nothing(
+    tmp_path: Path, chain_cpu: str
+) -> None:
+    """As a user runs it on this machine: `mrm-hil run` on the userspace bus. With only the host's
+    side pinned ('host', the default) the daemon runs on one CPU, the emulator on any, and every
+    CPU is kept awake still, the modules' too."""
+    with user_chain(tmp_path) as port:  # the bus and the emulator with the config's default placement
         run = subprocess.Popen(
-            [*CLI, "run", "--set", f"bus.port={port}", "--duration", "30"],
+            [
+                *CLI,
+                "run",
+                "--set",
+                f"bus.port={port}",
+                "--set",
+                f"realtime.chain_cpu={chain_cpu}",
+                "--duration",
+                "30",
+            ],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
             cwd=ROOT,
         )
+        idle: list[int] = []
         try:
             assert run.stdout is not None
             lines: list[str] = []
@@ -150,15 +180,24 @@ def test_the_daemon_keeps_the_cpus_awake_under_fifo_and_leaves_nothing(tmp_path:
                 assert said, "".join(lines)
             expected = plan("auto", fifo=True, driver=keep_awake.cpuidle_driver())
             assert ("CPUs kept awake" in said) == (expected.pm_qos or expected.pollers), said
-            want = len(os.sched_getaffinity(0)) if expected.pollers else 0
-            idle: list[int] = []
+            everywhere = os.sched_getaffinity(0)
+            assert os.sched_getaffinity(run.pid) == (side_cpus(chain_cpu, "host") or everywhere)
+            (emulator,) = _processes(port, "emulate")
+            assert os.sched_getaffinity(emulator) == everywhere  # the modules' side is never pinned
+            if not expected.pollers:
+                pytest.skip(f"the cpuidle driver ({keep_awake.cpuidle_driver()}) honours PM QoS: no pollers")
+            cpus = reach_cpus(chain_cpu)
 
             def pollers_running() -> bool:
                 children = Path(f"/proc/{run.pid}/task/{run.pid}/children").read_text().split()
                 idle[:] = [p for p in map(int, children) if not gone(p) and _idle(p)]
-                return len(idle) == want
+                return len(idle) == len(cpus)
 
-            wait_until(pollers_running, 20, f"{want} idle-class pollers under the daemon ({said.strip()})")
+            wait_until(
+                pollers_running, 20, f"{len(cpus)} idle-class pollers under the daemon ({said.strip()})"
+            )
+            # one on each CPU of the chain (a poller moves itself there before it turns idle-class)
+            assert sorted(cpu for p in idle for cpu in os.sched_getaffinity(p)) == sorted(cpus)
         finally:
             run.terminate()
             run.wait(20)

@@ -1,4 +1,5 @@
-"""The chain's CPU (`realtime.chain_cpu`): which CPU it names, who moves onto it, who keeps off.
+"""The chain's CPU (`realtime.chain_cpu`): which CPU it names, who moves onto it, who keeps off;
+with 'host', only the host's side of the chain is pinned.
 
 Affinity is per thread on Linux, so each move is made in a thread of its own and read back there;
 the CLI and the publisher are read back from /proc, as a user would check them.
@@ -21,7 +22,7 @@ from support import CLI, CONFIG, ROOT
 from dashboards.sinks import free_port
 from drivers.tomlconf import ConfigError
 from service.config import load_config
-from service.rtsched import chain_cpus, keep_off, pin_chain
+from service.rtsched import chain_cpus, keep_off, pin_chain, reach_cpus, side_cpus
 from service.telemetry.link import TelemetryLink
 
 ALLOWED = os.sched_getaffinity(0)
@@ -53,9 +54,26 @@ def test_the_setting_names_a_cpu_of_this_machine() -> None:
     assert chain_cpus("auto") == ({max(ALLOWED)} if len(ALLOWED) >= 2 else None)
     assert chain_cpus(min(ALLOWED)) == {min(ALLOWED)}
     cfg = load_config(CONFIG, ["realtime.chain_cpu=auto"])
-    assert cfg.realtime.chain_cpu == "auto" and load_config(CONFIG).realtime.chain_cpu == "off"
+    assert cfg.realtime.chain_cpu == "auto" and load_config(CONFIG).realtime.chain_cpu == "host"
     with pytest.raises(ConfigError, match=r"realtime\.chain_cpu.*CPU 4096 is not one"):
         load_config(CONFIG, ["realtime.chain_cpu=4096"])
+
+
+def test_host_pins_the_hosts_side_and_leaves_the_modules_free() -> None:
+    cfg = load_config(CONFIG, ["realtime.chain_cpu=host"])
+    assert cfg.realtime.chain_cpu == "host"
+    assert side_cpus("host", "modules") is None  # free: it settles off the host's CPU, and may move
+    assert chain_cpus("host") is None  # not one CPU for the whole chain (the publisher stays free)
+    assert reach_cpus("host") == ALLOWED  # the pollers keep every CPU the chain may use awake
+    assert side_cpus("host", "host") == ({max(ALLOWED)} if len(ALLOWED) >= 2 else None)
+    one = {max(ALLOWED)} if len(ALLOWED) >= 2 else None
+    for side in ("host", "modules"):  # the other settings put both sides together
+        assert side_cpus("off", side) is None and side_cpus("auto", side) == one
+        assert side_cpus(min(ALLOWED), side) == {min(ALLOWED)}
+    assert reach_cpus("off") == ALLOWED and reach_cpus("auto") == (one or ALLOWED)
+    assert reach_cpus(min(ALLOWED)) == {min(ALLOWED)}
+    with pytest.raises(ConfigError, match=r"realtime\.chain_cpu"):
+        load_config(CONFIG, ["realtime.chain_cpu=halves"])
 
 
 def test_pinning_moves_only_the_calling_thread() -> None:
@@ -100,13 +118,17 @@ def test_the_telemetry_publisher_runs_off_the_chain_cpu(tmp_path: Path) -> None:
         link.close()
 
 
-def test_the_bus_under_fifo_runs_on_the_chain_cpu() -> None:
-    """As a user starts it: `mrm-hil bus --set realtime.chain_cpu=auto`."""
+@pytest.mark.parametrize(
+    ("setting", "said"),
+    [("auto", "with the rest of the chain"), ("host", "with the host's side of the chain")],
+)
+def test_the_bus_under_fifo_runs_on_its_cpu_of_the_chain(setting: str, said: str) -> None:
+    """As a user starts it: `mrm-hil bus --set realtime.chain_cpu=auto` (or host, the default)."""
     if len(ALLOWED) < 2:
         pytest.skip(f"this machine has {len(ALLOWED)} CPU: the chain is not pinned there")
     port = free_port()
     p = subprocess.Popen(
-        [*CLI, "bus", "--set", f"bus.port={port}", "--set", "realtime.chain_cpu=auto"],
+        [*CLI, "bus", "--set", f"bus.port={port}", "--set", f"realtime.chain_cpu={setting}"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -117,8 +139,33 @@ def test_the_bus_under_fifo_runs_on_the_chain_cpu() -> None:
         first = p.stdout.readline()  # the real-time line comes before the hub serves
         if "refused" in first:
             pytest.skip(f"SCHED_FIFO not granted here, so nothing is pinned: {first.strip()}")
-        assert f"on CPU {max(ALLOWED)} with the rest of the chain" in first, first
+        assert f"on CPU {max(ALLOWED)} {said}" in first, first
         assert cpus_allowed(p.pid) == {max(ALLOWED)}
+    finally:
+        p.terminate()
+        p.wait(10)
+
+
+def test_the_emulator_stays_free_when_only_the_hosts_side_is_pinned() -> None:
+    """`mrm-hil emulate --serve-bus --set realtime.chain_cpu=host`: FIFO, on every CPU it had."""
+    port = free_port()
+    p = subprocess.Popen(
+        [*CLI, "emulate", "--serve-bus", "--set", f"bus.port={port}", "--set", "realtime.chain_cpu=host"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        assert p.stdout is not None
+        line = p.stdout.readline()
+        while not line.startswith("mrm-hil emulate:"):  # pybullet's banner, where C's stdio flushed it
+            assert line, "emulate ended before it said how it is scheduled"
+            line = p.stdout.readline()
+        if "refused" in line:
+            pytest.skip(f"SCHED_FIFO not granted here: {line.strip()}")
+        assert "SCHED_FIFO" in line and "on CPU" not in line, line
+        assert cpus_allowed(p.pid) == ALLOWED
     finally:
         p.terminate()
         p.wait(10)

@@ -11,9 +11,13 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from drivers.protocol import TimeSource
 from service.controllers import NAMES as CONTROLLERS
+
+if TYPE_CHECKING:
+    from service.rtsched import Side
 
 DEFAULT_CONFIG = Path("config/mrm2.toml")
 
@@ -144,22 +148,33 @@ def _rt_priority(text: str) -> int:
 
 
 def enter_realtime(
-    prog: str, requested: int | None, configured: int, lock_memory: bool, chain_cpu: int | str = "off"
+    prog: str,
+    requested: int | None,
+    configured: int,
+    lock_memory: bool,
+    chain_cpu: int | str,
+    *,
+    side: Side,
 ) -> bool:
     """Real-time scheduling for this process's 1 kHz thread, as `--rt-priority` or the config asks.
 
-    Under SCHED_FIFO the thread also moves to the chain's CPU (`realtime.chain_cpu`); under the
+    Under SCHED_FIFO the thread also moves to the chain's CPU (`realtime.chain_cpu`; with 'host',
+    only the host's `side`, run and bus, and emulate stays free); under the
     normal scheduler it stays free (three normal processes on one CPU would queue behind anything).
     Prints once what it got (or what the normal scheduler costs and how to grant real time);
     returns whether SCHED_FIFO is on, so the caller's clock never busy-waits under it.
     """
     from drivers.console import console
-    from service.rtsched import chain_cpus, pin_chain
     from service.rtsched import enter_realtime as enter
+    from service.rtsched import pin_chain, side_cpus
 
     priority = configured if requested is None else requested
     state = enter(priority, lock=lock_memory)
-    pinned = pin_chain(chain_cpus(chain_cpu)) if state.fifo else ""
+    pinned = ""
+    if state.fifo:
+        pinned = pin_chain(side_cpus(chain_cpu, side), whole_chain=chain_cpu != "host")
+        if not pinned and chain_cpu == "host" and side == "modules":
+            pinned = ", free to move (realtime.chain_cpu = host: only the host's side is pinned)"
     if priority:
         console(sys.stdout if state.fifo else sys.stderr).print(f"{prog}: {state.message}{pinned}")
     return state.fifo

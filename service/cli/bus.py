@@ -47,7 +47,9 @@ def main(args: argparse.Namespace) -> int:
         console(sys.stderr).print(f"mrm-hil bus: {exc}")
         return 2
     rt = cfg.realtime
-    enter_realtime("mrm-hil bus", args.rt_priority, rt.bus_priority, rt.lock_memory, rt.chain_cpu)
+    enter_realtime(
+        "mrm-hil bus", args.rt_priority, rt.bus_priority, rt.lock_memory, rt.chain_cpu, side="host"
+    )
     out = console()
     serve(
         config,

@@ -107,7 +107,12 @@ def _calibrate(args: argparse.Namespace) -> int:
         out.print(f"mrm-hil calibrate: {what}")
         rt = cfg.realtime
         enter_realtime(
-            "mrm-hil calibrate", args.rt_priority, rt.daemon_priority, rt.lock_memory, rt.chain_cpu
+            "mrm-hil calibrate",
+            args.rt_priority,
+            rt.daemon_priority,
+            rt.lock_memory,
+            rt.chain_cpu,
+            side="host",
         )
         with StopOnSignal(loop):
             follow_plan(loop, plan, sink)

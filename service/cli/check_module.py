@@ -49,7 +49,12 @@ def main(args: argparse.Namespace) -> int:
     if not args.fast:  # the prober paces SYNCs like the daemon: its own lateness is not the module's
         rt = cfg.realtime
         enter_realtime(
-            "mrm-hil check-module", args.rt_priority, rt.daemon_priority, rt.lock_memory, rt.chain_cpu
+            "mrm-hil check-module",
+            args.rt_priority,
+            rt.daemon_priority,
+            rt.lock_memory,
+            rt.chain_cpu,
+            side="host",
         )
     try:
         results = suite.run(Prober(bus, args.node, period_s=cfg.loop.period_s, paced=not args.fast), show)

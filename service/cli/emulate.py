@@ -62,7 +62,14 @@ def main(args: argparse.Namespace) -> int:
     if args.serve_bus:
         return _serve_bus(cfg, args)
     rt = cfg.realtime
-    enter_realtime("mrm-hil emulate", args.rt_priority, rt.emulator_priority, rt.lock_memory, rt.chain_cpu)
+    enter_realtime(
+        "mrm-hil emulate",
+        args.rt_priority,
+        rt.emulator_priority,
+        rt.lock_memory,
+        rt.chain_cpu,
+        side="modules",
+    )
     bus = open_bus(cfg.bus.to_bus_config())
     emu = make_emulator(cfg, bus)
     bus.set_filters(emu.acceptance_filters())  # the modules' controllers hear only what is theirs
@@ -142,7 +149,9 @@ def _serve_bus(cfg: MrmConfig, args: argparse.Namespace) -> int:
         return 2
     rt = cfg.realtime
     priority = max(rt.bus_priority, rt.emulator_priority)  # one thread does the hub's work too
-    enter_realtime("mrm-hil emulate", args.rt_priority, priority, rt.lock_memory, rt.chain_cpu)
+    enter_realtime(
+        "mrm-hil emulate", args.rt_priority, priority, rt.lock_memory, rt.chain_cpu, side="modules"
+    )
     emu = make_emulator(cfg, None)
     out = console()
 

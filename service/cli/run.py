@@ -24,6 +24,7 @@ from service.cli import enter_realtime, with_consoles
 from service.config import load_config
 from service.daemon import StopOnSignal, build_loop, check_modules
 from service.loop import EnableRefused, LoopEvent
+from service.rtsched import reach_cpus
 from service.sample import TelemetrySink
 
 
@@ -110,10 +111,14 @@ def _run(args: argparse.Namespace) -> int:
         # Real time only now that start-up (imports, allocations, discovery) is done: at FIFO 80
         # that work held a CPU for 30 ms and starved the emulator (traced with perf sched).
         rt = cfg.realtime
+        # every CPU of the chain, the modules' too (their vCPU halts between SYNCs), read before this
+        # thread is pinned, which narrows what it may run on
+        chain = reach_cpus(rt.chain_cpu)
         fifo = enter_realtime(
-            "mrm-hil run", args.rt_priority, rt.daemon_priority, rt.lock_memory, rt.chain_cpu
+            "mrm-hil run", args.rt_priority, rt.daemon_priority, rt.lock_memory, rt.chain_cpu, side="host"
         )
-        awake.start(keep_awake.plan(rt.keep_cpus_awake, fifo=fifo, driver=keep_awake.cpuidle_driver()))
+        awake_plan = keep_awake.plan(rt.keep_cpus_awake, fifo=fifo, driver=keep_awake.cpuidle_driver())
+        awake.start(awake_plan, chain if fifo else None)
         if awake.said:
             out.print(f"mrm-hil run: CPUs kept awake: {awake.said} (realtime.keep_cpus_awake)")
         with StopOnSignal(loop):

@@ -64,7 +64,7 @@ class WorkerSpec:
     controllers: list[str]
     period_s: float = 1e-3
     reply_timeout_s: float = 1.0
-    avoid_cpus: list[int] | None = None  # the chain's CPU (realtime.chain_cpu): the publisher keeps off it
+    avoid_cpus: list[int] | None = None  # the chain's one CPU (chain_cpu 'auto' or a number): keep off it
 
 
 @dataclass(slots=True)
