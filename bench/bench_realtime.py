@@ -6,9 +6,9 @@ from the config); before the daemon starts, the floor: the daemon's own clock on
 its priority, beside the other processes already running (`mrm-hil doctor --floor-only`).
 Optional: a storm of random frames from another process (`--storm-hz`), status queries from a
 viewer (`--status-hz`), a CPU that slows down on purpose (`--slow-cpu 0.65`: the last CPU, the
-pinned chain's or, by default, the host's side's, loses that share of each ms for 30 ms every 1.5 s), the whole chain frozen at once
-(`--freeze-ms 50`: SIGSTOP, every 5 s, as the hypervisor froze this VM in noisy hours). Prints
-each run and whether the issue's goals hold over all runs.
+pinned chain's or, by default, the host's side's, loses that share of each ms for 30 ms every
+1.5 s), the whole chain frozen at once (`--freeze-ms 50`: SIGSTOP, every 5 s, as the hypervisor
+froze this VM in noisy hours). Prints each run and whether the issue's goals hold over all runs.
 
 Usage: python bench/bench_realtime.py [--runs 10] [--seconds 60] [--storm-hz 10000] [--status-hz 100]
                                      [--slow-cpu DUTY] [--freeze-ms MS [--freeze-every S]]
