@@ -7,12 +7,13 @@ the CLI and the publisher are read back from /proc, as a user would check them.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import subprocess
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TypeVar
 
@@ -118,6 +119,33 @@ def test_the_telemetry_publisher_runs_off_the_chain_cpu(tmp_path: Path) -> None:
         link.close()
 
 
+@contextlib.contextmanager
+def server_said(*argv: str) -> Iterator[tuple[int, str]]:
+    """`mrm-hil ARGV` on a free port; yields (pid, the line that says how it is scheduled) while it runs.
+
+    Skips the test where SCHED_FIFO is refused (then nothing is pinned)."""
+    port = free_port()
+    p = subprocess.Popen(
+        [*CLI, *argv, "--set", f"bus.port={port}"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        assert p.stdout is not None
+        line = p.stdout.readline()  # the real-time line comes before the server serves
+        while not line.startswith("mrm-hil "):  # pybullet's banner, where C's stdio flushed it
+            assert line, f"mrm-hil {argv[0]} ended before it said how it is scheduled"
+            line = p.stdout.readline()
+        if "refused" in line:
+            pytest.skip(f"SCHED_FIFO not granted here, so nothing is pinned: {line.strip()}")
+        yield p.pid, line
+    finally:
+        p.terminate()
+        p.wait(10)
+
+
 @pytest.mark.parametrize(
     ("setting", "said"),
     [("auto", "with the rest of the chain"), ("host", "with the host's side of the chain")],
@@ -126,46 +154,13 @@ def test_the_bus_under_fifo_runs_on_its_cpu_of_the_chain(setting: str, said: str
     """As a user starts it: `mrm-hil bus --set realtime.chain_cpu=auto` (or host, the default)."""
     if len(ALLOWED) < 2:
         pytest.skip(f"this machine has {len(ALLOWED)} CPU: the chain is not pinned there")
-    port = free_port()
-    p = subprocess.Popen(
-        [*CLI, "bus", "--set", f"bus.port={port}", "--set", f"realtime.chain_cpu={setting}"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        cwd=ROOT,
-    )
-    try:
-        assert p.stdout is not None
-        first = p.stdout.readline()  # the real-time line comes before the hub serves
-        if "refused" in first:
-            pytest.skip(f"SCHED_FIFO not granted here, so nothing is pinned: {first.strip()}")
-        assert f"on CPU {max(ALLOWED)} {said}" in first, first
-        assert cpus_allowed(p.pid) == {max(ALLOWED)}
-    finally:
-        p.terminate()
-        p.wait(10)
+    with server_said("bus", "--set", f"realtime.chain_cpu={setting}") as (pid, line):
+        assert f"on CPU {max(ALLOWED)} {said}" in line, line
+        assert cpus_allowed(pid) == {max(ALLOWED)}
 
 
 def test_the_emulator_stays_free_when_only_the_hosts_side_is_pinned() -> None:
     """`mrm-hil emulate --serve-bus --set realtime.chain_cpu=host`: FIFO, on every CPU it had."""
-    port = free_port()
-    p = subprocess.Popen(
-        [*CLI, "emulate", "--serve-bus", "--set", f"bus.port={port}", "--set", "realtime.chain_cpu=host"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        cwd=ROOT,
-    )
-    try:
-        assert p.stdout is not None
-        line = p.stdout.readline()
-        while not line.startswith("mrm-hil emulate:"):  # pybullet's banner, where C's stdio flushed it
-            assert line, "emulate ended before it said how it is scheduled"
-            line = p.stdout.readline()
-        if "refused" in line:
-            pytest.skip(f"SCHED_FIFO not granted here: {line.strip()}")
-        assert "SCHED_FIFO" in line and "on CPU" not in line, line
-        assert cpus_allowed(p.pid) == ALLOWED
-    finally:
-        p.terminate()
-        p.wait(10)
+    with server_said("emulate", "--serve-bus", "--set", "realtime.chain_cpu=host") as (pid, line):
+        assert "SCHED_FIFO" in line and "on CPU" not in line and "free to move" in line, line
+        assert cpus_allowed(pid) == ALLOWED
