@@ -24,20 +24,16 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from service.keep_awake import KeepAwake, Plan
+
 MODES = ("busy", "sleep", "pinned", "pinned+poller")
-SPIN = "import os, sys; os.sched_setaffinity(0, {int(sys.argv[1])}); " + (
-    "os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))\nwhile True: pass"
-)
 
 
 def child(mode: str, periods: int) -> None:
     """One mode in this process: print the p50 and mean CPU µs per period."""
-    sys.path.insert(0, str(ROOT))
     from virtual_bus.arm import Arm
     from virtual_bus.truth import load_truth
 
@@ -63,20 +59,15 @@ def child(mode: str, periods: int) -> None:
 
 
 def run_mode(mode: str, periods: int) -> tuple[float, float]:
-    poller = None
-    if mode == "pinned+poller":
-        poller = subprocess.Popen([sys.executable, "-c", SPIN, str(max(os.sched_getaffinity(0)))])
-    try:
+    with KeepAwake() as awake:  # the daemon's own poller, on the CPU the child is pinned to
+        if mode == "pinned+poller":
+            awake.start(Plan(pm_qos=False, pollers=True), {max(os.sched_getaffinity(0))})
         out = subprocess.run(
             [sys.executable, __file__, "--child", mode, "--periods", str(periods)],
             capture_output=True,
             text=True,
             check=True,
         ).stdout.split()
-    finally:
-        if poller is not None:
-            poller.kill()
-            poller.wait()
     return float(out[-2]), float(out[-1])
 
 

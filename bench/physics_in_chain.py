@@ -30,7 +30,6 @@ TIMED = "physics per 1 ms period:"
 
 def emulator_child(argv: list[str]) -> None:
     """`mrm-hil emulate ARGV` with Arm.advance timed; prints the figure at exit."""
-    sys.path.insert(0, str(ROOT))
     from virtual_bus import arm as arm_mod
 
     advance = arm_mod.Arm.advance
