@@ -31,7 +31,15 @@ import numpy as np
 from drivers.protocol import WATCHDOG_S
 from service.clock import RealtimeClock
 from service.keep_awake import KeepAwake, Setting, cpuidle_driver, plan
-from service.rtsched import RealtimeUnavailable, apply_realtime, leave_realtime, lock_memory, unlock_memory
+from service.rtsched import (
+    RealtimeUnavailable,
+    apply_realtime,
+    leave_realtime,
+    lock_memory,
+    reach_cpus,
+    side_cpus,
+    unlock_memory,
+)
 
 # A wake-up this late is a stall: with the FEEDBACK window it can take a whole cycle's reply.
 STALL_FRACTION = 0.5
@@ -53,6 +61,7 @@ class Floor:
     # |period − nominal| between consecutive wake-ups: what the daemon's statistics call jitter,
     # so a run's jitter can be set beside the floor's measured the same way (bench_realtime.py)
     jitter_p99_s: float = float("nan")
+    cpus: tuple[int, ...] = ()  # where the loop was allowed to run
 
     @classmethod
     def of(
@@ -75,27 +84,42 @@ class Floor:
 
 
 def measure_floor(
-    period_s: float, seconds: float, priority: int = 0, keep_cpus_awake: Setting = "off"
+    period_s: float,
+    seconds: float,
+    priority: int = 0,
+    keep_cpus_awake: Setting = "off",
+    chain_cpu: int | str = "off",
 ) -> Floor:
     """An empty loop on RealtimeClock for `seconds`; SCHED_FIFO at `priority` (0: normal, with the
     clock's spin as the daemon uses it), the CPUs kept awake as `realtime.keep_cpus_awake` would
-    keep them for a daemon so scheduled. Raises RealtimeUnavailable if FIFO is refused."""
+    keep them for a daemon so scheduled, and under FIFO on the CPU `realtime.chain_cpu` gives the
+    daemon. WHY pinned as the daemon is: the run's jitter is judged against this floor, and a
+    pinned thread cannot dodge a busy or stalled vCPU as a free one can (bench_realtime.py).
+    Raises RealtimeUnavailable if FIFO is refused."""
     fifo = priority > 0
+    reach = reach_cpus(chain_cpu)  # before this thread is pinned: pinning narrows it
+    pinned = side_cpus(chain_cpu, "host") if fifo else None
     with KeepAwake() as awake:
-        awake.start(plan(keep_cpus_awake, fifo=fifo, driver=cpuidle_driver()))
-        fl = _empty_loop(period_s, seconds, priority)
+        awake.start(plan(keep_cpus_awake, fifo=fifo, driver=cpuidle_driver()), reach if fifo else None)
+        fl = _empty_loop(period_s, seconds, priority, pinned)
+    if pinned is not None:
+        fl = replace(fl, scheduling=f"{fl.scheduling} on CPU {','.join(map(str, fl.cpus))}")
     return replace(fl, scheduling=fl.scheduling + " + pollers") if awake.pollers_started else fl
 
 
-def _empty_loop(period_s: float, seconds: float, priority: int) -> Floor:
+def _empty_loop(period_s: float, seconds: float, priority: int, cpus: set[int] | None = None) -> Floor:
     fifo = priority > 0
+    allowed = os.sched_getaffinity(0)
     if fifo:
         apply_realtime(priority)
+        if cpus is not None:
+            os.sched_setaffinity(0, cpus)
     clock = RealtimeClock(period_s, 0.0 if fifo else 2e-4)
     n = max(int(seconds / period_s), 10)
     late, woke = np.zeros(n), np.zeros(n)
     gc.collect()
     gc.disable()
+    ran_on = tuple(sorted(os.sched_getaffinity(0)))
     try:
         clock.start()
         for k in range(n):
@@ -105,7 +129,9 @@ def _empty_loop(period_s: float, seconds: float, priority: int) -> Floor:
         gc.enable()
         if fifo:
             leave_realtime()
-    return Floor.of(f"SCHED_FIFO {priority}" if fifo else "normal", late, period_s, woke)
+            os.sched_setaffinity(0, allowed)
+    fl = Floor.of(f"SCHED_FIFO {priority}" if fifo else "normal", late, period_s, woke)
+    return replace(fl, cpus=ran_on)
 
 
 # A CPU whose p90 time for the same work is this many times its best changes speed under the chain.
@@ -435,7 +461,7 @@ def gather(
     facts.cpu_speed = measure_cpu_speed(min(2.0, seconds / 5))
     facts.floors.append(measure_floor(period, seconds / 2, 0))
     if fifo:  # as the daemon runs: with the CPUs kept awake where its setting says so
-        facts.floors.append(measure_floor(period, seconds / 2, priority, keep_cpus_awake))
+        facts.floors.append(measure_floor(period, seconds / 2, priority, keep_cpus_awake, chain_cpu))
     return facts
 
 
@@ -466,8 +492,14 @@ def facts_json(facts: Facts, hold: bool, findings: list[Finding]) -> dict[str, A
     return {"hold": hold, "facts": asdict(facts), "findings": [asdict(f) for f in findings]}
 
 
-def floor_json(period_s: float, seconds: float, priority: int, keep_cpus_awake: Setting = "off") -> str:
+def floor_json(
+    period_s: float,
+    seconds: float,
+    priority: int,
+    keep_cpus_awake: Setting = "off",
+    chain_cpu: int | str = "off",
+) -> str:
     """One floor measurement as JSON (the bench runs this in a process of its own)."""
     t0 = time.monotonic()
-    fl = measure_floor(period_s, seconds, priority, keep_cpus_awake)
+    fl = measure_floor(period_s, seconds, priority, keep_cpus_awake, chain_cpu)
     return json.dumps({**asdict(fl), "wall_s": time.monotonic() - t0})

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +23,7 @@ from service.doctor import (
     thp_mode,
     verdict,
 )
+from service.rtsched import RealtimeUnavailable
 
 ROOT = Path(__file__).resolve().parents[1]
 PERIOD = 1e-3
@@ -141,6 +143,24 @@ def test_the_floor_measures_a_real_clock() -> None:
     fl = measure_floor(PERIOD, 0.2, 0)
     assert fl.scheduling == "normal" and fl.seconds == pytest.approx(0.2)
     assert 0.0 <= fl.p50_s <= fl.p99_s <= fl.p999_s <= fl.max_s
+
+
+def test_the_real_time_floor_runs_where_the_daemon_would() -> None:
+    """Under 'host' the daemon's thread is pinned to the last CPU, so its floor is too; the
+    process's own affinity is given back afterwards (the doctor measures more after it)."""
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) < 2:
+        pytest.skip(f"one CPU here ({sorted(allowed)}): 'host' pins nothing")
+    try:
+        pinned = measure_floor(PERIOD, 0.05, 50, chain_cpu="host")
+    except RealtimeUnavailable as exc:
+        pytest.skip(f"SCHED_FIFO refused here: {exc}")
+    assert pinned.cpus == (max(allowed),)
+    assert pinned.scheduling == f"SCHED_FIFO 50 on CPU {max(allowed)}"
+    assert os.sched_getaffinity(0) == allowed
+    free = measure_floor(PERIOD, 0.05, 50, chain_cpu="off")
+    assert free.cpus == tuple(sorted(allowed)) and free.scheduling == "SCHED_FIFO 50"
+    assert measure_floor(PERIOD, 0.05, 0, chain_cpu="host").cpus == tuple(sorted(allowed))  # normal: free
 
 
 def test_machine_readings_are_among_the_known_values() -> None:

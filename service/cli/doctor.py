@@ -15,7 +15,8 @@ def main(args: argparse.Namespace) -> int:
     priority = cfg.realtime.daemon_priority if args.rt_priority is None else args.rt_priority
     if args.floor_only is not None:  # the bench's floor, in a process of its own
         awake = cfg.realtime.keep_cpus_awake
-        print(floor_json(cfg.loop.period_s, args.floor_only, priority, awake), flush=True)
+        floor = floor_json(cfg.loop.period_s, args.floor_only, priority, awake, cfg.realtime.chain_cpu)
+        print(floor, flush=True)
         return 0
     facts = gather(
         rate_hz=cfg.loop.rate_hz,
