@@ -7,9 +7,15 @@ swapped boundary layer in the implementation shows up as a number that differs.
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from service.controllers import NAMES, PARAMS, Controller, make_controller
@@ -32,6 +38,7 @@ from service.controllers.pd import PdController
 from service.controllers.rbf_robust import RbfRobustController
 from service.controllers.robust import RobustController
 
+ROOT = Path(__file__).resolve().parents[1]
 G = 101.0
 IM = 1.08e-5  # 108 g·cm²
 M = IM * G
@@ -143,8 +150,12 @@ def _rbf_terms_first_step() -> tuple[float, float]:
     return u_u, y_upv / G
 
 
-def test_rbf_first_step_by_hand() -> None:
-    c = RbfRobustController(RbfRobustParams(), PLANT)
+COMPILED = [pytest.param(False, id="python"), pytest.param(True, id="compiled")]
+
+
+@pytest.mark.parametrize("compiled", COMPILED)
+def test_rbf_first_step_by_hand(compiled: bool) -> None:
+    c = RbfRobustController(RbfRobustParams(), PLANT, compiled=compiled)
     u_u, y_upv = _rbf_terms_first_step()
     assert _mirrored(c.step(0.0, 1e-3, STATE, REF)) == pytest.approx(PD_TORQUE + u_u + y_upv, rel=1e-12)
     i = c.internals
@@ -152,9 +163,10 @@ def test_rbf_first_step_by_hand() -> None:
     assert i.signals["u_adaptive_nm"][0] == 0.0 and i.signals["u_nn_nm"][0] == 0.0
 
 
-def test_rbf_second_step_adds_adaptation_and_networks_by_hand() -> None:
+@pytest.mark.parametrize("compiled", COMPILED)
+def test_rbf_second_step_adds_adaptation_and_networks_by_hand(compiled: bool) -> None:
     dt = 1e-3
-    c = RbfRobustController(RbfRobustParams(), PLANT)
+    c = RbfRobustController(RbfRobustParams(), PLANT, compiled=compiled)
     c.step(0.0, dt, STATE, REF)
     tau2 = _mirrored(c.step(dt, dt, STATE, REF))
     u_pc = [-100.0 * y * R * dt for y in Y]  # one Euler step of −k Yᵀ r
@@ -187,6 +199,54 @@ def test_rbf_outside_boundary_layer_switches_at_rho_f() -> None:
     # Every ζ_n is outside φ: Y u_pv = −Σ ρ_F,n |Y_n| sgn r.
     y_upv = -(0.045 * abs(Y[0]) + 0.072 * abs(Y[1]) + 0.085 * abs(Y[2]) + 55.0 * abs(Y[3]))
     assert tau[0] - base[0] == pytest.approx(-0.3 / G + y_upv / G, rel=1e-12)
+
+
+_joint = st.floats(-3.0, 3.0, allow_nan=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps=st.lists(st.tuples(*[st.tuples(_joint, _joint)] * 6), min_size=1, max_size=40),
+    dt_s=st.sampled_from([1e-3, 2e-3, 0.0, -1e-3]),
+    velocity=st.sampled_from(["measured", "desired"]),
+    nodes=st.integers(1, 7),
+    eta=st.sampled_from([0.05, 50.0]),
+)
+def test_rbf_compiled_step_is_the_python_step_bit_for_bit(
+    steps: list[tuple[tuple[float, float], ...]],
+    dt_s: float,
+    velocity: Literal["measured", "desired"],
+    nodes: int,
+    eta: float,
+) -> None:
+    """Every output, internal signal and adaptive state, after each step of a random run (a large η
+    and wild states drive u_pc onto its floors and the weights far from zero)."""
+    params = RbfRobustParams(friction_velocity=velocity, nodes=nodes, eta_nm_per_rad=eta)
+    python = RbfRobustController(params, PLANT, compiled=False)
+    compiled = RbfRobustController(params, PLANT, compiled=True)
+    assert compiled.compiled and not python.compiled
+    for k, (q, dq, tau, qd, dqd, ddqd) in enumerate(steps):
+        state = JointStates(np.array(q), np.array(dq), np.array(tau))
+        ref = Reference(np.array(qd), np.array(dqd), np.array(ddqd))
+        a, b = python.step(k * 1e-3, dt_s, state, ref), compiled.step(k * 1e-3, dt_s, state, ref)
+        assert a.tobytes() == b.tobytes()
+        ia, ib = python.internals, compiled.internals
+        assert ia.e_rad.tobytes() == ib.e_rad.tobytes() and ia.r_rad_s.tobytes() == ib.r_rad_s.tobytes()
+        assert ia.signals.keys() == ib.signals.keys()
+        for name in ia.signals:
+            assert ia.signals[name].tobytes() == ib.signals[name].tobytes(), name
+        assert python.u_pc.tobytes() == compiled.u_pc.tobytes()
+
+
+def test_rbf_internals_are_copies_the_next_step_does_not_change() -> None:
+    c = RbfRobustController(RbfRobustParams(), PLANT, compiled=True)
+    c.step(0.0, 1e-3, STATE, REF)
+    before = {k: v.copy() for k, v in c.internals.signals.items()}
+    kept = c.internals
+    c.step(1e-3, 1e-3, _state(0.01, 0.2, 1.0), REF)
+    for name, values in before.items():
+        assert kept.signals[name].tobytes() == values.tobytes(), name
+    assert c.internals.signals["w_z"].tobytes() != before["w_z"].tobytes()
 
 
 def test_rbf_reset_forgets_everything() -> None:
@@ -407,3 +467,25 @@ def test_each_law_reports_exactly_the_signals_it_declares(name: str) -> None:
     for s in spec.signals:
         assert got[s.name].ndim == (2 if s.per_node else 1) and got[s.name].shape[0] == PLANT.joints
         assert np.all(np.isfinite(got[s.name]))
+
+
+def test_without_numba_the_law_runs_its_python_step() -> None:
+    """The daemon needs only numpy: where numba is not installed the law is the Python step, and
+    asking for the compiled one says what to install."""
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "import numpy as np\n"
+        "from service.controllers.base import PlantModel\n"
+        "from service.controllers.params import RbfRobustParams\n"
+        "from service.controllers.rbf_robust import RbfRobustController\n"
+        "plant = PlantModel(np.array([101.0]), np.array([1e-5]))\n"
+        "print(RbfRobustController(RbfRobustParams(), plant).compiled)\n"
+        "try:\n"
+        "    RbfRobustController(RbfRobustParams(), plant, compiled=True)\n"
+        "except ImportError as exc:\n"
+        "    print(exc)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    first, second = r.stdout.splitlines()
+    assert first == "False" and "numba" in second and ".[sim]" in second

@@ -206,11 +206,12 @@ class LawBase:
 
     def _clear_outputs(self) -> None:
         n = self.joints
-        self._e = [0.0] * n
-        self._r = [0.0] * n
-        self._u_rob = [0.0] * n
-        self._u_ad = [0.0] * n
-        self._u_nn = [0.0] * n
+        # per joint; a compiled law leaves views of its output rows here instead
+        self._e: list[float] | F64 = [0.0] * n
+        self._r: list[float] | F64 = [0.0] * n
+        self._u_rob: list[float] | F64 = [0.0] * n
+        self._u_ad: list[float] | F64 = [0.0] * n
+        self._u_nn: list[float] | F64 = [0.0] * n
         self._cache: ControllerInternals | None = None
 
     @property

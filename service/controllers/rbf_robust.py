@@ -9,11 +9,14 @@
   The network outputs are MOTOR-side N·m (they add to τ directly, unlike the link-side friction
   terms), so η is in motor N·m/rad.
 The output uses the states of the previous sample; then the states advance by one Euler step of dt.
+Where numba is installed the step runs compiled (service/controllers/rbf_kernel.py), bit for bit
+the Python step below.
 """
 
 from __future__ import annotations
 
 import math
+from types import ModuleType
 
 import numpy as np
 
@@ -37,6 +40,15 @@ from service.controllers.base import (
 from service.controllers.params import RbfRobustParams
 
 
+def _kernel() -> ModuleType | None:
+    """The compiled step, or None where numba is not installed (the daemon needs only numpy)."""
+    try:
+        from service.controllers import rbf_kernel
+    except ImportError:
+        return None
+    return rbf_kernel
+
+
 class RbfRobustController(LawBase):
     name = "rbf_robust"
     SIGNALS = (
@@ -47,7 +59,8 @@ class RbfRobustController(LawBase):
         Signal("w_d", "Ŵ_d disturbance NN (N·m)", per_node=True),
     )
 
-    def __init__(self, params: RbfRobustParams, plant: PlantModel) -> None:
+    def __init__(self, params: RbfRobustParams, plant: PlantModel, *, compiled: bool | None = None) -> None:
+        """`compiled`: run the numba step (None: where numba is installed; False: the Python step)."""
         super().__init__(params, plant)
         self.params = params
         p = params
@@ -58,13 +71,54 @@ class RbfRobustController(LawBase):
         self._floors = u_pc_floors(p.friction, p.f_tau_min_s2_per_rad2)
         rf = p.rho_friction
         self._rho_F = (rf.b_f_nms_per_rad, rf.f_c_nm, rf.f_s_nm, rf.f_tau_s2_per_rad2)
+        kernel = _kernel() if compiled is not False else None
+        if compiled and kernel is None:
+            raise ImportError("the compiled rbf_robust step needs numba (pip install -e '.[sim]')")
+        self._kernel = kernel
+        if kernel is not None:
+            self._consts = self._kernel_constants(kernel)
+            self._kernel_geometry = (
+                np.array(self._inv_gamma),
+                np.array(self._m),
+                np.array(self._z_centres),
+                np.array(self._d_centres),
+            )
+            self._outs = np.zeros((kernel.N_OUTS, self.joints))
         self.reset()
+        if kernel is not None:  # compile (or load from numba's cache) now, not in the first cycle
+            zero = np.zeros(self.joints)
+            self.step(0.0, 0.0, JointStates(zero, zero, zero), Reference(zero, zero, zero))
+            self.reset()
+
+    @property
+    def compiled(self) -> bool:
+        return self._kernel is not None
+
+    def _kernel_constants(self, kernel: ModuleType) -> F64:
+        p, f, km = self.params, self._fric, kernel
+        c = np.zeros(km.N_K)
+        c[km.K_LAM] = self._lam
+        c[km.K_INV_EPS], c[km.K_INV_PHI] = 1.0 / p.epsilon_rad_s, 1.0 / p.phi_zeta
+        c[km.K_RHO0], c[km.K_RHO1], c[km.K_RHO2], c[km.K_RHO3] = self._rho_F
+        c[km.K_ETA], c[km.K_SIGMA], c[km.K_K_ADAPT] = p.eta_nm_per_rad, p.sigma_per_s, p.k_adapt
+        c[km.K_B_F], c[km.K_F_C], c[km.K_F_S] = f.b_f_nms_per_rad, f.f_c_nm, f.f_s_nm
+        c[km.K_F_TAU] = f.f_tau_s2_per_rad2
+        c[km.K_RHO_F], c[km.K_Z_WIDTH], c[km.K_D_WIDTH] = p.rho_f_nm, p.z_width_rad_s, self._d_width
+        c[km.K_DESIRED_V] = 1.0 if self._desired_v else 0.0
+        c[km.K_FLOOR0 : km.K_FLOOR3 + 1] = self._floors
+        return c
 
     def reset(self) -> None:
         n, k = self.joints, self.params.nodes
-        self._w_z = [[0.0] * k for _ in range(n)]
-        self._w_d = [[0.0] * k for _ in range(n)]
-        self._u_pc = [[0.0] * 4 for _ in range(n)]
+        self._w_z: list[list[float]] | F64
+        self._w_d: list[list[float]] | F64
+        self._u_pc: list[list[float]] | F64
+        if self._kernel is not None:  # the compiled step updates arrays in place
+            self._w_z, self._w_d, self._u_pc = np.zeros((n, k)), np.zeros((n, k)), np.zeros((n, 4))
+        else:  # Python floats: several times faster than numpy on a handful of entries
+            self._w_z = [[0.0] * k for _ in range(n)]
+            self._w_d = [[0.0] * k for _ in range(n)]
+            self._u_pc = [[0.0] * 4 for _ in range(n)]
         self._clear_outputs()
 
     @property
@@ -82,6 +136,37 @@ class RbfRobustController(LawBase):
         }
 
     def step(self, t_s: float, dt_s: float, state: JointStates, ref: Reference) -> F64:
+        if self._kernel is None:
+            return self._step_python(dt_s, state, ref)
+        outs = self._outs
+        inv_gamma, m, z_centres, d_centres = self._kernel_geometry
+        self._kernel.rbf_step(
+            self._consts,
+            inv_gamma,
+            m,
+            z_centres,
+            d_centres,
+            state.q_rad,
+            state.dq_rad_s,
+            state.tau_fc_nm,
+            ref.q_rad,
+            ref.dq_rad_s,
+            ref.ddq_rad_s2,
+            dt_s if dt_s > 0.0 else 0.0,  # a non-positive period never un-learns
+            self._w_z,
+            self._w_d,
+            self._u_pc,
+            outs,
+        )
+        km = self._kernel
+        self._e, self._r = outs[km.O_E], outs[km.O_R]  # views: `internals` copies them
+        self._u_rob, self._u_ad, self._u_nn = outs[km.O_U_ROB], outs[km.O_U_AD], outs[km.O_U_NN]
+        self._cache = None
+        tau: F64 = outs[km.O_TAU].copy()
+        return tau
+
+    def _step_python(self, dt_s: float, state: JointStates, ref: Reference) -> F64:
+        """The law as written (the reference the compiled step is held to)."""
         q, dq, tau = state.q_rad.tolist(), state.dq_rad_s.tolist(), state.tau_fc_nm.tolist()
         qd, dqd, ddqd = ref.q_rad.tolist(), ref.dq_rad_s.tolist(), ref.ddq_rad_s2.tolist()
         p = self.params
