@@ -380,13 +380,25 @@ class ControlLoop:
 
     # -- one cycle ---------------------------------------------------------------------------
     def run_once(self) -> CycleSample:
+        """One period: wake, SYNC, FEEDBACK, commands; then the remote commands that came meanwhile.
+
+        WHY the remote commands last: the SYNC's cadence is what the modules latch on, and reading
+        the command inbox between the wake-up and the SYNC put its spread into every period (the
+        period jitter p99 was 1.4x the wake-ups' alone, bench/bench_realtime.py). After the
+        cycle's commands are out, an ESTOP or DISABLE acts at once, within the same period; an
+        ENABLE takes effect at the next cycle, as it would have a period later anyway.
+        """
+        sample = self._cycle()
+        if self.commands is not None:
+            self.commands(self)
+        return sample
+
+    def _cycle(self) -> CycleSample:
         late_s = self.clock.wait()
         left_out_s = self.period_s if self._deferred else 0.0  # the period just left out
         self._deferred = False
         if self.bus_trouble:
             self._try_reopen()
-        if self.commands is not None:
-            self.commands(self)
         if self.bus_trouble:  # no bus: serve commands and status, touch nothing else
             return self._busless_cycle()
         if (
