@@ -2,6 +2,9 @@
 
 Run: .venv/bin/python bench/bench_controllers.py [--joints 2] [--steps 20000]
 "step" is the law alone; "step+internals" adds building the telemetry arrays each cycle.
+The laws run as the simulations run them: rbf_robust's step compiled where numba is installed
+(the daemon runs its Python step), printed a second time as "rbf_robust/py", so the ratio is
+measured in one run.
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from service.controllers import NAMES, Controller, make_controller
 from service.controllers.base import JointStates, PlantModel
-from service.controllers.params import EstimatorParams, TrajectoryParams
+from service.controllers.params import EstimatorParams, RbfRobustParams, TrajectoryParams
+from service.controllers.rbf_robust import RbfRobustController
 from service.estimator import Estimator
 from service.trajectory import SineTrajectory
 
@@ -60,8 +64,10 @@ def main() -> None:
         for r in refs
     ]
     print(f"joints={n} steps={steps} (best of 5), µs per step per joint; goal <= 20")
-    for name in NAMES:
-        c = make_controller(name, None, plant)
+    laws = [(name, make_controller(name, None, plant, compiled=True)) for name in NAMES]
+    if any(getattr(law, "compiled", False) for _, law in laws):
+        laws.append(("rbf_robust/py", RbfRobustController(RbfRobustParams(), plant, compiled=False)))
+    for name, c in laws:
 
         def step(k: int, c: Controller = c) -> object:
             return c.step(k * dt, dt, states[k % 1000], refs[k % 1000])

@@ -37,10 +37,14 @@ def plant_model(cfg: MrmConfig) -> PlantModel:
     )
 
 
-def make_configured_controller(cfg: MrmConfig, name: str | None = None) -> Controller:
+def make_configured_controller(
+    cfg: MrmConfig, name: str | None = None, *, compiled: bool = False
+) -> Controller:
+    """The law `name` (default: the configured one) with its configured parameters; `compiled`:
+    its compiled step where it has one (the simulations')."""
     name = name or cfg.controller.name
     params = cfg.controller.params(name)
-    return make_controller(name, params, plant_model(cfg))
+    return make_controller(name, params, plant_model(cfg), compiled=compiled)
 
 
 def signal_shapes(cfg: MrmConfig) -> dict[str, list[int]]:
@@ -138,7 +142,7 @@ def build_loop(
     pump: Callable[[], object] | None = None,
     clock: Clock | None = None,
     sink: TelemetrySink | None = None,
-    controller: str | None = None,
+    controller: str | Controller | None = None,
     on_event: Callable[[LoopEvent], None] | None = None,
     reopen_bus: Callable[[], can.BusABC] | None = None,
     commands: Callable[[ControlLoop], None] | None = None,

@@ -110,17 +110,17 @@ def measure_floor(
 def _empty_loop(period_s: float, seconds: float, priority: int, cpus: set[int] | None = None) -> Floor:
     fifo = priority > 0
     allowed = os.sched_getaffinity(0)
-    if fifo:
-        apply_realtime(priority)
-        if cpus is not None:
-            os.sched_setaffinity(0, cpus)
-    clock = RealtimeClock(period_s, 0.0 if fifo else 2e-4)
     n = max(int(seconds / period_s), 10)
     late, woke = np.zeros(n), np.zeros(n)
-    gc.collect()
-    gc.disable()
-    ran_on = tuple(sorted(os.sched_getaffinity(0)))
-    try:
+    if fifo:
+        apply_realtime(priority)  # raises before anything needs undoing
+    try:  # from here on the scheduler and the affinity are given back, whatever happens
+        if fifo and cpus is not None:
+            os.sched_setaffinity(0, cpus)
+        ran_on = tuple(sorted(os.sched_getaffinity(0)))
+        clock = RealtimeClock(period_s, 0.0 if fifo else 2e-4)
+        gc.collect()
+        gc.disable()
         clock.start()
         for k in range(n):
             late[k] = clock.wait()
@@ -470,7 +470,7 @@ def report(facts: Facts, hold: bool, findings: list[Finding]) -> list[str]:
     for fl in facts.floors:
         us = 1e6
         lines.append(
-            f"  floor, {fl.scheduling:14s}: wake-up late p50 {fl.p50_s * us:6.1f} µs,"
+            f"  floor, {fl.scheduling:32s}: wake-up late p50 {fl.p50_s * us:6.1f} µs,"
             f" p99 {fl.p99_s * us:7.1f} µs,"
             f" p99.9 {fl.p999_s * us:7.1f} µs, max {fl.max_s * 1e3:6.2f} ms, stalls {fl.stalls}"
             f" ({fl.seconds:.0f} s)"

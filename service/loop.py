@@ -384,9 +384,10 @@ class ControlLoop:
 
         WHY the remote commands last: the SYNC's cadence is what the modules latch on, and reading
         the command inbox between the wake-up and the SYNC put its spread into every period (the
-        period jitter p99 was 1.4x the wake-ups' alone, bench/bench_realtime.py). After the
-        cycle's commands are out, an ESTOP or DISABLE acts at once, within the same period; an
-        ENABLE takes effect at the next cycle, as it would have a period later anyway.
+        period jitter p99 was 1.29-1.40x the wake-ups' alone, 1.07-1.14x after this change:
+        docs/realtime.md, fourteenth round). An ESTOP or DISABLE that came meanwhile acts right
+        after this cycle's commands, within a period of its arrival as before; an ENABLE at the
+        next cycle. The inbox is not read before the first cycle.
         """
         sample = self._cycle()
         if self.commands is not None:

@@ -3,8 +3,8 @@
 Validation of the payload already happened in service.telemetry.commands; here are
 the rules that depend on the robot's state: a new controller or trajectory only
 while disabled (a reference or law must never jump under power), enable refused
-in FAULT. ESTOP is drained first thing in the next cycle, so it reaches the
-modules within one cycle of arriving.
+in FAULT. The inbox is drained after each cycle's commands are out, so an ESTOP
+reaches the modules within one period of arriving.
 """
 
 from __future__ import annotations

@@ -479,7 +479,7 @@ def test_without_numba_the_law_runs_its_python_step() -> None:
         "from service.controllers.params import RbfRobustParams\n"
         "from service.controllers.rbf_robust import RbfRobustController\n"
         "plant = PlantModel(np.array([101.0]), np.array([1e-5]))\n"
-        "print(RbfRobustController(RbfRobustParams(), plant).compiled)\n"
+        "print(RbfRobustController.compiled_where_possible(RbfRobustParams(), plant).compiled)\n"
         "try:\n"
         "    RbfRobustController(RbfRobustParams(), plant, compiled=True)\n"
         "except ImportError as exc:\n"
@@ -489,3 +489,44 @@ def test_without_numba_the_law_runs_its_python_step() -> None:
     assert r.returncode == 0, r.stderr
     first, second = r.stdout.splitlines()
     assert first == "False" and "numba" in second and ".[sim]" in second
+
+
+def test_the_daemon_runs_the_python_step_and_never_loads_numba() -> None:
+    """The compiled step is the simulations' (service/harness): the real-time daemon would load
+    numba and LLVM for 1 % of a CPU and lock them into memory with the rest of its pages."""
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from service.config import load_config\n"
+        "from service.daemon import make_configured_controller, signal_shapes\n"
+        "cfg = load_config(Path('config/mrm2.toml'))\n"
+        "signal_shapes(cfg)\n"
+        "print(make_configured_controller(cfg, 'rbf_robust').compiled, 'numba' in sys.modules)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", "False"]
+
+
+def test_a_simulation_runs_the_compiled_step_with_one_specialisation() -> None:
+    """A second numba specialisation (a read-only or strided array, an int period) would be
+    compiled in the middle of a run, costing the cycle about a second: one is all a run needs."""
+    pytest.importorskip("numba")
+    pytest.importorskip("pybullet")
+    from service.config import load_config
+    from service.controllers import rbf_kernel
+    from service.harness.lockstep import Sim
+
+    cfg = load_config(ROOT / "config" / "mrm2.toml")
+    with Sim(cfg, controller="rbf_robust") as sim:
+        law = sim.loop.core.controller
+        assert isinstance(law, RbfRobustController) and law.compiled
+        sim.run(0.3)
+    assert len(rbf_kernel.rbf_step.signatures) == 1
+
+
+def test_rbf_compiled_step_refuses_a_state_of_another_joint_count() -> None:
+    c = RbfRobustController(RbfRobustParams(), PLANT, compiled=True)
+    one = np.zeros(1)
+    with pytest.raises(ValueError, match="one entry per joint"):
+        c.step(0.0, 1e-3, JointStates(one, one, one), REF)

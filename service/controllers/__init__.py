@@ -55,6 +55,8 @@ class ControllerSpec:
     factory: Callable[[Any, PlantModel], Controller]  # (params of `params`' type, plant) → law
     summary: str  # one line for --help and the guide
     signals: tuple[Signal, ...] = ()  # what its `internals.signals` holds; default: the factory's SIGNALS
+    # the same law with a compiled step, bit for bit the factory's (None: it has none)
+    compiled_factory: Callable[[Any, PlantModel], Controller] | None = None
 
     def __post_init__(self) -> None:
         if not self.signals:  # said once, on the law's class, where the law computes them
@@ -67,6 +69,7 @@ REGISTRY: list[ControllerSpec] = [
         RbfRobustParams,
         RbfRobustController,
         "the paper's law: model + robust + two RBF networks",
+        compiled_factory=RbfRobustController.compiled_where_possible,
     ),
     ControllerSpec(
         "robust",
@@ -136,8 +139,12 @@ def signal_labels() -> dict[str, str]:
     return labels
 
 
-def make_controller(name: str, params: BaseModel | None, plant: PlantModel) -> Controller:
-    """Build the registered law `name`; `params=None` takes its defaults.
+def make_controller(
+    name: str, params: BaseModel | None, plant: PlantModel, *, compiled: bool = False
+) -> Controller:
+    """Build the registered law `name`; `params=None` takes its defaults. `compiled`: its compiled
+    step where it has one (simulations: the harness asks for it; the daemon does not, see
+    RbfRobustController.compiled_where_possible).
 
     Raises ValueError for an unknown name and TypeError for parameters of another law.
     """
@@ -148,4 +155,5 @@ def make_controller(name: str, params: BaseModel | None, plant: PlantModel) -> C
         params = spec.params()
     elif type(params) is not spec.params:
         raise TypeError(f"controller {name!r} needs {spec.params.__name__}, got {type(params).__name__}")
-    return spec.factory(params, plant)
+    factory = spec.compiled_factory if compiled and spec.compiled_factory is not None else spec.factory
+    return factory(params, plant)

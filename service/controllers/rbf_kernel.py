@@ -1,12 +1,15 @@
 """The learning-based robust law's step for every joint, compiled: `RbfRobustController.step`.
 
-WHY: the law is the largest piece of the daemon's cycle outside the bus (bench/bench_sim.py
---profile): 14-22 µs per cycle for two joints in Python, where every operation on a float is an
-object. Compiled, a step takes 1-2 µs, which the daemon's 1 kHz thread gives back to the rest of
-the chain on its CPU. The arithmetic is `RbfRobustController._step_python`, operation for
-operation and in the same order (no fast-math, no fused multiply-add), so a run is bit-identical
-to the Python law, which stays the readable reference (tests/test_controllers.py holds the two
-together on random states).
+WHY: the law was the largest single item of a lockstep cycle outside the physics
+(bench/bench_sim.py --profile): 13.6 µs a step for two joints in Python, where every operation on a
+float is an object; compiled, 2.9 µs (bench/bench_controllers.py). The simulations run it
+(service/harness); the daemon keeps the Python step (RbfRobustController.compiled_where_possible
+says why). The arithmetic is `RbfRobustController._step_python`, operation for operation and in
+the same order (no fast-math, no fused multiply-add), so a run is bit-identical to the Python
+law, which stays the readable reference (tests/test_controllers.py holds the two together on
+random states). Two caveats: where Intel's SVML is installed numba may vectorise the exp loop
+with an exp that differs in the last bit (the property test would say so), and a NaN input may
+come out as a NaN of another sign or payload (still a NaN).
 
 Layout: `k` holds the law's constants (columns below); `w_z`, `w_d` (joints × nodes) and `u_pc`
 (joints × 4) are the adaptive states, updated in place; `outs` gets one row per output (below).
@@ -74,13 +77,16 @@ def rbf_step(
     rho0, rho1, rho2, rho3 = k[K_RHO0], k[K_RHO1], k[K_RHO2], k[K_RHO3]
     eta, sigma, k_adapt = k[K_ETA], k[K_SIGMA], k[K_K_ADAPT]
     b_f, f_c, f_s, f_tau = k[K_B_F], k[K_F_C], k[K_F_S], k[K_F_TAU]
-    nodes = w_z.shape[1]
+    joints, nodes = w_z.shape
+    for a in (inv_gamma, m, q_rad, dq_rad_s, tau_fc_nm, qd_rad, dqd_rad_s, ddqd_rad_s2):
+        if a.shape[0] != joints:  # no bounds checks below: a short array would be read past its end
+            raise ValueError("rbf_step: every per-joint array needs one entry per joint")
     kz = -0.5 / (k[K_Z_WIDTH] * k[K_Z_WIDTH])
     kd = -0.5 / (k[K_D_WIDTH] * k[K_D_WIDTH])
     phi_z = np.empty(nodes)
     phi_d = np.empty(nodes)
     y = np.empty(4)
-    for j in range(w_z.shape[0]):
+    for j in range(joints):
         ig = inv_gamma[j]
         q, dq, tau = q_rad[j], dq_rad_s[j], tau_fc_nm[j]
         qd, dqd, ddqd = qd_rad[j], dqd_rad_s[j], ddqd_rad_s2[j]

@@ -59,8 +59,8 @@ class RbfRobustController(LawBase):
         Signal("w_d", "Ŵ_d disturbance NN (N·m)", per_node=True),
     )
 
-    def __init__(self, params: RbfRobustParams, plant: PlantModel, *, compiled: bool | None = None) -> None:
-        """`compiled`: run the numba step (None: where numba is installed; False: the Python step)."""
+    def __init__(self, params: RbfRobustParams, plant: PlantModel, *, compiled: bool | None = False) -> None:
+        """`compiled`: True runs the numba step, None where numba is installed, False the Python step."""
         super().__init__(params, plant)
         self.params = params
         p = params
@@ -89,6 +89,15 @@ class RbfRobustController(LawBase):
             zero = np.zeros(self.joints)
             self.step(0.0, 0.0, JointStates(zero, zero, zero), Reference(zero, zero, zero))
             self.reset()
+
+    @classmethod
+    def compiled_where_possible(cls, params: RbfRobustParams, plant: PlantModel) -> RbfRobustController:
+        """The compiled step where numba is installed: what the simulations run (service/harness).
+
+        WHY not the daemon's default: it saves about 18 µs of a lockstep cycle's 260 µs, but only
+        1 % of a CPU in the real-time daemon (bench/bench_realtime.py, 28 % -> 27 %), which would
+        then load numba and LLVM and lock them into memory with the rest of its pages."""
+        return cls(params, plant, compiled=None)
 
     @property
     def compiled(self) -> bool:

@@ -20,7 +20,7 @@ from drivers.protocol import TimeSource
 from drivers.tomlconf import ConfigError
 from service.clock import Clock, LockstepClock, RealtimeClock
 from service.config import MrmConfig
-from service.daemon import build_loop, check_modules
+from service.daemon import build_loop, check_modules, make_configured_controller
 from service.loop import ControlLoop
 from service.sample import TelemetrySink
 from virtual_bus.arm import Arm, load_truth
@@ -118,7 +118,8 @@ class Sim:
             pump=None if realtime else self.emulator.poll,
             clock=clock,
             sink=sink,
-            controller=controller,
+            # the law's compiled step where it has one: bit for bit its Python step, a lockstep cycle faster
+            controller=make_configured_controller(cfg, controller, compiled=True),
         )
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
