@@ -469,6 +469,13 @@ def test_each_law_reports_exactly_the_signals_it_declares(name: str) -> None:
         assert np.all(np.isfinite(got[s.name]))
 
 
+def _fresh_python(code: str) -> list[str]:
+    """Lines `code` prints in an interpreter of its own (what it imports is its own business)."""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    return r.stdout.splitlines()
+
+
 def test_without_numba_the_law_runs_its_python_step() -> None:
     """The daemon needs only numpy: where numba is not installed the law is the Python step, and
     asking for the compiled one says what to install."""
@@ -485,9 +492,7 @@ def test_without_numba_the_law_runs_its_python_step() -> None:
         "except ImportError as exc:\n"
         "    print(exc)\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    first, second = r.stdout.splitlines()
+    first, second = _fresh_python(code)
     assert first == "False" and "numba" in second and ".[sim]" in second
 
 
@@ -503,9 +508,7 @@ def test_the_daemon_runs_the_python_step_and_never_loads_numba() -> None:
         "signal_shapes(cfg)\n"
         "print(make_configured_controller(cfg, 'rbf_robust').compiled, 'numba' in sys.modules)\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["False", "False"]
+    assert _fresh_python(code) == ["False False"]
 
 
 def test_a_simulation_runs_the_compiled_step_with_one_specialisation() -> None:
