@@ -503,9 +503,11 @@ def test_the_daemon_runs_the_python_step_and_never_loads_numba() -> None:
         "import sys\n"
         "from pathlib import Path\n"
         "from service.config import load_config\n"
-        "from service.daemon import make_configured_controller, signal_shapes\n"
+        "import service.cli.run\n"
+        "from service.daemon import build_core, make_configured_controller, signal_shapes\n"
         "cfg = load_config(Path('config/mrm2.toml'))\n"
         "signal_shapes(cfg)\n"
+        "build_core(cfg)\n"
         "print(make_configured_controller(cfg, 'rbf_robust').compiled, 'numba' in sys.modules)\n"
     )
     assert _fresh_python(code) == ["False False"]
@@ -524,8 +526,9 @@ def test_a_simulation_runs_the_compiled_step_with_one_specialisation() -> None:
     with Sim(cfg, controller="rbf_robust") as sim:
         law = sim.loop.core.controller
         assert isinstance(law, RbfRobustController) and law.compiled
+        before = list(rbf_kernel.rbf_step.signatures)  # the warm-up's (other tests may add theirs)
         sim.run(0.3)
-    assert len(rbf_kernel.rbf_step.signatures) == 1
+    assert rbf_kernel.rbf_step.signatures == before
 
 
 def test_rbf_compiled_step_refuses_a_state_of_another_joint_count() -> None:

@@ -1,8 +1,8 @@
 """The learning-based robust law's step for every joint, compiled: `RbfRobustController.step`.
 
 WHY: the law was the largest single item of a lockstep cycle outside the physics
-(bench/bench_sim.py --profile): 13.6 µs a step for two joints in Python, where every operation on a
-float is an object; compiled, 2.9 µs (bench/bench_controllers.py). The simulations run it
+(bench/bench_sim.py --profile): 13.6-18.8 µs a step for two joints in Python, where every operation
+on a float is an object; compiled, 2.9-3.3 µs (bench/bench_controllers.py). The simulations run it
 (service/harness); the daemon keeps the Python step (RbfRobustController.compiled_where_possible
 says why). The arithmetic is `RbfRobustController._step_python`, operation for operation and in
 the same order (no fast-math, no fused multiply-add), so a run is bit-identical to the Python
@@ -78,9 +78,17 @@ def rbf_step(
     eta, sigma, k_adapt = k[K_ETA], k[K_SIGMA], k[K_K_ADAPT]
     b_f, f_c, f_s, f_tau = k[K_B_F], k[K_F_C], k[K_F_S], k[K_F_TAU]
     joints, nodes = w_z.shape
-    for a in (inv_gamma, m, q_rad, dq_rad_s, tau_fc_nm, qd_rad, dqd_rad_s, ddqd_rad_s2):
-        if a.shape[0] != joints:  # no bounds checks below: a short array would be read past its end
-            raise ValueError("rbf_step: every per-joint array needs one entry per joint")
+    if (  # no bounds checks below: a short array would be read past its end
+        inv_gamma.shape[0] != joints
+        or m.shape[0] != joints
+        or q_rad.shape[0] != joints
+        or dq_rad_s.shape[0] != joints
+        or tau_fc_nm.shape[0] != joints
+        or qd_rad.shape[0] != joints
+        or dqd_rad_s.shape[0] != joints
+        or ddqd_rad_s2.shape[0] != joints
+    ):
+        raise ValueError("rbf_step: every per-joint array needs one entry per joint")
     kz = -0.5 / (k[K_Z_WIDTH] * k[K_Z_WIDTH])
     kd = -0.5 / (k[K_D_WIDTH] * k[K_D_WIDTH])
     phi_z = np.empty(nodes)
@@ -140,3 +148,12 @@ def rbf_step(
         for i in range(nodes):
             w_z[j, i] = w_z[j, i] * leak + gz * phi_z[i]
             w_d[j, i] = w_d[j, i] * leak + gz * phi_d[i]
+
+
+def warm_up() -> None:
+    """Load `rbf_step`'s machine code from numba's cache now, without running it (as
+    `drive_kernel.warm_up`: the experiment's fork server calls both, so its workers start loaded)."""
+    from numba import types
+
+    vector, matrix = types.float64[::1], types.float64[:, ::1]
+    rbf_step.compile((vector,) * 11 + (types.float64,) + (matrix,) * 4)

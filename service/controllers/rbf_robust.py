@@ -9,8 +9,8 @@
   The network outputs are MOTOR-side N·m (they add to τ directly, unlike the link-side friction
   terms), so η is in motor N·m/rad.
 The output uses the states of the previous sample; then the states advance by one Euler step of dt.
-Where numba is installed the step runs compiled (service/controllers/rbf_kernel.py), bit for bit
-the Python step below.
+The simulations run the step compiled (service/controllers/rbf_kernel.py, where numba is
+installed), bit for bit the Python step below, which the daemon runs.
 """
 
 from __future__ import annotations
@@ -94,9 +94,10 @@ class RbfRobustController(LawBase):
     def compiled_where_possible(cls, params: RbfRobustParams, plant: PlantModel) -> RbfRobustController:
         """The compiled step where numba is installed: what the simulations run (service/harness).
 
-        WHY not the daemon's default: it saves about 18 µs of a lockstep cycle's 260 µs, but only
-        1 % of a CPU in the real-time daemon (bench/bench_realtime.py, 28 % -> 27 %), which would
-        then load numba and LLVM and lock them into memory with the rest of its pages."""
+        WHY not the daemon's default: it saves about 22 µs of a lockstep cycle's 260-280 µs, but
+        at most 1 % of a CPU in the real-time daemon (bench/bench_realtime.py, 28 % -> 27 % with
+        this and the inbox moved after the cycle), which would then load numba and LLVM and lock
+        them into memory with the rest of its pages."""
         return cls(params, plant, compiled=None)
 
     @property
