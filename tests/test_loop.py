@@ -279,6 +279,21 @@ class _Inbox:
         return out
 
 
+def test_the_inbox_is_read_after_the_cycles_commands_are_on_the_wire() -> None:
+    """The SYNC goes out right after the wake-up: remote commands are read once the cycle's
+    CURRENT_CMDs have left, so the modules have seen all of this cycle when the inbox is read."""
+    with lockstep_sim() as sim:
+        seen: list[int] = []
+        sim.loop.commands = lambda loop: seen.append(sim.emulator.stats.frames_in)
+        sim.loop.request_enable()
+        sim.loop.run_once()
+        for _ in range(3):
+            sim.loop.run_once()
+            assert seen[-1] == sim.emulator.stats.frames_in  # nothing of the cycle came after it
+        assert sim.loop.state is RobotState.ENABLED
+        assert np.diff(seen).tolist() == [3, 3, 3]  # each cycle: its SYNC and both CURRENT_CMDs
+
+
 def test_a_remote_controller_and_trajectory_reach_the_cycle_core() -> None:
     """The loop's `controller` and `trajectory` are the core's: what the command API sets is what runs."""
     sink = RecordingSink(2000, 2)

@@ -2,8 +2,8 @@
 
 WHY a module whose import does the work: a fork server's only hook is the list of modules it
 imports before it forks (`set_forkserver_preload`). Importing this one there loads the drive-train
-kernel's and the compiled law's machine code too (`warm_up`, 0.3–0.6 s of CPU each), so each forked
-worker starts with them instead of loading them again.
+kernel's and the compiled law's machine code too (`warm_up`: 0.3–0.6 s of CPU for the first, 0.1 s
+for the second), so each forked worker starts with them instead of loading them again.
 """
 
 from __future__ import annotations
