@@ -23,6 +23,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from service.controllers.base import sat, sgn
+
 # k columns: the law's constants
 (
     K_LAM, K_INV_EPS, K_INV_PHI, K_RHO0, K_RHO1, K_RHO2, K_RHO3, K_ETA, K_SIGMA, K_K_ADAPT,
@@ -34,22 +36,9 @@ from numpy.typing import NDArray
 O_TAU, O_E, O_R, O_U_ROB, O_U_AD, O_U_NN, N_OUTS = range(7)
 
 
-@njit(cache=True)
-def _sat(x: float) -> float:
-    if x > 1.0:
-        return 1.0
-    if x < -1.0:
-        return -1.0
-    return x
-
-
-@njit(cache=True)
-def _sgn(x: float) -> float:
-    if x > 0.0:
-        return 1.0
-    if x < 0.0:
-        return -1.0
-    return 0.0
+# the laws' own helpers, compiled as they are written: one definition for both steps
+_sat = njit(cache=True)(sat)
+_sgn = njit(cache=True)(sgn)
 
 
 @njit(cache=True)

@@ -130,6 +130,11 @@ class RbfRobustController(LawBase):
             self._w_d = [[0.0] * k for _ in range(n)]
             self._u_pc = [[0.0] * 4 for _ in range(n)]
         self._clear_outputs()
+        if self._kernel is not None:  # the outputs are rows of the kernel's buffer (`internals` copies)
+            km, outs = self._kernel, self._outs
+            outs[:] = 0.0
+            self._e, self._r = outs[km.O_E], outs[km.O_R]
+            self._u_rob, self._u_ad, self._u_nn = outs[km.O_U_ROB], outs[km.O_U_AD], outs[km.O_U_NN]
 
     @property
     def u_pc(self) -> F64:
@@ -168,11 +173,8 @@ class RbfRobustController(LawBase):
             self._u_pc,
             outs,
         )
-        km = self._kernel
-        self._e, self._r = outs[km.O_E], outs[km.O_R]  # views: `internals` copies them
-        self._u_rob, self._u_ad, self._u_nn = outs[km.O_U_ROB], outs[km.O_U_AD], outs[km.O_U_NN]
         self._cache = None
-        tau: F64 = outs[km.O_TAU].copy()
+        tau: F64 = outs[self._kernel.O_TAU].copy()
         return tau
 
     def _step_python(self, dt_s: float, state: JointStates, ref: Reference) -> F64:
