@@ -206,6 +206,17 @@ def pin_chain(cpus: set[int] | None, *, whole_chain: bool = True) -> str:
     return f", on CPU {where} with the rest of the chain"
 
 
+def pin_side(setting: int | str, side: Side) -> str:
+    """The calling thread where `realtime.chain_cpu` puts its side of the chain; returns what was
+    done, for the log line (the modules' side under 'host' says it is left free)."""
+    if setting != "host":
+        return pin_chain(side_cpus(setting, side))
+    pinned = pin_chain(side_cpus(setting, side), whole_chain=False)
+    if not pinned and side == "modules":
+        return ", free to move (realtime.chain_cpu = host: only the host's side is pinned)"
+    return pinned
+
+
 def keep_off(cpus: set[int] | None) -> None:
     """A helper process (the telemetry publisher) off the chain's CPU, if another remains."""
     if cpus is None:

@@ -166,15 +166,11 @@ def enter_realtime(
     """
     from drivers.console import console
     from service.rtsched import enter_realtime as enter
-    from service.rtsched import pin_chain, side_cpus
+    from service.rtsched import pin_side
 
     priority = configured if requested is None else requested
     state = enter(priority, lock=lock_memory)
-    pinned = ""
-    if state.fifo:
-        pinned = pin_chain(side_cpus(chain_cpu, side), whole_chain=chain_cpu != "host")
-        if not pinned and chain_cpu == "host" and side == "modules":
-            pinned = ", free to move (realtime.chain_cpu = host: only the host's side is pinned)"
+    pinned = pin_side(chain_cpu, side) if state.fifo else ""
     if priority:
         console(sys.stdout if state.fifo else sys.stderr).print(f"{prog}: {state.message}{pinned}")
     return state.fifo
