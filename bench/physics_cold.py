@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from service.keep_awake import KeepAwake, Plan
+from service.rtsched import RealtimeUnavailable, apply_realtime
 
 MODES = ("busy", "sleep", "pinned", "pinned+poller")
 
@@ -39,8 +40,8 @@ def child(mode: str, periods: int) -> None:
 
     if mode.startswith("pinned"):
         os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
-    with contextlib.suppress(PermissionError):
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(70))
+    with contextlib.suppress(RealtimeUnavailable):  # the normal scheduler where FIFO is refused
+        apply_realtime(70)
     arm = Arm(load_truth(), seed=1)
     arm.set_brakes([False, False])
     for _ in range(500):  # warm: the arm moving, the kernel's caches loaded
