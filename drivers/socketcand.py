@@ -280,6 +280,11 @@ class SocketcandBus(can.BusABC):
     def fileno(self) -> int:
         return self._sock.fileno()
 
+    @property
+    def queued(self) -> int:
+        """Frames read from the socket but not yet taken by `recv`: the socket alone does not show them."""
+        return len(self._queue)
+
     def shutdown(self) -> None:
         super().shutdown()
         self._sock.close()

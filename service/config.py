@@ -180,6 +180,15 @@ class RealtimeSection(Strict):
         ),
     )
 
+    emulator_understudy: StrictBool = Field(
+        True,
+        description=(
+            "under SCHED_FIFO with chain_cpu 'host': a second thread of `mrm-hil emulate` on the "
+            "host's CPU serves the modules while the vCPU of the thread that usually does is held "
+            "by the hypervisor (virtual_bus/wall_serve.py)"
+        ),
+    )
+
     keep_cpus_awake: Literal["auto", "on", "off"] = Field(
         "auto",
         description=(

@@ -181,6 +181,15 @@ def side_cpus(setting: int | str, side: Side) -> set[int] | None:
     return chain_cpus(setting)
 
 
+def understudy_cpus(setting: int | str, enabled: bool) -> set[int] | None:
+    """Where the emulator's understudy serves (`virtual_bus.wall_serve`): the host's CPU under
+    'host', the one the modules do not settle on; None (no understudy) where the whole chain
+    shares one CPU or is not placed, since a thread beside the lead there is held with it."""
+    if not enabled or setting != "host":
+        return None
+    return side_cpus(setting, "host")
+
+
 def reach_cpus(setting: int | str) -> set[int]:
     """Every CPU a process of the chain may run on: the chain's one CPU, else all this thread may
     use. Call it before this thread is pinned (pinning narrows what it may use)."""

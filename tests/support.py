@@ -92,3 +92,17 @@ def make_sample(seq: int, t_s: float, n_joints: int = 2, nodes: int = 5) -> Cycl
         deadline_missed=seq % 7 == 0,
         enabled=seq % 2 == 0,
     )
+
+
+def processes(port: int, command: str) -> list[int]:
+    """The pids of `mrm-hil COMMAND ... --set bus.port=PORT`, read from /proc as a user would look."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if command.encode() in argv and f"bus.port={port}".encode() in argv:
+                found.append(int(entry.name))
+    return found

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from support import CLI, ROOT, user_chain, wait_until
+from support import CLI, ROOT, processes, user_chain, wait_until
 
 from drivers.tomlconf import ConfigError
 from service import keep_awake
@@ -126,20 +126,6 @@ def test_the_pm_qos_request_holds_while_kept() -> None:
             assert struct.unpack("i", f.read(4))[0] == 0
 
 
-def _processes(port: int, command: str) -> list[int]:
-    """The pids of `mrm-hil COMMAND ... --set bus.port=PORT`, read from /proc as a user would look."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                argv = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if command.encode() in argv and f"bus.port={port}".encode() in argv:
-                found.append(int(entry.name))
-    return found
-
-
 @pytest.mark.parametrize("chain_cpu", ["off", "host"])
 def test_the_daemon_keeps_the_cpus_awake_under_fifo_and_leaves_nothing(
     tmp_path: Path, chain_cpu: str
@@ -182,7 +168,7 @@ def test_the_daemon_keeps_the_cpus_awake_under_fifo_and_leaves_nothing(
             assert ("CPUs kept awake" in said) == (expected.pm_qos or expected.pollers), said
             everywhere = os.sched_getaffinity(0)
             assert os.sched_getaffinity(run.pid) == (side_cpus(chain_cpu, "host") or everywhere)
-            (emulator,) = _processes(port, "emulate")
+            (emulator,) = processes(port, "emulate")
             assert os.sched_getaffinity(emulator) == everywhere  # the modules' side is never pinned
             if not expected.pollers:
                 pytest.skip(f"the cpuidle driver ({keep_awake.cpuidle_driver()}) honours PM QoS: no pollers")

@@ -14,7 +14,6 @@ Two time sources:
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import threading
 import time
@@ -75,6 +74,8 @@ class EmulatorStats:
     stalls: int = 0  # wall time: iterations of the serve loop more than STALL_S apart (this process held up)
     max_gap_s: float = 0.0  # the longest such gap
     dropped_s: float = 0.0  # wall time and hosted: time this process was held up, left out (HoldUps)
+    takeovers: int = 0  # wall time: times the understudy served while the lead was held (wall_serve)
+    understudy_served: int = 0  # the iterations it served then
 
 
 class _JointPort:
@@ -313,6 +314,7 @@ class Emulator:
         on_second: Callable[[Emulator], None] | None = None,
         reopen: Callable[[], can.BusABC | None] | None = None,
         on_bus: Callable[[str], None] | None = None,
+        understudy_cpus: set[int] | None = None,
     ) -> None:
         """Serve until `stop` is set; `sync` blocks on frames, `wall` follows the monotonic clock.
 
@@ -320,82 +322,22 @@ class Emulator:
         does not stop the modules: physics and firmware run on, as on hardware whose cable was
         pulled (an ENABLED module's watchdog trips after 20 ms), their frames are counted as send
         errors, and the bus is reopened with backoff 0.1 … 3.2 s; `on_bus` hears "lost: why"/"back".
+        With `understudy_cpus` a second thread there serves while this one is held up
+        (`virtual_bus.wall_serve`).
         """
+        if self.time_source is TimeSource.WALL:
+            from virtual_bus.wall_serve import WallServe  # it needs this module's STALL_S and is_sync
+
+            WallServe(self, stop, on_second, reopen, on_bus).run(understudy_cpus)
+            return
         next_report = time.monotonic() + 1.0
-        lost_retry_s, retry_at = 0.0, 0.0
-        wall0, sim0 = time.monotonic(), self.now_s
-        step_s = self.arm.step_s
-        last = ran_s = worked_s = wall0  # ran_s: when the last iteration's work ended
-        cpu_s = time.thread_time()
         while not stop.is_set():
-            if self.time_source is TimeSource.WALL:
-                now = time.monotonic()
-                if now - last > STALL_S:  # the loop never waits longer than a step: we were held up
-                    self.stats.stalls += 1
-                    self.stats.max_gap_s = max(self.stats.max_gap_s, now - last)
-                if now - ran_s > STALL_S:  # held up between the last iteration's work and this one
-                    self.hold_ups.held(ran_s, now)
-                last = now
-                # Wait for a frame until the next physics step is due, so the physics is never a
-                # whole step behind when a SYNC arrives: the reply then needs no catch-up first.
-                due = wall0 + (self.now_s - sim0) + step_s
-                if lost_retry_s and time.monotonic() >= retry_at:
-                    bus = reopen() if reopen is not None else None
-                    if bus is None:
-                        lost_retry_s = min(2 * lost_retry_s, 3.2)
-                        retry_at = time.monotonic() + lost_retry_s
-                    else:
-                        self.bus, lost_retry_s = bus, 0.0
-                        if on_bus is not None:
-                            on_bus("back")
-                waited_s = time.monotonic()
-                try:
-                    if lost_retry_s:  # no bus: keep the physics clock, nothing to read
-                        time.sleep(max(due - waited_s, 0.0))
-                        msg = None
-                    else:
-                        msg = self.bus.recv(timeout=max(due - waited_s, 0.0))
-                    # held up in the wait, which returns by `due` or at once when already late
-                    if (woke_s := time.monotonic()) - max(due, waited_s) > STALL_S:
-                        self.hold_ups.held(max(due, waited_s), woke_s)
-                except (can.CanError, OSError) as exc:
-                    if reopen is None:
-                        raise
-                    with contextlib.suppress(Exception):
-                        self.bus.shutdown()
-                    lost_retry_s, retry_at, msg = 0.1, time.monotonic() + 0.1, None
-                    if on_bus is not None:
-                        on_bus(f"lost: {exc}")
-                until = time.monotonic()
-                worked_s, cpu_s = until, time.thread_time()  # for a hold-up in the work below
-                bus_s = None if msg is None else self.bus_time_s(msg)
-                if bus_s is not None:
-                    # A frame acts at the time the bus carried it, not when this process got
-                    # round to reading it: a stall of the emulator must not look like a host
-                    # that stopped commanding (the watchdogs would trip) or move when a
-                    # command took effect. Never ahead of now; a frame older than the physics
-                    # (or with no timestamp) acts at once.
-                    until = min(until, bus_s)
-                physics_wall_s = wall0 + (self.now_s - sim0)
-                # time held up with nothing on the bus (up to this frame, or now): not lived
-                left_out_s = self.hold_ups.leave_out_between(self.now_s, physics_wall_s, until)
-                wall0 += left_out_s
-                self.stats.dropped_s += left_out_s
-                self.catch_up(until - physics_wall_s - left_out_s)
-            else:
-                msg = self.bus.recv(timeout=0.1)
+            msg = self.bus.recv(timeout=0.1)
             if msg is not None:
                 self.handle(msg)
-                if self.time_source is TimeSource.WALL and is_sync(msg):
-                    self.look_ahead()
             if on_second is not None and time.monotonic() >= next_report:
                 next_report += 1.0
                 on_second(self)
-            ran_s = time.monotonic()
-            if self.time_source is TimeSource.WALL:  # held up in the work: its wall time not run
-                not_run_s = (ran_s - worked_s) - (time.thread_time() - cpu_s)
-                if not_run_s > STALL_S:
-                    self.hold_ups.held(ran_s - not_run_s, ran_s)
 
     def catch_up(self, lag_s: float) -> None:
         """Advance the physics by the whole steps it is `lag_s` behind the wall clock.

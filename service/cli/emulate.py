@@ -18,7 +18,7 @@ from drivers.console import console
 from service.cli import enter_realtime
 from service.config import MrmConfig, load_config
 from service.harness.lockstep import configured_faults, make_emulator
-from service.rtsched import quiet_gc
+from service.rtsched import quiet_gc, understudy_cpus
 from virtual_bus.arm import load_truth
 from virtual_bus.emulator import Emulator
 from virtual_bus.hosted import HostedEmulator
@@ -34,6 +34,7 @@ def _status(emu: Emulator) -> None:
         f"rx={emu.stats.frames_in} tx={emu.stats.frames_out} "
         f"stalls={emu.stats.stalls} (max {emu.stats.max_gap_s * 1e3:.1f} ms"
         + (f", {emu.stats.dropped_s * 1e3:.1f} ms left out)" if emu.stats.dropped_s else ")")
+        + (f" takeovers={emu.stats.takeovers}" if emu.stats.takeovers else "")
     )
 
 
@@ -62,7 +63,7 @@ def main(args: argparse.Namespace) -> int:
     if args.serve_bus:
         return _serve_bus(cfg, args)
     rt = cfg.realtime
-    enter_realtime(
+    fifo = enter_realtime(
         "mrm-hil emulate",
         args.rt_priority,
         rt.emulator_priority,
@@ -70,6 +71,7 @@ def main(args: argparse.Namespace) -> int:
         rt.chain_cpu,
         side="modules",
     )
+    understudy = understudy_cpus(rt.chain_cpu, rt.emulator_understudy) if fifo else None
     bus = open_bus(cfg.bus.to_bus_config())
     emu = make_emulator(cfg, bus)
     bus.set_filters(emu.acceptance_filters())  # the modules' controllers hear only what is theirs
@@ -106,7 +108,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         while not stop.is_set():
             try:
-                emu.run(stop, on_second=_status, reopen=reopen, on_bus=on_bus)
+                emu.run(stop, on_second=_status, reopen=reopen, on_bus=on_bus, understudy_cpus=understudy)
             except (can.CanError, OSError) as exc:  # sync time: no clock to run on, wait for the bus
                 on_bus(f"lost: {exc}")
                 emu.bus = _reconnect(emu.bus, reopen, stop)
