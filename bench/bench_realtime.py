@@ -222,7 +222,7 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
             )
         if args.slow_cpu > 0:
             # where chain_cpu 'auto' puts the chain, and 'host' (the default) the bus and the daemon
-            chain_cpu = max(os.sched_getaffinity(0))
+            chain_cpu = max(os.sched_getaffinity(0)) if args.slow_cpu_on is None else args.slow_cpu_on
             burst = [str(args.slow_cpu), "0.03", "1.5"]  # duty, 30 ms, every 1.5 s
             helpers.append(
                 subprocess.Popen(
@@ -237,6 +237,8 @@ def one_run(i: int, args: argparse.Namespace) -> Run:
                 )
             )
         pids = {p.name: p.popen.pid for p in chain.procs}
+        if args.pin_modules is not None:  # the emulator's main thread only: its understudy stays put
+            os.sched_setaffinity(pids["emulate"], {args.pin_modules})
         if args.freeze_ms > 0:
             frozen = ",".join(str(pid) for pid in pids.values())
             freeze = [frozen, str(args.freeze_ms / 1e3), str(args.freeze_every), str(args.seconds)]
@@ -401,6 +403,23 @@ def main() -> None:
         default=0.0,
         metavar="DUTY",
         help="every 1.5 s for 30 ms, a FIFO-90 loop on the last CPU takes DUTY of each ms (root)",
+    )
+    ap.add_argument(
+        "--slow-cpu-on",
+        type=int,
+        default=None,
+        metavar="CPU",
+        help="--slow-cpu on this CPU instead of the last; with DUTY 1 and the modules pinned there, "
+        "a vCPU the host holds 30 ms (`0` under chain_cpu 'host': the modules' CPU)",
+    )
+    ap.add_argument(
+        "--pin-modules",
+        type=int,
+        default=None,
+        metavar="CPU",
+        help="pin the emulator's main thread (the modules' lead, virtual_bus/wall_serve.py) to CPU: "
+        "with --slow-cpu 1 --slow-cpu-on CPU its vCPU is held as the hypervisor holds one, unseen "
+        "by the kernel's placement",
     )
     ap.add_argument(
         "--freeze-ms",
