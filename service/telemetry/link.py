@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
+from drivers.console import console
 from service.controllers.params import TrajectoryParams
 from service.sample import CycleSample, TelemetrySink
 from service.telemetry.commands import Command, ControllerArgs, Verb
@@ -212,7 +213,14 @@ class TelemetryLink(TelemetrySink):
                 self._proc.wait(_CLOSE_TIMEOUT_S)
             except subprocess.TimeoutExpired:
                 self._proc.kill()
-                self._proc.wait(5)
+                try:
+                    self._proc.wait(5)
+                except subprocess.TimeoutExpired:  # stuck in the kernel: the daemon still ends, and says so
+                    self.stats.worker_lost = True
+                    console(sys.stderr).print(
+                        f"mrm-hil: the telemetry publisher (pid {self._proc.pid}) did not end within "
+                        f"{_CLOSE_TIMEOUT_S:g} s of close nor 5 s of SIGKILL; left to init"
+                    )
         if self._cmd_r >= 0:
             with contextlib.suppress(OSError):
                 os.close(self._cmd_r)
