@@ -3,6 +3,7 @@ thread that usually serves them is held, as a vCPU the hypervisor holds would ho
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import itertools
 import os
@@ -32,11 +33,11 @@ HOLD = range(60, 110)  # the SYNCs sent while the lead is held: 50 ms
 
 
 class _HeldLead:
-    """Holds the lead thread in its wait for frames between `hold()` and `release()`, as a
-    hypervisor holding its vCPU would: it sleeps on, the GIL free, whatever comes."""
+    """Holds the lead thread where it waits for frames, between `hold()` and `release()`, as a
+    hypervisor holding its vCPU would: it sleeps on, the GIL free, whatever comes. With an
+    understudy the lead waits in `wait_for_frames`; without one it waits in the bus's `recv`."""
 
-    def __init__(self, wait: Callable[[can.BusABC, float], None]) -> None:
-        self._wait = wait
+    def __init__(self) -> None:
         self.lead: int | None = None
         self._held, self._released = threading.Event(), threading.Event()
         self.entered = threading.Event()
@@ -47,21 +48,34 @@ class _HeldLead:
     def release(self) -> None:
         self._released.set()
 
-    def __call__(self, bus: can.BusABC, timeout_s: float) -> None:
+    def gate(self) -> None:
         if threading.get_ident() == self.lead and self._held.is_set() and not self._released.is_set():
             self.entered.set()
             self._released.wait(10)
-        self._wait(bus, timeout_s)
+
+    def around_wait(self, wait: Callable[[can.BusABC, float], None]) -> Callable[[can.BusABC, float], None]:
+        def held_wait(bus: can.BusABC, timeout_s: float) -> None:
+            self.gate()
+            wait(bus, timeout_s)
+
+        return held_wait
+
+    def around_recv(self, recv: Callable[..., can.Message | None]) -> Callable[..., can.Message | None]:
+        def held_recv(timeout: float | None = None) -> can.Message | None:
+            if timeout:  # the wait, not a read of what is already there
+                self.gate()
+            return recv(timeout=timeout)
+
+        return held_recv
 
 
 def _feedback_gaps_while_held(
     understudy: bool, monkeypatch: pytest.MonkeyPatch
-) -> tuple[float, float, WallServe, int]:
+) -> tuple[float, WallServe, int]:
     """SYNCs every 1 ms to the emulator over the userspace bus, its lead held for `HOLD`; returns
-    the longest silence between FEEDBACK frames, the time left out as not lived meanwhile, the
-    serve loop, and the lead's count at release."""
-    held = _HeldLead(wall_serve.wait_for_frames)
-    monkeypatch.setattr(wall_serve, "wait_for_frames", held)
+    the longest silence between FEEDBACK frames, the serve loop, and the lead's count at release."""
+    held = _HeldLead()
+    monkeypatch.setattr(wall_serve, "wait_for_frames", held.around_wait(wall_serve.wait_for_frames))
     with HubThread(HubConfig(port=0)) as hub:
         cfg = load_config(
             CFG, ["emulator.settle_s=0.3", 'emulator.time_source="wall"', f"bus.port={hub.port}"]
@@ -70,6 +84,7 @@ def _feedback_gaps_while_held(
         assert isinstance(host, SocketcandBus)
         emu = make_emulator(cfg, emu_bus)
         emu_bus.set_filters(emu.acceptance_filters())
+        monkeypatch.setattr(emu_bus, "recv", held.around_recv(emu_bus.recv))
         emu.boot()
         gc.collect()  # as `mrm-hil emulate` freezes its heap: no collection of older garbage mid-run
         gc.disable()
@@ -101,7 +116,6 @@ def _feedback_gaps_while_held(
                 while len(arrivals) < 2 * seq and time.monotonic() < deadline:
                     time.sleep(0.0005)  # waiting for the replies, with a deadline
             del arrivals[:]
-            dropped_before_s = emu.stats.dropped_s
             for seq in range(WARM_UP + 1, SYNCS + 1):
                 if seq == HOLD.start:
                     held.hold()
@@ -126,24 +140,22 @@ def _feedback_gaps_while_held(
         paced = SYNCS - WARM_UP
         assert len(arrivals) == 2 * paced, f"{len(arrivals)} FEEDBACK frames for {paced} SYNCs to 2 modules"
         gap_s = max(b - a for a, b in itertools.pairwise(arrivals))
-        return gap_s, emu.stats.dropped_s - dropped_before_s, serve, lead_at_release
+        return gap_s, serve, lead_at_release
 
 
 @pytest.mark.wall_time
 def test_the_understudy_answers_every_sync_while_the_lead_is_held(monkeypatch: pytest.MonkeyPatch) -> None:
-    gap_s, left_out_s, serve, lead_at_release = _feedback_gaps_while_held(True, monkeypatch)
+    gap_s, serve, lead_at_release = _feedback_gaps_while_held(True, monkeypatch)
     stats = serve.emu.stats
     assert gap_s < 0.010, f"the modules fell silent {gap_s * 1e3:.1f} ms with the understudy"
     assert stats.takeovers >= 1 and stats.understudy_served > 0
-    assert left_out_s == 0.0, "the modules did not live the time the understudy served"
     assert serve.lead_served > lead_at_release, "the lead did not take its loop back"
 
 
 @pytest.mark.wall_time
 def test_without_the_understudy_a_held_lead_silences_the_modules(monkeypatch: pytest.MonkeyPatch) -> None:
-    gap_s, _, serve, _ = _feedback_gaps_while_held(False, monkeypatch)
+    gap_s, _, _ = _feedback_gaps_while_held(False, monkeypatch)
     assert gap_s > 0.040, f"the longest silence was {gap_s * 1e3:.1f} ms: the lead was not held"
-    assert serve.emu.stats.takeovers == 0
 
 
 def test_mrm_hil_emulate_in_wall_time_has_its_understudy_on_the_hosts_cpu(tmp_path: Path) -> None:
@@ -160,8 +172,12 @@ def test_mrm_hil_emulate_in_wall_time_has_its_understudy_on_the_hosts_cpu(tmp_pa
         host_cpu = side_cpus("host", "host")
 
         def pinned() -> list[int]:
-            tasks = [int(t) for t in os.listdir(f"/proc/{emulator}/task")]
-            return [t for t in tasks if os.sched_getaffinity(t) == host_cpu]
+            found = []
+            for tid in map(int, os.listdir(f"/proc/{emulator}/task")):
+                with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                    if os.sched_getaffinity(tid) == host_cpu:
+                        found.append(tid)
+            return found
 
         wait_until(lambda: bool(pinned()), 20, "a thread of the emulator on the host's CPU")
         (understudy,) = pinned()

@@ -74,7 +74,7 @@ class EmulatorStats:
     stalls: int = 0  # wall time: iterations of the serve loop more than STALL_S apart (this process held up)
     max_gap_s: float = 0.0  # the longest such gap
     dropped_s: float = 0.0  # wall time and hosted: time this process was held up, left out (HoldUps)
-    takeovers: int = 0  # wall time: times the understudy served while the lead was held (wall_serve)
+    takeovers: int = 0  # wall time: the understudy served (the lead silent a whole look, frames waiting)
     understudy_served: int = 0  # the iterations it served then
 
 

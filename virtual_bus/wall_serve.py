@@ -14,8 +14,10 @@ each SYNC, each command batch). Both threads serve under one lock,
 so the modules' state has one owner at a time and the accounting of hold-ups (`HoldUps`) sees
 the serving, not a thread: time the understudy served is time the modules lived.
 
-What it cannot do: a lead held while it runs Python holds the GIL, and then the understudy
-waits too (the lead is busy about a third of the time). A bus it can watch needs a file
+What it cannot do: a lead held while it runs Python holds the GIL (and the serve lock), and then
+the understudy waits with it (one or two holds in ten, measured). And the understudy takes the
+GIL for each look: preempted there by the daemon or the hub, which share its CPU at higher
+priorities, it keeps the lead from Python for that while. A bus it can watch needs a file
 descriptor (SocketCAN, the userspace bus); python-can's `virtual` has none and runs as before.
 """
 
@@ -37,7 +39,7 @@ if TYPE_CHECKING:
     from virtual_bus.emulator import Emulator
 
 CHECK_S = 0.001  # how often the understudy looks: a lead silent a whole look with frames waiting is held
-_BUS_ERRORS = (can.CanError, OSError, ValueError)
+_BUS_ERRORS = (can.CanError, OSError)
 
 
 def watchable(bus: can.BusABC) -> bool:
@@ -50,16 +52,26 @@ def watchable(bus: can.BusABC) -> bool:
 
 def frames_waiting(bus: can.BusABC) -> bool:
     """Frames read but not yet taken (the userspace bus parses a chunk at a time), or in the socket."""
-    if getattr(bus, "queued", 0):
-        return True
-    ready, _, _ = select.select([bus], [], [], 0.0)
-    return bool(ready)
+    return bool(_parsed(bus)) or _readable(bus, 0.0)
 
 
 def wait_for_frames(bus: can.BusABC, timeout_s: float) -> None:
     """Block until a frame waits on `bus` or `timeout_s` has passed, reading nothing (GIL released)."""
-    if not getattr(bus, "queued", 0):
-        select.select([bus], [], [], timeout_s)
+    if not _parsed(bus):
+        _readable(bus, timeout_s)
+
+
+def _parsed(bus: can.BusABC) -> int:
+    """Frames the bus read and parsed but nobody took yet (the userspace bus's queue)."""
+    return int(getattr(bus, "queued", 0))
+
+
+def _readable(bus: can.BusABC, timeout_s: float) -> bool:
+    try:
+        ready, _, _ = select.select([bus], [], [], timeout_s)
+    except (OSError, ValueError) as exc:  # a closed socket: what the bus's own recv would raise
+        raise can.CanOperationError(f"bus unusable: {exc}") from exc
+    return bool(ready)
 
 
 class WallServe:
@@ -91,7 +103,8 @@ class WallServe:
     def run(self, understudy_cpus: set[int] | None = None) -> None:
         """Serve until `stop` is set. With `understudy_cpus` (and a bus it can watch) the
         understudy runs there beside this thread."""
-        watched = watchable(self.emu.bus)
+        # without an understudy the wait reads the frame, as it always did: one thread, one select
+        watched = understudy_cpus is not None and watchable(self.emu.bus)
         understudy = None
         if watched and understudy_cpus is not None:
             # the lead's scheduling, which a new thread does not inherit (SCHED_RESET_ON_FORK)
@@ -147,17 +160,17 @@ class WallServe:
                 msg = emu.bus.recv(timeout=max(due - waited_s, 0.0))
         except _BUS_ERRORS as exc:
             failure = exc
-        woke_s = time.monotonic()
         with self.lock:
-            # held up in the wait, which returns by `due` or at once when already late; not if the
-            # other thread served meanwhile (the modules lived that time)
-            if self.served == served0 and woke_s - max(due, waited_s) > STALL_S:
-                emu.hold_ups.held(max(due, waited_s), woke_s)
             if watched and not lost and failure is None:
                 try:
                     msg = emu.bus.recv(timeout=0.0)
                 except _BUS_ERRORS as exc:
                     failure = exc
+            # held up in the wait, which returns by `due` or at once when already late; not if the
+            # other thread served meanwhile (the modules lived that time)
+            woke_s = time.monotonic()
+            if failure is None and self.served == served0 and woke_s - max(due, waited_s) > STALL_S:
+                emu.hold_ups.held(max(due, waited_s), woke_s)
             if failure is not None:
                 if not lead:
                     raise _LeaveItToTheLead from failure
@@ -232,9 +245,10 @@ class WallServe:
 
     def _understudy_loop(self) -> None:
         """Every `CHECK_S`: if the lead served nothing since the last look and frames wait, its
-        vCPU is held: serve until it serves again. A look at a lead that moved costs a wake-up
-        and a comparison, no system call (a look with `select` every 0.5 ms cost the emulator 8-10
-        % of a CPU, docs/realtime.md)."""
+        vCPU is held: serve until it serves again, and the frames already parsed (the lead may be
+        asleep on a socket emptied meanwhile). A look at a lead that moved costs a wake-up, the
+        GIL and a comparison, not a look at the bus (a `select` every 0.5 ms cost the emulator
+        8-10 % of a CPU, docs/realtime.md)."""
         stats = self.emu.stats
         seen = self.lead_served
         while not self._over():
@@ -250,7 +264,7 @@ class WallServe:
                 continue
             stats.takeovers += 1
             with contextlib.suppress(_LeaveItToTheLead):
-                while not self._over() and self.lead_served == seen:
+                while not self._over() and (self.lead_served == seen or _parsed(self.emu.bus)):
                     self.iteration(lead=False, watched=True)
                     stats.understudy_served += 1
             seen = self.lead_served
